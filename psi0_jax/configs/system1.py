@@ -1,0 +1,193 @@
+"""Typed, frozen configs for System-1 (the MM-DiT action expert) and its training runs.
+
+Every field carries a comment; `validate()` rejects out-of-range values before anything is
+allocated, with a message naming the field.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+from psi0_jax.configs.base import check, check_choice
+from psi0_jax.layouts import ACTION_LAYOUTS, MAX_ACTION_DIM
+
+DTYPES = ("float32", "bfloat16")
+TIME_SAMPLERS = ("uniform", "logit_normal", "beta")
+SCHEDULES = ("cosine", "constant")
+ATTENTION_IMPLS = ("xla", "cudnn")
+DATA_SOURCES = ("synthetic", "egodex")
+NORMALIZATIONS = ("zscore", "quantile")
+
+
+@dataclasses.dataclass(frozen=True)
+class MMDiTConfig:
+    """Shape and numerics of the MM-DiT action expert."""
+
+    width: int = 64  # hidden size of both token streams
+    depth: int = 2  # number of joint-attention blocks (the last updates only the action stream)
+    num_heads: int = 4  # attention heads; width must divide evenly
+    mlp_ratio: float = 4.0  # MLP hidden size as a multiple of width
+    context_dim: int = 64  # width of the System-2 feature tokens fed in
+    proprio_dim: int = MAX_ACTION_DIM  # padded width of the proprioception vector
+    action_dim: int = MAX_ACTION_DIM  # padded width of an action (per-dim mask marks padding)
+    max_action_len: int = 64  # longest action chunk the RoPE table covers
+    time_embed_dim: int = 256  # sinusoidal features of flow time before its MLP
+    rope_theta: float = 10_000.0  # RoPE base frequency over action positions
+    dtype: str = "float32"  # compute dtype: "bfloat16" for speed, "float32" for tests
+    param_dtype: str = "float32"  # master-weight dtype (fp32 keeps AdamW updates exact)
+    attention_impl: str = "xla"  # "xla" everywhere, or "cudnn" flash attention on GPU
+    remat: bool = False  # rematerialise each block in the backward pass to save memory
+
+    def validate(self, prefix: str = "model") -> None:
+        for name in ("width", "depth", "num_heads", "context_dim", "proprio_dim", "action_dim",
+                     "max_action_len", "time_embed_dim"):
+            check(getattr(self, name) > 0, f"{prefix}.{name}", f"must be positive, got {getattr(self, name)}")
+        check(self.width % self.num_heads == 0, f"{prefix}.num_heads",
+              f"width {self.width} is not divisible by num_heads {self.num_heads}")
+        check((self.width // self.num_heads) % 2 == 0, f"{prefix}.num_heads",
+              f"head dim {self.width // self.num_heads} must be even for RoPE")
+        check(self.mlp_ratio > 0, f"{prefix}.mlp_ratio", f"must be positive, got {self.mlp_ratio}")
+        check(self.time_embed_dim % 2 == 0, f"{prefix}.time_embed_dim", "must be even")
+        check_choice(self.dtype, DTYPES, f"{prefix}.dtype")
+        check_choice(self.param_dtype, DTYPES, f"{prefix}.param_dtype")
+        check_choice(self.attention_impl, ATTENTION_IMPLS, f"{prefix}.attention_impl")
+
+
+@dataclasses.dataclass(frozen=True)
+class FlowConfig:
+    """Flow matching: tau = 0 is noise, tau = 1 the clean chunk (DESIGN.md section 2)."""
+
+    time_sampler: str = "uniform"  # "uniform" (Psi-0), "logit_normal" (3DFA), "beta" (pi0)
+    logit_normal_mean: float = 0.0  # mean of the normal before the sigmoid
+    logit_normal_std: float = 1.5  # std of the normal before the sigmoid (3DFA uses 1.5)
+    beta_alpha: float = 1.5  # pi0's Beta(1.5, 1) over noise level, mirrored to our tau
+    beta_beta: float = 1.0
+    beta_min_time: float = 0.001  # pi0 squashes its Beta sample into [0.001, 1]
+    num_sample_steps: int = 10  # Euler steps at inference
+    max_sample_steps: int = 64  # the sampler compiles once for any step count up to this
+
+    def validate(self, prefix: str = "flow") -> None:
+        check_choice(self.time_sampler, TIME_SAMPLERS, f"{prefix}.time_sampler")
+        check(self.logit_normal_std > 0, f"{prefix}.logit_normal_std", "must be positive")
+        check(self.beta_alpha > 0 and self.beta_beta > 0, f"{prefix}.beta_alpha",
+              "Beta parameters must be positive")
+        check(0.0 <= self.beta_min_time < 1.0, f"{prefix}.beta_min_time", "must lie in [0, 1)")
+        check(self.max_sample_steps > 0, f"{prefix}.max_sample_steps", "must be positive")
+        check(0 < self.num_sample_steps <= self.max_sample_steps, f"{prefix}.num_sample_steps",
+              f"must lie in [1, max_sample_steps={self.max_sample_steps}], got {self.num_sample_steps}")
+
+
+@dataclasses.dataclass(frozen=True)
+class DataConfig:
+    """Where demonstrations come from and how they become batches."""
+
+    source: str = "synthetic"  # "synthetic" writes EgoDex-format files first; "egodex" reads `path`
+    path: str = ""  # folder of EgoDex HDF5 files; "" means <run_dir>/data for synthetic data
+    action_layout: str = "egodex48"  # layout the actions are stored in (psi0_jax.layouts)
+    num_synthetic_episodes: int = 16  # episodes the synthetic generator writes
+    synthetic_episode_len: int = 90  # frames per synthetic episode (30 Hz: 3 s)
+    chunk_len: int = 16  # action chunk length H (Psi-0: 16 post-training, 30 fine-tuning)
+    batch_size: int = 8  # global batch size, split across data-parallel devices
+    num_context_tokens: int = 8  # System-2 feature tokens per sample
+    feature_source: str = "text_projection"  # built-in System-2 stand-in (see README)
+    normalization: str = "zscore"  # "zscore" (mean/std) or "quantile" (q01/q99 to [-1, 1])
+    min_confidence: float = 0.0  # frames whose joint confidence falls below are dropped
+    prefetch: int = 2  # batches kept ready on device ahead of the train step
+    max_samples: int = 0  # cap on chunks used (0 = all); 8 lets tests overfit a tiny set
+
+    def validate(self, prefix: str = "data") -> None:
+        check_choice(self.source, DATA_SOURCES, f"{prefix}.source")
+        check_choice(self.action_layout, tuple(ACTION_LAYOUTS), f"{prefix}.action_layout")
+        check_choice(self.normalization, NORMALIZATIONS, f"{prefix}.normalization")
+        check(self.source != "egodex" or bool(self.path), f"{prefix}.path",
+              "must name a folder of EgoDex HDF5 files when source='egodex'")
+        for name in ("num_synthetic_episodes", "synthetic_episode_len", "chunk_len", "batch_size",
+                     "num_context_tokens"):
+            check(getattr(self, name) > 0, f"{prefix}.{name}", f"must be positive, got {getattr(self, name)}")
+        check(self.prefetch >= 0, f"{prefix}.prefetch", "must be >= 0")
+        check(self.max_samples >= 0, f"{prefix}.max_samples", "must be >= 0")
+        check(0.0 <= self.min_confidence <= 1.0, f"{prefix}.min_confidence", "must lie in [0, 1]")
+        if self.source == "synthetic":
+            check(self.chunk_len < self.synthetic_episode_len, f"{prefix}.chunk_len",
+                  f"chunk of {self.chunk_len} frames is not shorter than an episode "
+                  f"({self.synthetic_episode_len} frames)")
+
+
+@dataclasses.dataclass(frozen=True)
+class OptimizerConfig:
+    """AdamW with warmup, a schedule, gradient clipping and EMA weights."""
+
+    learning_rate: float = 1e-4  # peak learning rate (Psi-0: 1e-4)
+    schedule: str = "cosine"  # "cosine" decay after warmup, or "constant"
+    warmup_steps: int = 100  # linear warmup from 0
+    final_lr_fraction: float = 0.1  # cosine decays to this fraction of the peak
+    weight_decay: float = 1e-4  # decoupled weight decay (AdamW)
+    b1: float = 0.9
+    b2: float = 0.95
+    eps: float = 1e-8
+    grad_clip_norm: float = 1.0  # global-norm clipping; 0 disables
+    ema_decay: float = 0.999  # EMA of weights used for inference; 0 disables
+
+    def validate(self, prefix: str = "optim") -> None:
+        check(self.learning_rate > 0, f"{prefix}.learning_rate", "must be positive")
+        check_choice(self.schedule, SCHEDULES, f"{prefix}.schedule")
+        check(self.warmup_steps >= 0, f"{prefix}.warmup_steps", "must be >= 0")
+        check(0 <= self.final_lr_fraction <= 1, f"{prefix}.final_lr_fraction", "must lie in [0, 1]")
+        check(self.weight_decay >= 0, f"{prefix}.weight_decay", "must be >= 0")
+        check(0 <= self.b1 < 1 and 0 <= self.b2 < 1, f"{prefix}.b1", "Adam betas must lie in [0, 1)")
+        check(self.grad_clip_norm >= 0, f"{prefix}.grad_clip_norm", "must be >= 0")
+        check(0 <= self.ema_decay < 1, f"{prefix}.ema_decay", "must lie in [0, 1)")
+
+
+@dataclasses.dataclass(frozen=True)
+class MeshConfig:
+    """Device mesh: data-parallel axis times FSDP axis must equal the device count."""
+
+    data: int = -1  # data-parallel devices; -1 = all devices not used by fsdp
+    fsdp: int = 1  # devices each parameter is sharded over (1 = plain data parallel)
+
+    def validate(self, prefix: str = "mesh") -> None:
+        check(self.data == -1 or self.data > 0, f"{prefix}.data", "must be -1 or positive")
+        check(self.fsdp > 0, f"{prefix}.fsdp", "must be positive")
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """One System-1 training run (pretraining, post-training or fine-tuning)."""
+
+    name: str = "debug"  # registry name this config came from
+    model: MMDiTConfig = MMDiTConfig()
+    flow: FlowConfig = FlowConfig()
+    data: DataConfig = DataConfig()
+    optim: OptimizerConfig = OptimizerConfig()
+    mesh: MeshConfig = MeshConfig()
+    num_steps: int = 200  # optimizer steps in the run
+    seed: int = 0  # root of every RNG stream in the run
+    run_dir: str = ""  # where checkpoints, metrics and plots go; "" = runs/<name>
+    overwrite: bool = False  # allow replacing an existing run directory
+    resume: bool = False  # continue from the newest checkpoint in run_dir
+    log_every: int = 10  # steps between metric records
+    checkpoint_every: int = 100  # steps between checkpoints (the last step is always saved)
+    keep_checkpoints: int = 3  # newest checkpoints kept on disk
+    tensorboard: bool = True  # also write TensorBoard event files
+    progress_bar: bool = True  # show a tqdm bar with throughput and ETA
+
+    def validate(self) -> None:
+        self.model.validate()
+        self.flow.validate()
+        self.data.validate()
+        self.optim.validate()
+        self.mesh.validate()
+        check(self.num_steps > 0, "num_steps", f"must be positive, got {self.num_steps}")
+        check(self.log_every > 0, "log_every", "must be positive")
+        check(self.checkpoint_every > 0, "checkpoint_every", "must be positive")
+        check(self.keep_checkpoints > 0, "keep_checkpoints", "must be positive")
+        check(self.data.chunk_len <= self.model.max_action_len, "data.chunk_len",
+              f"{self.data.chunk_len} exceeds model.max_action_len={self.model.max_action_len}")
+        check(self.optim.warmup_steps <= self.num_steps, "optim.warmup_steps",
+              f"{self.optim.warmup_steps} exceeds num_steps={self.num_steps}")
+        check(not (self.overwrite and self.resume), "resume", "resume and overwrite exclude each other")
+
+    @property
+    def resolved_run_dir(self) -> str:
+        return self.run_dir or f"runs/{self.name}"
