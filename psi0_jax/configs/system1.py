@@ -17,6 +17,7 @@ SCHEDULES = ("cosine", "constant")
 ATTENTION_IMPLS = ("xla", "cudnn")
 DATA_SOURCES = ("synthetic", "egodex")
 NORMALIZATIONS = ("zscore", "quantile")
+FEATURE_SOURCES = ("text_projection",)  # psi0_jax.system2; a real VLM adds its name here
 
 
 @dataclasses.dataclass(frozen=True)
@@ -99,6 +100,7 @@ class DataConfig:
         check_choice(self.source, DATA_SOURCES, f"{prefix}.source")
         check_choice(self.action_layout, tuple(ACTION_LAYOUTS), f"{prefix}.action_layout")
         check_choice(self.normalization, NORMALIZATIONS, f"{prefix}.normalization")
+        check_choice(self.feature_source, FEATURE_SOURCES, f"{prefix}.feature_source")
         check(self.source != "egodex" or bool(self.path), f"{prefix}.path",
               "must name a folder of EgoDex HDF5 files when source='egodex'")
         for name in ("num_synthetic_episodes", "synthetic_episode_len", "chunk_len", "batch_size",

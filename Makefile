@@ -1,0 +1,40 @@
+# Thin wrappers over `python -m psi0_jax...`. Pick a registry entry with CONFIG=, override any
+# field with ARGS= (e.g. make pretrain CONFIG=debug ARGS="--num-steps 50 --overwrite").
+VENV   ?= .venv
+PY     := $(VENV)/bin/python
+CONFIG ?=
+ARGS   ?=
+STAMP  := $(VENV)/.installed-stamp
+config_flag = $(if $(CONFIG),--config $(CONFIG),)
+
+.PHONY: install test test-all demo pretrain bench lint clean
+
+$(STAMP): pyproject.toml constraints.txt
+	python3 -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -c constraints.txt -e '.[dev]'
+	touch $(STAMP)
+
+install: $(STAMP)
+
+# Fast suite (slow tests deselected); one test file per worker so module fixtures compile once.
+test: install
+	$(PY) -m pytest -m "not slow" -n 2 --dist loadfile -q $(ARGS)
+
+test-all: install
+	$(PY) -m pytest -n 2 --dist loadfile -q $(ARGS)
+
+demo: install
+	$(PY) -m psi0_jax.demo $(config_flag) $(ARGS)
+
+pretrain: install
+	$(PY) -m psi0_jax.train.pretrain $(config_flag) $(ARGS)
+
+bench: install
+	$(PY) -m psi0_jax.bench $(ARGS)
+
+lint: install
+	$(PY) -m ruff check psi0_jax tests experiments
+
+clean:
+	rm -rf runs .pytest_cache

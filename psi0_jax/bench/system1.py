@@ -1,0 +1,126 @@
+"""System-1 benchmark: train-step throughput / MFU and batch-1 sampling latency.
+
+    python -m psi0_jax.bench.system1 --preset psi0 --batch-size 128
+
+MFU counts matmul FLOPs analytically (3x the forward pass for forward + backward) against the
+card's dense bf16 peak. Sampling latency is compared with the time needed just to read the
+bf16 weights once per Euler step from HBM, the bound for batch-1 inference.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+
+from psi0_jax.bench.common import device_name, device_peaks, print_table, time_calls, write_results
+from psi0_jax.configs.system1 import FlowConfig, OptimizerConfig
+from psi0_jax.models.action_expert import ActionExpert
+from psi0_jax.models.mmdit import count_params, forward_flops_per_sample, get_model_preset
+from psi0_jax.train.optimizer import make_optimizer
+from psi0_jax.train.state import create_train_state
+from psi0_jax.train.step import make_train_step
+
+
+def synthetic_batch(key, model_config, batch_size, chunk_len, num_context_tokens):
+    keys = jax.random.split(key, 3)
+    return {
+        "context_tokens": jax.random.normal(keys[0], (batch_size, num_context_tokens,
+                                                      model_config.context_dim)),
+        "context_mask": jnp.ones((batch_size, num_context_tokens), bool),
+        "proprio": jax.random.normal(keys[1], (batch_size, model_config.proprio_dim)),
+        "actions": jax.random.normal(keys[2], (batch_size, chunk_len, model_config.action_dim)),
+        "action_mask": jnp.ones((batch_size, model_config.action_dim), bool),
+    }
+
+
+def bench_train_step(model_config, batch_size, chunk_len, num_context_tokens, repeats):
+    expert = ActionExpert(model_config, FlowConfig())
+    optimizer = make_optimizer(OptimizerConfig(warmup_steps=10), 1000)
+    init = jax.jit(lambda k: create_train_state(
+        expert.init(k, chunk_len, num_context_tokens), optimizer))
+    state = init(jax.random.key(0))
+    batch = synthetic_batch(jax.random.key(1), model_config, batch_size, chunk_len,
+                            num_context_tokens)
+    step = jax.jit(make_train_step(expert, optimizer, 0.999), donate_argnums=0)
+    key = jax.random.key(2)
+    holder = {"state": state}
+
+    def one_step():
+        holder["state"], metrics = step(holder["state"], batch, key)
+        return metrics["loss"]
+
+    timing = time_calls(one_step, warmup=3, repeats=repeats)
+    flops = 3.0 * forward_flops_per_sample(model_config, chunk_len, num_context_tokens) * batch_size
+    tflops = flops / timing["median_s"] / 1e12
+    peaks = device_peaks()
+    return {
+        "bench": "train_step", "preset": model_config_name(model_config),
+        "num_params": count_params(holder["state"].params), "batch_size": batch_size,
+        "chunk_len": chunk_len, "context_tokens": num_context_tokens,
+        "compile_s": timing["first_call_s"], "step_s": timing["median_s"],
+        "samples_per_s": batch_size / timing["median_s"], "tflops": tflops,
+        "mfu": tflops * 1e12 / peaks["bf16_flops"] if peaks else None,
+    }
+
+
+def bench_sampling(model_config, chunk_len, num_context_tokens, num_steps, repeats):
+    expert = ActionExpert(model_config, FlowConfig(num_sample_steps=num_steps))
+    params = jax.jit(lambda k: expert.init(k, chunk_len, num_context_tokens))(jax.random.key(0))
+    # Inference params in the compute dtype: batch-1 sampling is bound by reading weights.
+    params = jax.tree.map(lambda p: p.astype(jnp.dtype(model_config.dtype)), params)
+    batch = synthetic_batch(jax.random.key(1), model_config, 1, chunk_len, num_context_tokens)
+    sample = jax.jit(lambda p, obs, k: expert.sample(p, obs, k, chunk_len, num_steps))
+    key = jax.random.key(3)
+    timing = time_calls(lambda: sample(params, batch, key), warmup=5, repeats=repeats)
+    param_bytes = sum(p.size * p.dtype.itemsize for p in jax.tree.leaves(params))
+    peaks = device_peaks()
+    bound = param_bytes * num_steps / peaks["hbm_bytes_per_s"] if peaks else None
+    return {
+        "bench": "sample_b1", "preset": model_config_name(model_config),
+        "num_params": count_params(params), "euler_steps": num_steps, "chunk_len": chunk_len,
+        "compile_s": timing["first_call_s"], "latency_s": timing["median_s"],
+        "weights_read_bound_s": bound,
+        "latency_over_bound": timing["median_s"] / bound if bound else None,
+    }
+
+
+def model_config_name(model_config) -> str:
+    return f"w{model_config.width}d{model_config.depth}h{model_config.num_heads}"
+
+
+def main(argv: list[str] | None = None) -> list[dict]:
+    on_gpu = jax.default_backend() == "gpu"
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--preset", default="psi0" if on_gpu else "tiny")
+    parser.add_argument("--batch-size", type=int, default=128 if on_gpu else 8)
+    parser.add_argument("--chunk-len", type=int, default=30)
+    parser.add_argument("--context-tokens", type=int, default=64)
+    parser.add_argument("--euler-steps", type=int, default=10)
+    parser.add_argument("--repeats", type=int, default=20 if on_gpu else 3)
+    parser.add_argument("--attention", default="cudnn" if on_gpu else "xla")
+    parser.add_argument("--out", default="bench/results")
+    args = parser.parse_args(argv)
+
+    model_config = dataclasses.replace(
+        get_model_preset(args.preset), attention_impl=args.attention,
+        dtype="bfloat16" if on_gpu else "float32",
+    )
+    print(f"[bench] System-1 on {device_name()}, preset {args.preset}")
+    rows = [
+        bench_train_step(model_config, args.batch_size, args.chunk_len, args.context_tokens,
+                         args.repeats),
+        bench_sampling(model_config, args.chunk_len, args.context_tokens, args.euler_steps,
+                       args.repeats),
+    ]
+    print_table(rows, ["bench", "preset", "num_params", "batch_size", "compile_s", "step_s",
+                       "samples_per_s", "tflops", "mfu", "latency_s", "weights_read_bound_s",
+                       "latency_over_bound"])
+    print(f"[bench] wrote {write_results('system1', rows, args.out)}")
+    return rows
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,98 @@
+"""Load a System-1 checkpoint from its directory alone and act with it.
+
+Everything needed (config, normalisation statistics, action layout, feature source) comes from
+the checkpoint's `assets` item, so a checkpoint moved to another machine still evaluates.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from psi0_jax.configs.system1 import TrainConfig
+from psi0_jax.data.normalize import NormStats, normalize, unnormalize
+from psi0_jax.layouts import ActionLayout, get_layout
+from psi0_jax.models.action_expert import ActionExpert, Observation
+from psi0_jax.system2.text_features import FeatureSource, make_feature_source
+from psi0_jax.train import checkpoints
+
+
+@dataclasses.dataclass(frozen=True)
+class LoadedExpert:
+    expert: ActionExpert
+    params: Any
+    config: TrainConfig
+    stats: NormStats
+    layout: ActionLayout
+    features: FeatureSource
+    step: int
+
+    @property
+    def chunk_len(self) -> int:
+        return self.config.data.chunk_len
+
+    def observe(self, instructions: list[str], states: Float[np.ndarray, "b d"]) -> Observation:
+        """Raw states in this checkpoint's layout + instructions -> a model observation."""
+        if states.shape[-1] != self.layout.dim:
+            raise ValueError(f"states have {states.shape[-1]} dims; layout {self.layout.name!r} "
+                             f"has {self.layout.dim}")
+        tokens, masks = zip(*(self.features(text) for text in instructions), strict=True)
+        proprio = np.zeros((len(states), self.expert.model_config.proprio_dim), np.float32)
+        proprio[:, : self.layout.dim] = normalize(states, self.stats, self.config.data.normalization)
+        return {"context_tokens": jnp.asarray(np.stack(tokens)),
+                "context_mask": jnp.asarray(np.stack(masks)), "proprio": jnp.asarray(proprio)}
+
+    def act(self, observation: Observation, key: jax.Array,
+            num_steps: int | None = None) -> Float[Array, "b h d"]:
+        """Sample a chunk and return it in the layout's physical units."""
+        normalised = self.sample_normalised(observation, key, num_steps)
+        return self.to_physical(normalised)
+
+    def sample_normalised(self, observation: Observation, key: jax.Array,
+                          num_steps: int | None = None) -> Float[Array, "b h a"]:
+        return _sample(self.expert, self.params, observation, key, self.chunk_len,
+                       self.config.flow.num_sample_steps if num_steps is None else num_steps)
+
+    def to_physical(self, normalised: Float[Array, "b h a"]) -> Float[np.ndarray, "b h d"]:
+        real = np.asarray(normalised)[..., : self.layout.dim]
+        return unnormalize(real, self.stats, self.config.data.normalization)
+
+
+@functools.partial(jax.jit, static_argnums=(0, 4))
+def _sample(expert, params, observation, key, chunk_len, num_steps):
+    return expert.sample(params, observation, key, chunk_len, num_steps)
+
+
+def load_action_expert(
+    path: str, expected_layout: str | None = None, step: int | None = None
+) -> LoadedExpert:
+    """`path` is a run directory or its checkpoints folder."""
+    ckpt = checkpoints.Checkpointer(checkpoints.checkpoint_dir_of(path), read_only=True)
+    try:
+        assets = ckpt.restore_assets(step)
+        if expected_layout is not None:
+            checkpoints.check_layout_matches(assets, expected_layout, ckpt.directory)
+        config = checkpoints.config_from_assets(assets, ckpt.directory)
+        expert = ActionExpert(config.model, config.flow)
+        abstract = jax.eval_shape(
+            lambda k: expert.init(k, config.data.chunk_len, config.data.num_context_tokens),
+            jax.random.key(0),
+        )
+        params = ckpt.restore_params(abstract, step)
+        feature_info = assets["feature_source"]
+        features = make_feature_source(feature_info["name"], feature_info["num_tokens"],
+                                       feature_info["feature_dim"], seed=feature_info["seed"])
+        return LoadedExpert(
+            expert=expert, params=params, config=config,
+            stats=NormStats.from_json_dict(assets["norm_stats"]),
+            layout=get_layout(assets["action_layout"]), features=features,
+            step=int(assets.get("step", ckpt.latest_step())),
+        )
+    finally:
+        ckpt.close()

@@ -1,0 +1,203 @@
+"""Flow matching for action chunks: time samplers, the training loss and the Euler sampler.
+
+Convention (DESIGN.md section 2), shared by every module that touches flow time:
+
+    x(tau) = (1 - tau) * eps + tau * a,    eps ~ N(0, I),    a = clean action chunk
+    tau = 0 is pure noise, tau = 1 the clean chunk, target velocity v* = dx/dtau = a - eps.
+
+openpi and the public Psi-0 code run time the other way (t = 1 is noise, target eps - a); to
+compare, use tau = 1 - t and negate their velocity.
+
+The model is seen only as a `VelocityFn` that closes over its parameters and conditioning, so this
+module needs no network and its tests need none either.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
+
+from psi0_jax.configs.base import check_choice
+from psi0_jax.configs.system1 import TIME_SAMPLERS, FlowConfig
+
+# (x_tau, tau) -> velocity dx/dtau; parameters and conditioning are closed over by the caller.
+VelocityFn = Callable[[Float[Array, "b h a"], Float[Array, " b"]], Float[Array, "b h a"]]
+
+# Flow time is always float32: bf16 has only 8 mantissa bits, which would quantise tau to steps
+# of ~0.004 near 1 and make 1 - tau (the distance to the data) collapse to zero.
+FLOW_TIME_DTYPE = jnp.float32
+
+
+def sample_flow_time(key: PRNGKeyArray, batch_size: int, config: FlowConfig) -> Float[Array, " b"]:
+    """Draw one flow time per sample from the sampler `config.time_sampler` names.
+
+    - "uniform": tau ~ U[0, 1) (Psi-0).
+    - "logit_normal": tau = sigmoid(n), n ~ N(logit_normal_mean, logit_normal_std) (3DFA); it
+      spends most samples at intermediate times, where the velocity is hardest to predict.
+    - "beta": pi0's schedule. pi0 measures time as a *noise level* t (t = 1 is noise) and draws
+      t = beta_min_time + (1 - beta_min_time) * Beta(beta_alpha, beta_beta), i.e.
+      0.001 + 0.999 * Beta(1.5, 1), which leans towards noisy inputs (density ~ sqrt(t)) and keeps
+      t >= 0.001 so a sample is never exactly clean. Our time runs the other way, so tau = 1 - t:
+      tau in [0, 1 - beta_min_time], leaning towards tau = 0 (noise), and mean
+      1 - (m + (1 - m) * alpha / (alpha + beta)) with m = beta_min_time.
+    """
+    check_choice(config.time_sampler, TIME_SAMPLERS, "flow.time_sampler")
+    shape = (batch_size,)
+    if config.time_sampler == "uniform":
+        return jax.random.uniform(key, shape, dtype=FLOW_TIME_DTYPE)
+    if config.time_sampler == "logit_normal":
+        logits = config.logit_normal_mean + config.logit_normal_std * jax.random.normal(
+            key, shape, dtype=FLOW_TIME_DTYPE
+        )
+        return jax.nn.sigmoid(logits)
+    # "beta": draw pi0's noise level, then mirror it into our convention.
+    beta_draw = jax.random.beta(
+        key, config.beta_alpha, config.beta_beta, shape, dtype=FLOW_TIME_DTYPE
+    )
+    noise_level = config.beta_min_time + (1.0 - config.beta_min_time) * beta_draw
+    return 1.0 - noise_level
+
+
+def _broadcast_time(flow_time: Float[Array, " b"], like: Array) -> Array:
+    """Reshape per-sample time [b] to [b, 1, ..., 1] so it scales every element of a sample."""
+    return flow_time.astype(like.dtype).reshape(flow_time.shape + (1,) * (like.ndim - 1))
+
+
+def interpolate(
+    noise: Float[Array, "b h a"], actions: Float[Array, "b h a"], flow_time: Float[Array, " b"]
+) -> Float[Array, "b h a"]:
+    """The point x(tau) = (1 - tau) * eps + tau * a on the straight path from noise to data."""
+    tau = _broadcast_time(flow_time, actions)
+    return (1.0 - tau) * noise.astype(actions.dtype) + tau * actions
+
+
+def target_velocity(
+    noise: Float[Array, "b h a"], actions: Float[Array, "b h a"]
+) -> Float[Array, "b h a"]:
+    """dx/dtau along the straight path: a - eps (independent of tau)."""
+    return actions - noise.astype(actions.dtype)
+
+
+def draw_flow_inputs(
+    key: PRNGKeyArray, actions: Float[Array, "b h a"], config: FlowConfig
+) -> tuple[Float[Array, "b h a"], Float[Array, " b"]]:
+    """The noise and flow time `flow_matching_loss` draws from `key`, exposed so that callers can
+    rebuild exactly the inputs the loss saw (to log per-time losses or check a model)."""
+    noise_key, time_key = jax.random.split(key)
+    del key
+    # Noise covers padded dims too, so that the model sees during training the same input
+    # distribution that `sample_actions` feeds it at inference (full N(0, I) on every dim).
+    noise = jax.random.normal(noise_key, actions.shape, dtype=actions.dtype)
+    flow_time = sample_flow_time(time_key, actions.shape[0], config)
+    return noise, flow_time
+
+
+def _masked_row_norm(values: Array, mask: Array) -> Array:
+    """Mean over (batch, time) of the L2 norm over real action dims."""
+    squared = jnp.square(jnp.where(mask, values.astype(jnp.float32), 0.0))
+    return jnp.mean(jnp.sqrt(jnp.sum(squared, axis=-1)))
+
+
+def flow_matching_loss(
+    velocity_fn: VelocityFn,
+    actions: Float[Array, "b h a"],
+    action_mask: Bool[Array, "b a"],
+    key: PRNGKeyArray,
+    config: FlowConfig,
+) -> tuple[Float[Array, ""], dict[str, Array]]:
+    """Mean squared error between v_theta(x(tau), tau) and a - eps over real action elements.
+
+    `action_mask` is True on real dims. Padded dims are removed with `where` rather than a
+    multiply so that even a non-finite prediction there cannot reach the loss or its gradient,
+    and the sum is divided by the number of real elements (batch * time * real dims per sample)
+    so a wide padded layout does not shrink the loss of a narrow embodiment.
+    """
+    if action_mask.shape != (actions.shape[0], actions.shape[-1]):
+        raise ValueError(
+            f"action_mask has shape {action_mask.shape}, expected [batch, action_dim] = "
+            f"{(actions.shape[0], actions.shape[-1])}"
+        )
+    noise, flow_time = draw_flow_inputs(key, actions, config)
+    del key
+    x_tau = interpolate(noise, actions, flow_time)
+    target = target_velocity(noise, actions)
+    predicted = velocity_fn(x_tau, flow_time)
+    if predicted.shape != actions.shape:
+        raise ValueError(
+            f"velocity_fn returned shape {predicted.shape}, "
+            f"expected the action shape {actions.shape}"
+        )
+    mask = jnp.broadcast_to(action_mask[:, None, :], actions.shape)
+    # Accumulate in float32 whatever the compute dtype: bf16 sums over a large batch lose the
+    # small differences the loss is made of.
+    # Masking the error itself (not only its square) keeps the backward pass clean as well: the
+    # square's derivative 2 * error would otherwise turn a padded NaN into a NaN gradient.
+    error = jnp.where(mask, predicted.astype(jnp.float32) - target.astype(jnp.float32), 0.0)
+    squared = jnp.square(error)
+    num_real = jnp.sum(mask.astype(jnp.float32))
+    # An all-padding batch would divide by zero; its loss is defined as 0.
+    loss = jnp.sum(squared) / jnp.maximum(num_real, 1.0)
+    metrics = {
+        "loss": loss,
+        "velocity_norm": _masked_row_norm(predicted, mask),
+        "target_norm": _masked_row_norm(target, mask),
+        "flow_time_mean": jnp.mean(flow_time),
+    }
+    return loss, metrics
+
+
+def _check_step_count(num_steps: int | Int[Array, ""], max_steps: int) -> None:
+    if isinstance(max_steps, bool) or not isinstance(max_steps, (int, np.integer)) or max_steps < 1:
+        raise ValueError(f"max_steps must be a positive python int, got {max_steps!r}")
+    if isinstance(num_steps, bool):
+        raise ValueError(f"num_steps must be an integer, got {num_steps!r}")
+    if isinstance(num_steps, (int, np.integer)) and not 1 <= num_steps <= max_steps:
+        raise ValueError(f"num_steps must lie in [1, max_steps={max_steps}], got {num_steps}")
+
+
+def sample_actions(
+    velocity_fn: VelocityFn,
+    noise: Float[Array, "b h a"],
+    num_steps: int | Int[Array, ""],
+    max_steps: int,
+) -> Float[Array, "b h a"]:
+    """Integrate dx/dtau = v(x, tau) from tau = 0 (the given noise) to tau = 1 by Euler steps.
+
+    Step i evaluates the field at tau_i = i / num_steps and advances by 1 / num_steps. The loop is
+    a `lax.fori_loop` with a traced trip count (it lowers to a while loop), so one compilation
+    serves every step count: a policy can trade speed for accuracy at run time without a
+    recompile. A python-int `num_steps` outside [1, max_steps] is an error; a traced one cannot be
+    checked at trace time and is clipped into that range instead, so a bad value runs a bounded
+    number of steps rather than hanging or dividing by zero.
+    """
+    _check_step_count(num_steps, max_steps)
+    steps = jnp.clip(jnp.asarray(num_steps, dtype=jnp.int32), 1, max_steps)
+    step_size = 1.0 / steps.astype(FLOW_TIME_DTYPE)
+    batch = noise.shape[0]
+
+    def euler_step(i: Int[Array, ""], x: Float[Array, "b h a"]) -> Float[Array, "b h a"]:
+        # i / N rather than a running sum of step sizes, so tau does not drift over many steps.
+        tau = jnp.full((batch,), i.astype(FLOW_TIME_DTYPE) / steps.astype(FLOW_TIME_DTYPE))
+        velocity = velocity_fn(x, tau)
+        # The loop carry must keep its dtype; a bf16 model over a float32 state is promoted back.
+        return (x + step_size.astype(x.dtype) * velocity.astype(x.dtype)).astype(x.dtype)
+
+    return jax.lax.fori_loop(0, steps, euler_step, noise)
+
+
+def sample_actions_from_key(
+    velocity_fn: VelocityFn,
+    key: PRNGKeyArray,
+    shape: tuple[int, int, int],
+    num_steps: int | Int[Array, ""],
+    max_steps: int,
+    dtype: jnp.dtype = jnp.float32,
+) -> Float[Array, "b h a"]:
+    """Draw eps ~ N(0, I) of `shape` = (batch, horizon, action_dim) and run `sample_actions`."""
+    _check_step_count(num_steps, max_steps)
+    noise = jax.random.normal(key, shape, dtype=dtype)
+    return sample_actions(velocity_fn, noise, num_steps, max_steps)

@@ -1,0 +1,68 @@
+"""Metric sinks: a JSONL file (the record), TensorBoard (for browsing) and a loss plot."""
+
+from __future__ import annotations
+
+import json
+import os
+from typing import Any
+
+import numpy as np
+
+
+class MetricsWriter:
+    """Appends `{"step": n, ...}` records; on resume, records past the resumed step are dropped
+    so the file continues the same curve instead of repeating a stretch of it."""
+
+    def __init__(self, run_dir: str, resume_step: int | None = None, tensorboard: bool = True):
+        self.path = os.path.join(run_dir, "metrics.jsonl")
+        if resume_step is not None and os.path.exists(self.path):
+            kept = [r for r in read_metrics(self.path) if r["step"] <= resume_step]
+            with open(self.path, "w") as f:
+                f.writelines(json.dumps(r) + "\n" for r in kept)
+        self._file = open(self.path, "a")
+        self._tb = None
+        if tensorboard:
+            from tensorboardX import SummaryWriter
+
+            self._tb = SummaryWriter(os.path.join(run_dir, "tensorboard"))
+
+    def write(self, step: int, metrics: dict[str, Any]) -> None:
+        record = {"step": int(step), **{k: float(v) for k, v in metrics.items()}}
+        self._file.write(json.dumps(record) + "\n")
+        self._file.flush()
+        if self._tb is not None:
+            for name, value in record.items():
+                if name != "step":
+                    self._tb.add_scalar(name, value, step)
+
+    def close(self) -> None:
+        self._file.close()
+        if self._tb is not None:
+            self._tb.close()
+
+
+def read_metrics(path: str) -> list[dict[str, float]]:
+    with open(path) as f:
+        return [json.loads(line) for line in f if line.strip()]
+
+
+def plot_loss(metrics_path: str, out_path: str, key: str = "loss") -> str:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    records = [r for r in read_metrics(metrics_path) if key in r]
+    steps = np.array([r["step"] for r in records])
+    values = np.array([r[key] for r in records])
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    ax.plot(steps, values)
+    ax.set_yscale("log")
+    ax.set_xlabel("step")
+    ax.set_ylabel(key)
+    ax.set_title(os.path.basename(os.path.dirname(os.path.abspath(metrics_path))))
+    ax.grid(True, alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(out_path, dpi=120)
+    plt.close(fig)
+    return out_path

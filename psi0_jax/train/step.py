@@ -1,0 +1,72 @@
+"""The pure System-1 train step: flow-matching loss, AdamW, EMA, and a non-finite guard."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+import optax
+from jax.sharding import Mesh
+
+from psi0_jax.models.action_expert import ActionExpert
+from psi0_jax.train import sharding
+from psi0_jax.train.state import TrainState
+
+Batch = dict[str, jax.Array]
+TrainStep = Callable[[TrainState, Batch, jax.Array], tuple[TrainState, dict[str, jax.Array]]]
+
+
+def make_train_step(
+    expert: ActionExpert, optimizer: optax.GradientTransformation, ema_decay: float
+) -> TrainStep:
+    """`train_step(state, batch, key)`; the step's noise is `fold_in(key, state.step)`, so a
+    resumed run draws exactly what an uninterrupted one would."""
+
+    def train_step(state: TrainState, batch: Batch, key: jax.Array):
+        step_key = jax.random.fold_in(key, state.step)
+        (loss, metrics), grads = jax.value_and_grad(expert.loss, has_aux=True)(
+            state.params, batch, step_key
+        )
+        grad_norm = optax.tree.norm(grads)
+        updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
+        params = optax.apply_updates(state.params, updates)
+        if ema_decay > 0:
+            ema_params = jax.tree.map(
+                lambda e, p: ema_decay * e + (1.0 - ema_decay) * p, state.ema_params, params
+            )
+        else:
+            ema_params = params
+
+        # A non-finite loss or gradient freezes the state at the last good values and records
+        # the step; the host stops the run when it next looks.
+        healthy = jnp.isfinite(loss) & jnp.isfinite(grad_norm) & (state.nonfinite_step < 0)
+
+        def keep_if_healthy(new, old):
+            return jax.tree.map(lambda n, o: jnp.where(healthy, n, o), new, old)
+
+        new_state = TrainState(
+            step=jnp.where(healthy, state.step + 1, state.step),
+            params=keep_if_healthy(params, state.params),
+            ema_params=keep_if_healthy(ema_params, state.ema_params),
+            opt_state=keep_if_healthy(opt_state, state.opt_state),
+            nonfinite_step=jnp.where(
+                (state.nonfinite_step < 0) & ~healthy, state.step, state.nonfinite_step
+            ),
+        )
+        metrics = {**metrics, "loss": loss, "grad_norm": grad_norm,
+                   "param_norm": optax.tree.norm(state.params)}
+        return new_state, metrics
+
+    return train_step
+
+
+def jit_train_step(train_step: TrainStep, mesh: Mesh, abstract_state: TrainState) -> TrainStep:
+    """Jit with explicit shardings and the state donated (its buffers are reused in place)."""
+    state_shardings = sharding.tree_shardings(mesh, abstract_state)
+    return jax.jit(
+        train_step,
+        in_shardings=(state_shardings, sharding.batch_sharding(mesh), sharding.replicated(mesh)),
+        out_shardings=(state_shardings, sharding.replicated(mesh)),
+        donate_argnums=0,
+    )

@@ -1,0 +1,196 @@
+"""The System-1 training run: data, model, sharded train step, metrics and checkpoints.
+
+`train(config)` is what `make pretrain` (and later post-training and fine-tuning) calls. The
+jitted step is pure; this module is the thin host loop around it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import shutil
+import time
+from typing import Any
+
+import jax
+import numpy as np
+from tqdm import tqdm
+
+from psi0_jax.configs.base import to_dict, to_json
+from psi0_jax.configs.system1 import TrainConfig
+from psi0_jax.data.loader import ChunkDataset, prefetch_to_device, resolve_data_root
+from psi0_jax.data.normalize import NormStats
+from psi0_jax.models.action_expert import ActionExpert
+from psi0_jax.models.mmdit import count_params
+from psi0_jax.system2.text_features import FeatureSource, make_feature_source
+from psi0_jax.train import checkpoints, sharding
+from psi0_jax.train.metrics import MetricsWriter, plot_loss
+from psi0_jax.train.optimizer import make_optimizer, make_schedule
+from psi0_jax.train.state import TrainState, create_train_state
+from psi0_jax.train.step import jit_train_step, make_train_step
+
+FEATURE_SEED = 0  # the built-in System-2 projection is fixed, so checkpoints stay portable
+
+
+class RunDirExistsError(FileExistsError):
+    pass
+
+
+class NonFiniteError(FloatingPointError):
+    pass
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainResult:
+    run_dir: str
+    checkpoint_dir: str
+    metrics_path: str
+    plot_path: str
+    final_step: int
+    final_loss: float
+
+
+def prepare_run_dir(config: TrainConfig) -> str:
+    run_dir = config.resolved_run_dir
+    occupied = os.path.isdir(run_dir) and any(os.scandir(run_dir))
+    if occupied and not (config.resume or config.overwrite):
+        raise RunDirExistsError(
+            f"run directory {run_dir} already exists; pass --overwrite to replace it or "
+            "--resume to continue it"
+        )
+    if config.resume and not os.path.isdir(os.path.join(run_dir, "checkpoints")):
+        raise checkpoints.CheckpointError(f"--resume: no checkpoints folder in {run_dir}")
+    if occupied and config.overwrite:
+        shutil.rmtree(run_dir)
+    os.makedirs(run_dir, exist_ok=True)
+    return run_dir
+
+
+def feature_source_for(config: TrainConfig) -> FeatureSource:
+    return make_feature_source(
+        config.data.feature_source, config.data.num_context_tokens, config.model.context_dim,
+        seed=FEATURE_SEED,
+    )
+
+
+def build_dataset(config: TrainConfig, run_dir: str, stats: NormStats | None = None) -> ChunkDataset:
+    root = resolve_data_root(config.data, run_dir, seed=config.seed)
+    return ChunkDataset.from_config(config.data, root, feature_source_for(config), stats)
+
+
+def make_assets(config: TrainConfig, stats: NormStats, num_params: int) -> dict[str, Any]:
+    features = feature_source_for(config)
+    return {
+        "config": to_dict(config),
+        "action_layout": config.data.action_layout,
+        "norm_stats": stats.to_json_dict(),
+        "feature_source": {"name": features.name, "num_tokens": features.num_tokens,
+                           "feature_dim": features.feature_dim, "seed": FEATURE_SEED},
+        "num_params": num_params,
+    }
+
+
+def _mean_metrics(records: list[dict[str, Any]]) -> dict[str, float]:
+    host = jax.device_get(records)
+    return {k: float(np.mean([r[k] for r in host])) for k in host[0]}
+
+
+def train(config: TrainConfig, devices: list[jax.Device] | None = None) -> TrainResult:
+    config.validate()  # before anything is allocated or written
+    mesh = sharding.make_mesh(config.mesh, devices)
+    sharding.check_batch_divisible(config.data.batch_size, mesh)
+    run_dir = prepare_run_dir(config)
+    ckpt = checkpoints.Checkpointer(os.path.join(run_dir, "checkpoints"), config.keep_checkpoints)
+
+    restored_assets = None
+    if config.resume:
+        restored_assets = ckpt.restore_assets()
+        saved = checkpoints.config_from_assets(restored_assets, ckpt.directory)
+        checkpoints.check_model_matches(saved.model, config.model, ckpt.directory)
+    stats = NormStats.from_json_dict(restored_assets["norm_stats"]) if restored_assets else None
+    dataset = build_dataset(config, run_dir, stats)
+    with open(os.path.join(run_dir, "config.json"), "w") as f:
+        f.write(to_json(config))
+
+    expert = ActionExpert(config.model, config.flow)
+    optimizer = make_optimizer(config.optim, config.num_steps)
+    root_key = jax.random.key(config.seed)
+    init_key, train_key = jax.random.split(root_key)
+    del root_key
+
+    def init_state(key):
+        params = expert.init(key, config.data.chunk_len, config.data.num_context_tokens)
+        return create_train_state(params, optimizer)
+
+    abstract_state = jax.eval_shape(init_state, init_key)
+    state_shardings = sharding.tree_shardings(mesh, abstract_state)
+    if config.resume:
+        target = jax.tree.map(
+            lambda leaf, s: jax.ShapeDtypeStruct(leaf.shape, leaf.dtype, sharding=s),
+            abstract_state, state_shardings,
+        )
+        state: TrainState = ckpt.restore_train_state(target)
+    else:
+        state = jax.jit(init_state, out_shardings=state_shardings)(init_key)
+    num_params = count_params(state.params)
+    assets = make_assets(config, dataset.stats, num_params)
+
+    step_fn = jit_train_step(
+        make_train_step(expert, optimizer, config.optim.ema_decay), mesh, abstract_state
+    )
+    schedule = make_schedule(config.optim, config.num_steps)
+    start_step = int(state.step)
+    writer = MetricsWriter(run_dir, resume_step=start_step if config.resume else None,
+                           tensorboard=config.tensorboard)
+    batches = prefetch_to_device(
+        dataset.batches(config.data.batch_size, seed=config.seed, start_step=start_step),
+        config.data.prefetch, sharding.batch_sharding(mesh),
+    )
+    print(f"[psi0_jax] {config.name}: {num_params:,} parameters, {len(dataset):,} chunks, "
+          f"mesh {dict(mesh.shape)}, steps {start_step}->{config.num_steps}, run dir {run_dir}")
+
+    def stop_if_nonfinite() -> None:
+        bad_step = int(state.nonfinite_step)
+        if bad_step >= 0:
+            last = ckpt.latest_step()
+            raise NonFiniteError(
+                f"non-finite loss or gradient at step {bad_step}; stopped. Last good checkpoint: "
+                f"{'none' if last is None else f'step {last}'} in {ckpt.directory}"
+            )
+
+    pending: list[dict[str, Any]] = []
+    last_loss = float("nan")
+    window_start = time.perf_counter()
+    bar = tqdm(total=config.num_steps, initial=start_step, unit="step",
+               disable=not config.progress_bar, dynamic_ncols=True)
+    try:
+        for step in range(start_step, config.num_steps):
+            state, metrics = step_fn(state, next(batches), train_key)
+            pending.append(metrics)
+            done = step + 1
+            if done % config.log_every == 0 or done == config.num_steps:
+                averaged = _mean_metrics(pending)
+                stop_if_nonfinite()
+                elapsed = time.perf_counter() - window_start
+                averaged["samples_per_second"] = len(pending) * config.data.batch_size / elapsed
+                averaged["learning_rate"] = float(schedule(done))
+                writer.write(done, averaged)
+                last_loss = averaged["loss"]
+                bar.set_postfix(loss=f"{last_loss:.4f}",
+                                samples_s=f"{averaged['samples_per_second']:.0f}")
+                pending, window_start = [], time.perf_counter()
+            if done % config.checkpoint_every == 0 or done == config.num_steps:
+                stop_if_nonfinite()
+                ckpt.save(done, state, state.ema_params, {**assets, "step": done})
+            bar.update(1)
+    finally:
+        bar.close()
+        writer.close()
+        ckpt.close()
+
+    plot_path = plot_loss(writer.path, os.path.join(run_dir, "loss.png"))
+    with open(os.path.join(run_dir, "summary.json"), "w") as f:
+        json.dump({"final_step": config.num_steps, "final_loss": last_loss,
+                   "num_params": num_params}, f, indent=2)
+    return TrainResult(run_dir, ckpt.directory, writer.path, plot_path, config.num_steps, last_loss)

@@ -1,0 +1,64 @@
+import dataclasses
+import json
+
+import pytest
+
+from psi0_jax.cli import config_from_cli
+from psi0_jax.configs.base import ConfigError, from_dict, to_json
+from psi0_jax.configs.registry import TRAIN_CONFIGS, get_train_config
+from psi0_jax.configs.system1 import TrainConfig
+
+
+def test_every_registered_config_validates():
+    for name in TRAIN_CONFIGS.names():
+        config = get_train_config(name)
+        config.validate()
+        assert config.name == name
+
+
+def test_unknown_name_suggests_the_closest():
+    with pytest.raises(KeyError, match="Did you mean 'debug'"):
+        get_train_config("debgu")
+    with pytest.raises(KeyError, match="pretrain_egodex"):
+        get_train_config("pretrain_egodx")
+
+
+def test_config_round_trips_through_json():
+    config = get_train_config("debug")
+    assert from_dict(TrainConfig, json.loads(to_json(config))) == config
+
+
+@pytest.mark.parametrize(
+    ("replace", "field"),
+    [
+        (lambda c: dataclasses.replace(c, data=dataclasses.replace(c.data, batch_size=-4)),
+         "data.batch_size"),
+        (lambda c: dataclasses.replace(c, data=dataclasses.replace(c.data, chunk_len=400)),
+         "data.chunk_len"),
+        (lambda c: dataclasses.replace(c, flow=dataclasses.replace(c.flow, time_sampler="gauss")),
+         "flow.time_sampler"),
+        (lambda c: dataclasses.replace(c, model=dataclasses.replace(c.model, num_heads=5)),
+         "model.num_heads"),
+        (lambda c: dataclasses.replace(c, num_steps=0), "num_steps"),
+    ],
+)
+def test_out_of_range_fields_are_named(replace, field):
+    with pytest.raises(ConfigError, match=field.replace(".", r"\.")):
+        replace(get_train_config("debug")).validate()
+
+
+def test_cli_overrides_any_field():
+    config = config_from_cli(
+        TRAIN_CONFIGS, "debug",
+        ["--config", "debug", "--num-steps", "7", "--optim.learning-rate", "0.01",
+         "--flow.time-sampler", "beta"],
+    )
+    assert config.num_steps == 7
+    assert config.optim.learning_rate == 0.01
+    assert config.flow.time_sampler == "beta"
+    assert config.model == get_train_config("debug").model
+
+
+def test_cli_unknown_config_exits_with_hint():
+    with pytest.raises(SystemExit, match="did you mean|Did you mean"):
+        config_from_cli(TRAIN_CONFIGS, "debug", ["--config", "dmeo"])
