@@ -56,15 +56,22 @@ def main(argv: list[str] | None = None) -> None:
 
     print("[demo] stage 2/2: reload the checkpoint from disk and sample action chunks")
     loaded = load_action_expert(result.run_dir, expected_layout="egodex48")
-    dataset = build_dataset(loaded.config, result.run_dir, loaded.stats)
+    # Held-out episodes: the same generator with another seed, normalised with the checkpoint's
+    # statistics (as a deployed model would be).
+    heldout_config = dataclasses.replace(
+        loaded.config, seed=loaded.config.seed + 1,
+        data=dataclasses.replace(loaded.config.data, path=os.path.join(result.run_dir, "heldout"),
+                                 num_synthetic_episodes=8),
+    )
+    dataset = build_dataset(heldout_config, result.run_dir, loaded.stats)
     batch = next(dataset.batches(64, seed=12345))
     errors = chunk_errors(loaded, batch, jax.random.key(7))
     eval_path = os.path.join(result.run_dir, "eval.json")
     with open(eval_path, "w") as f:
-        json.dump({"step": loaded.step, "num_chunks": 64, **errors}, f, indent=2)
+        json.dump({"step": loaded.step, "num_heldout_chunks": 64, **errors}, f, indent=2)
 
     print(f"[demo] final training loss {result.final_loss:.4f} at step {result.final_step}")
-    print(f"[demo] sampled chunks ({loaded.config.flow.num_sample_steps} Euler steps): wrist error "
+    print(f"[demo] held-out chunks ({loaded.config.flow.num_sample_steps} Euler steps): wrist error "
           f"{errors['wrist_error_cm']:.2f} cm, fingertips {errors['fingertip_error_cm']:.2f} cm "
           f"(holding still: {errors['hold_still_wrist_error_cm']:.2f} / "
           f"{errors['hold_still_fingertip_error_cm']:.2f} cm)")
