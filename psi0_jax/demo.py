@@ -23,13 +23,14 @@ from psi0_jax.layouts import EGODEX48, FINGERTIPS, HANDS
 from psi0_jax.train.trainer import build_dataset, train
 
 
-def chunk_errors(loaded: LoadedExpert, batch: dict[str, np.ndarray], key: jax.Array) -> dict:
-    """Mean Euclidean errors (cm) of sampled chunks and of holding the current pose."""
+def chunk_errors(loaded: LoadedExpert, batch: dict[str, np.ndarray], key: jax.Array,
+                 num_samples: int = 8) -> dict:
+    """Mean Euclidean errors (cm) of one sampled chunk, of the mean of `num_samples` chunks (an
+    estimate of the conditional mean, which minimises squared error), and of holding still."""
     observation = {k: batch[k] for k in ("context_tokens", "context_mask", "proprio")}
-    predicted = loaded.act(observation, key)
+    samples = [loaded.act(observation, k) for k in jax.random.split(key, num_samples)]
     target = loaded.to_physical(batch["actions"])
-    current = loaded.to_physical(batch["proprio"][:, None, :])
-    hold = np.broadcast_to(current, target.shape)
+    hold = np.broadcast_to(loaded.to_physical(batch["proprio"][:, None, :]), target.shape)
 
     def point_error(chunk, fields):
         errors = [np.linalg.norm(chunk[..., EGODEX48.slice(f)] - target[..., EGODEX48.slice(f)],
@@ -38,9 +39,12 @@ def chunk_errors(loaded: LoadedExpert, batch: dict[str, np.ndarray], key: jax.Ar
 
     wrists = [f"{h}_wrist_pos" for h in HANDS]
     tips = [f"{h}_{t}_tip" for h in HANDS for t in FINGERTIPS]
+    mean_sample = np.mean(samples, axis=0)
     return {
-        "wrist_error_cm": point_error(predicted, wrists),
-        "fingertip_error_cm": point_error(predicted, tips),
+        "wrist_error_cm": point_error(samples[0], wrists),
+        "fingertip_error_cm": point_error(samples[0], tips),
+        f"mean_of_{num_samples}_wrist_error_cm": point_error(mean_sample, wrists),
+        f"mean_of_{num_samples}_fingertip_error_cm": point_error(mean_sample, tips),
         "hold_still_wrist_error_cm": point_error(hold, wrists),
         "hold_still_fingertip_error_cm": point_error(hold, tips),
     }
@@ -72,9 +76,10 @@ def main(argv: list[str] | None = None) -> None:
 
     print(f"[demo] final training loss {result.final_loss:.4f} at step {result.final_step}")
     print(f"[demo] held-out chunks ({loaded.config.flow.num_sample_steps} Euler steps): wrist error "
-          f"{errors['wrist_error_cm']:.2f} cm, fingertips {errors['fingertip_error_cm']:.2f} cm "
-          f"(holding still: {errors['hold_still_wrist_error_cm']:.2f} / "
-          f"{errors['hold_still_fingertip_error_cm']:.2f} cm)")
+          f"{errors['wrist_error_cm']:.2f} cm, fingertips {errors['fingertip_error_cm']:.2f} cm; "
+          f"mean of 8 samples {errors['mean_of_8_wrist_error_cm']:.2f} / "
+          f"{errors['mean_of_8_fingertip_error_cm']:.2f} cm; holding still "
+          f"{errors['hold_still_wrist_error_cm']:.2f} / {errors['hold_still_fingertip_error_cm']:.2f} cm")
     print(f"[demo] checkpoint: {result.checkpoint_dir}")
     print(f"[demo] metrics:    {result.metrics_path}  (TensorBoard: {result.run_dir}/tensorboard)")
     print(f"[demo] loss plot:  {result.plot_path}")

@@ -47,12 +47,12 @@ def _demo() -> TrainConfig:
     return TrainConfig(
         name="demo",
         model=_model("tiny", width=96, depth=3, num_heads=4),
-        data=DataConfig(num_synthetic_episodes=24, synthetic_episode_len=90, chunk_len=16,
+        data=DataConfig(num_synthetic_episodes=64, synthetic_episode_len=90, chunk_len=16,
                         batch_size=32, num_context_tokens=8),
         optim=OptimizerConfig(learning_rate=1e-3, warmup_steps=50, ema_decay=0.99),
-        num_steps=600,
+        num_steps=1500,
         log_every=20,
-        checkpoint_every=200,
+        checkpoint_every=500,
     )
 
 
