@@ -1,0 +1,437 @@
+"""System-1 action expert: an MM-DiT that predicts the flow-matching velocity of an action chunk.
+
+Two token streams share one joint attention per block (SD3's MM-DiT):
+
+- the context stream holds the System-2 feature tokens (projected to `width`) followed by one
+  proprioception token;
+- the action stream holds the noisy action chunk (projected to `width`).
+
+Each stream keeps its own weights (adaLN-Zero modulation, LayerNorms, QKV, output projection, MLP);
+only the attention mixes them. Flow time tau conditions every block through adaLN. The last block
+is "pre-only" on the context side: context tokens still supply keys and values, but nothing reads
+their updated state, so the block skips their queries, output projection and MLP.
+
+Positions: RoPE rotates action tokens by their index in the chunk, 0 .. h-1. Context tokens are
+left unrotated, which is the same as placing them all at position 0 (a rotation by angle 0 is the
+identity). The System-2 features already carry their own positional information from the VLM, so
+the action output is invariant to the order of context tokens, and every action query sees the
+whole context at relative offset equal to its own index in the chunk.
+
+Apply with `MMDiT(config).apply({"params": params}, ...)` where `params = init_params(...)`.
+Flow time follows DESIGN.md section 2: tau = 0 is pure noise, tau = 1 the clean chunk.
+"""
+
+from __future__ import annotations
+
+import difflib
+import math
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool, Float
+
+from psi0_jax.configs.base import check
+from psi0_jax.configs.system1 import MMDiTConfig
+
+# Sinusoidal time features want a wide input range: tau in [0, 1] is stretched to the
+# 0..1000 range of DiT/SD3 timesteps so the slow frequencies still resolve small changes of tau.
+FLOW_TIME_SCALE = 1000.0
+SINUSOID_MAX_PERIOD = 10_000.0
+LAYER_NORM_EPS = 1e-6
+RMS_NORM_EPS = 1e-6
+# Shape strings of one axis are written " b": the leading space stops linters from reading
+# "b" as a forward-referenced name.
+
+
+# ----------------------------------------------------------------------------------------------
+# Numerics helpers (norms, modulation and RoPE run in float32, whatever the compute dtype)
+
+
+def _modulated_layer_norm(
+    tokens: Float[Array, "b t d"], shift: Float[Array, "b 1 d"], scale: Float[Array, "b 1 d"]
+) -> Float[Array, "b t d"]:
+    """LayerNorm without learned affine; adaLN supplies shift and scale from the condition."""
+    x = tokens.astype(jnp.float32)
+    mean = jnp.mean(x, axis=-1, keepdims=True)
+    var = jnp.mean(jnp.square(x - mean), axis=-1, keepdims=True)
+    normed = (x - mean) * jax.lax.rsqrt(var + LAYER_NORM_EPS)
+    modulated = normed * (1.0 + scale.astype(jnp.float32)) + shift.astype(jnp.float32)
+    return modulated.astype(tokens.dtype)
+
+
+def rope_tables(max_len: int, head_dim: int, theta: float) -> tuple[np.ndarray, np.ndarray]:
+    """cos and sin of the RoPE angles, each [max_len, head_dim // 2] in float32."""
+    inv_freq = theta ** (-np.arange(0, head_dim, 2, dtype=np.float64) / head_dim)
+    angles = np.arange(max_len, dtype=np.float64)[:, None] * inv_freq[None, :]
+    return np.cos(angles).astype(np.float32), np.sin(angles).astype(np.float32)
+
+
+def apply_rope(
+    x: Float[Array, "b t n d"], cos: Float[Array, "t d2"], sin: Float[Array, "t d2"]
+) -> Float[Array, "b t n d"]:
+    """Rotate pairs (x[i], x[i + d/2]) by position-dependent angles (the "rotate half" form)."""
+    x1, x2 = jnp.split(x, 2, axis=-1)
+    cos = cos[None, :, None, :]
+    sin = sin[None, :, None, :]
+    return jnp.concatenate([x1 * cos - x2 * sin, x1 * sin + x2 * cos], axis=-1)
+
+
+def flow_time_features(flow_time: Float[Array, " b"], dim: int) -> Float[Array, "b dim"]:
+    """Sinusoidal features of flow time, float32."""
+    half = dim // 2
+    freqs = jnp.exp(-math.log(SINUSOID_MAX_PERIOD) * jnp.arange(half, dtype=jnp.float32) / half)
+    angles = (flow_time.astype(jnp.float32) * FLOW_TIME_SCALE)[:, None] * freqs[None, :]
+    return jnp.concatenate([jnp.cos(angles), jnp.sin(angles)], axis=-1)
+
+
+def _dense(config: MMDiTConfig, features: int, *, zero_init: bool = False,
+           name: str | None = None) -> nn.Dense:
+    # Zero-initialised layers make each residual branch, and the final output, start at exactly
+    # zero (adaLN-Zero); the rest use DiT's Xavier-uniform init.
+    kernel_init = nn.initializers.zeros_init() if zero_init else nn.initializers.xavier_uniform()
+    return nn.Dense(
+        features,
+        dtype=jnp.dtype(config.dtype),
+        param_dtype=jnp.dtype(config.param_dtype),
+        kernel_init=kernel_init,
+        bias_init=nn.initializers.zeros_init(),
+        name=name,
+    )
+
+
+def _attention_implementation(config: MMDiTConfig) -> str:
+    if config.attention_impl == "cudnn":
+        backend = jax.default_backend()
+        check(backend == "gpu", "model.attention_impl",
+              f"'cudnn' flash attention needs a GPU, but the JAX backend is {backend!r}; "
+              "use attention_impl='xla' here")
+        check(config.dtype == "bfloat16", "model.attention_impl",
+              f"'cudnn' flash attention runs in bfloat16 only, but model.dtype is "
+              f"{config.dtype!r}; set dtype='bfloat16' or attention_impl='xla'")
+    return config.attention_impl
+
+
+# ----------------------------------------------------------------------------------------------
+# Modules
+
+
+class HeadRMSNorm(nn.Module):
+    """QK-norm: RMSNorm over each head's features with a learned scale; returns float32."""
+
+    config: MMDiTConfig
+
+    @nn.compact
+    def __call__(self, x: Float[Array, "b t n d"]) -> Float[Array, "b t n d"]:
+        head_dim = x.shape[-1]
+        scale = self.param("scale", nn.initializers.ones_init(), (head_dim,),
+                           jnp.dtype(self.config.param_dtype))
+        x = x.astype(jnp.float32)
+        normed = x * jax.lax.rsqrt(jnp.mean(jnp.square(x), axis=-1, keepdims=True) + RMS_NORM_EPS)
+        return normed * scale.astype(jnp.float32)
+
+
+class FlowTimeEmbedding(nn.Module):
+    """Flow time tau -> conditioning vector of size `width` (sinusoids, then an MLP)."""
+
+    config: MMDiTConfig
+
+    @nn.compact
+    def __call__(self, flow_time: Float[Array, " b"]) -> Float[Array, "b d"]:
+        features = flow_time_features(flow_time, self.config.time_embed_dim)
+        hidden = nn.silu(_dense(self.config, self.config.width, name="hidden")(features))
+        return _dense(self.config, self.config.width, name="out")(hidden)
+
+
+class StreamLayers(nn.Module):
+    """One stream's weights inside a joint block: everything except the shared attention.
+
+    `pre_only` streams (the context in the last block) only provide keys and values.
+    """
+
+    config: MMDiTConfig
+    pre_only: bool = False
+
+    def setup(self):
+        cfg = self.config
+        width = cfg.width
+        # Pre-only: (shift, scale) for the attention input. Otherwise shift/scale/gate for
+        # attention and for the MLP.
+        self.modulation = _dense(cfg, (2 if self.pre_only else 6) * width, zero_init=True)
+        self.key_norm = HeadRMSNorm(cfg)
+        if self.pre_only:
+            self.key_value = _dense(cfg, 2 * width)
+        else:
+            self.query_key_value = _dense(cfg, 3 * width)
+            self.query_norm = HeadRMSNorm(cfg)
+            self.attention_out = _dense(cfg, width)
+            self.mlp_hidden = _dense(cfg, int(width * cfg.mlp_ratio))
+            self.mlp_out = _dense(cfg, width)
+
+    def attention_inputs(
+        self,
+        tokens: Float[Array, "b t d"],
+        cond: Float[Array, "b d"],
+        rope: tuple[Array, Array] | None,
+    ) -> tuple[Array | None, Array, Array, tuple[Array, ...]]:
+        """Queries (None when pre-only), keys and values as [b, t, heads, head_dim]."""
+        cfg = self.config
+        dtype = jnp.dtype(cfg.dtype)
+        num_chunks = 2 if self.pre_only else 6
+        modulation = jnp.split(self.modulation(nn.silu(cond))[:, None, :], num_chunks, axis=-1)
+        normed = _modulated_layer_norm(tokens, shift=modulation[0], scale=modulation[1])
+
+        heads_shape = (*tokens.shape[:2], cfg.num_heads, cfg.width // cfg.num_heads)
+        if self.pre_only:
+            query = None
+            key, value = jnp.split(self.key_value(normed), 2, axis=-1)
+        else:
+            query, key, value = jnp.split(self.query_key_value(normed), 3, axis=-1)
+            query = self.query_norm(query.reshape(heads_shape))
+        key = self.key_norm(key.reshape(heads_shape))
+        if rope is not None:
+            key = apply_rope(key, *rope)
+            query = None if query is None else apply_rope(query, *rope)
+        query = None if query is None else query.astype(dtype)
+        return query, key.astype(dtype), value.reshape(heads_shape), tuple(modulation)
+
+    def residual_update(
+        self,
+        tokens: Float[Array, "b t d"],
+        attended: Float[Array, "b t n h"],
+        modulation: tuple[Array, ...],
+    ) -> Float[Array, "b t d"]:
+        _, _, attention_gate, mlp_shift, mlp_scale, mlp_gate = modulation
+        attended = attended.reshape(tokens.shape)
+        tokens = tokens + attention_gate * self.attention_out(attended)
+        hidden = _modulated_layer_norm(tokens, shift=mlp_shift, scale=mlp_scale)
+        # tanh-approximate GELU, as in DiT and SD3.
+        return tokens + mlp_gate * self.mlp_out(nn.gelu(self.mlp_hidden(hidden), approximate=True))
+
+
+class JointBlock(nn.Module):
+    """Per-stream weights, one attention over [context; action]."""
+
+    config: MMDiTConfig
+    context_pre_only: bool = False
+
+    @nn.compact
+    def __call__(
+        self,
+        context: Float[Array, "b n d"],
+        action: Float[Array, "b h d"],
+        key_mask: Bool[Array, "b s"],
+        cond: Float[Array, "b d"],
+        rope_cos: Float[Array, "h d2"],
+        rope_sin: Float[Array, "h d2"],
+    ) -> tuple[Float[Array, "b n d"] | None, Float[Array, "b h d"]]:
+        context_layers = StreamLayers(self.config, pre_only=self.context_pre_only, name="context")
+        action_layers = StreamLayers(self.config, name="action")
+        context_q, context_k, context_v, context_mod = context_layers.attention_inputs(
+            context, cond, rope=None)
+        action_q, action_k, action_v, action_mod = action_layers.attention_inputs(
+            action, cond, rope=(rope_cos, rope_sin))
+
+        keys = jnp.concatenate([context_k, action_k], axis=1)
+        values = jnp.concatenate([context_v, action_v], axis=1)
+        # Nothing reads a pre-only context's new state, so only action tokens need to query.
+        queries = action_q if self.context_pre_only else jnp.concatenate(
+            [context_q, action_q], axis=1)
+        batch, num_queries = queries.shape[:2]
+        mask = jnp.broadcast_to(key_mask[:, None, None, :],
+                                (batch, 1, num_queries, key_mask.shape[1]))
+        attended = jax.nn.dot_product_attention(
+            queries, keys, values, mask=mask,
+            implementation=_attention_implementation(self.config))
+
+        num_context = context.shape[1]
+        action_out = action_layers.residual_update(action, attended[:, -action.shape[1]:],
+                                                   action_mod)
+        if self.context_pre_only:
+            return None, action_out
+        context_out = context_layers.residual_update(context, attended[:, :num_context],
+                                                     context_mod)
+        return context_out, action_out
+
+
+class FinalLayer(nn.Module):
+    """adaLN (shift, scale) and a zero-initialised projection, so the initial velocity is 0."""
+
+    config: MMDiTConfig
+
+    @nn.compact
+    def __call__(self, action: Float[Array, "b h d"], cond: Float[Array, "b d"]
+                 ) -> Float[Array, "b h a"]:
+        modulation = _dense(self.config, 2 * self.config.width, zero_init=True,
+                            name="modulation")(nn.silu(cond))
+        shift, scale = jnp.split(modulation[:, None, :], 2, axis=-1)
+        normed = _modulated_layer_norm(action, shift=shift, scale=scale)
+        return _dense(self.config, self.config.action_dim, zero_init=True, name="out")(normed)
+
+
+class MMDiT(nn.Module):
+    """The System-1 action expert; returns the flow-matching velocity in float32."""
+
+    config: MMDiTConfig
+
+    @nn.compact
+    def __call__(
+        self,
+        context_tokens: Float[Array, "b n c"],
+        context_mask: Bool[Array, "b n"],
+        proprio: Float[Array, "b p"],
+        noisy_actions: Float[Array, "b h a"],
+        flow_time: Float[Array, " b"],
+    ) -> Float[Array, "b h a"]:
+        cfg = self.config
+        _check_input_shapes(cfg, context_tokens, context_mask, proprio, noisy_actions, flow_time)
+        _attention_implementation(cfg)  # fail before any work if cuDNN cannot run here
+        batch, chunk_len = noisy_actions.shape[:2]
+
+        cond = FlowTimeEmbedding(cfg, name="flow_time_embed")(flow_time)
+        context = _dense(cfg, cfg.width, name="context_in")(context_tokens)
+        proprio_token = _dense(cfg, cfg.width, name="proprio_in")(proprio)[:, None, :]
+        context = jnp.concatenate([context, proprio_token], axis=1)
+        action = _dense(cfg, cfg.width, name="action_in")(noisy_actions)
+
+        # Keys: [context tokens; proprio; actions]. Only context tokens can be padding.
+        key_mask = jnp.concatenate(
+            [context_mask.astype(bool), jnp.ones((batch, 1 + chunk_len), dtype=bool)], axis=1)
+        rope_cos, rope_sin = rope_tables(cfg.max_action_len, cfg.width // cfg.num_heads,
+                                         cfg.rope_theta)
+        rope_cos = jnp.asarray(rope_cos[:chunk_len])
+        rope_sin = jnp.asarray(rope_sin[:chunk_len])
+
+        block_cls = nn.remat(JointBlock) if cfg.remat else JointBlock
+        for index in range(cfg.depth):
+            block = block_cls(cfg, context_pre_only=index == cfg.depth - 1, name=f"block_{index}")
+            context, action = block(context, action, key_mask, cond, rope_cos, rope_sin)
+
+        velocity = FinalLayer(cfg, name="final_layer")(action, cond)
+        return velocity.astype(jnp.float32)
+
+
+def _check_input_shapes(config: MMDiTConfig, context_tokens: Array, context_mask: Array,
+                        proprio: Array, noisy_actions: Array, flow_time: Array) -> None:
+    def fail(name: str, expected: str, got: Any) -> None:
+        raise ValueError(f"MMDiT input {name!r}: expected shape {expected}, got {tuple(got)}")
+
+    if noisy_actions.ndim != 3 or noisy_actions.shape[-1] != config.action_dim:
+        fail("noisy_actions", f"[batch, chunk_len, action_dim={config.action_dim}]",
+             noisy_actions.shape)
+    batch, chunk_len = noisy_actions.shape[:2]
+    if chunk_len > config.max_action_len:
+        raise ValueError(
+            f"MMDiT input 'noisy_actions': chunk of {chunk_len} actions exceeds "
+            f"model.max_action_len={config.max_action_len} (the longest chunk RoPE covers); "
+            "raise max_action_len in the model config or use a shorter chunk")
+    if context_tokens.ndim != 3 or context_tokens.shape[0] != batch or (
+            context_tokens.shape[-1] != config.context_dim):
+        fail("context_tokens", f"[batch={batch}, num_tokens, context_dim={config.context_dim}]",
+             context_tokens.shape)
+    if tuple(context_mask.shape) != tuple(context_tokens.shape[:2]):
+        fail("context_mask", f"{tuple(context_tokens.shape[:2])} (one flag per context token)",
+             context_mask.shape)
+    if tuple(proprio.shape) != (batch, config.proprio_dim):
+        fail("proprio", f"[batch={batch}, proprio_dim={config.proprio_dim}]", proprio.shape)
+    if tuple(flow_time.shape) != (batch,):
+        fail("flow_time", f"[batch={batch}]", flow_time.shape)
+
+
+# ----------------------------------------------------------------------------------------------
+# Parameters, presets, FLOPs
+
+
+def init_params(config: MMDiTConfig, key: jax.Array, chunk_len: int,
+                num_context_tokens: int) -> dict[str, Any]:
+    """Fresh parameters (the "params" collection). Works under `jax.eval_shape`.
+
+    Parameters do not depend on `chunk_len` or `num_context_tokens` (any chunk up to
+    max_action_len and any number of context tokens run with them); those only shape the
+    example inputs.
+    """
+    config.validate()
+    model = MMDiT(config)
+
+    def init(init_key: jax.Array) -> dict[str, Any]:
+        variables = model.init(
+            init_key,
+            context_tokens=jnp.zeros((1, num_context_tokens, config.context_dim), jnp.float32),
+            context_mask=jnp.ones((1, num_context_tokens), bool),
+            proprio=jnp.zeros((1, config.proprio_dim), jnp.float32),
+            noisy_actions=jnp.zeros((1, chunk_len, config.action_dim), jnp.float32),
+            flow_time=jnp.zeros((1,), jnp.float32),
+        )
+        return variables["params"]
+
+    return jax.jit(init)(key)
+
+
+def count_params(params: Any) -> int:
+    """Number of scalars in a params pytree (arrays or `jax.ShapeDtypeStruct`s)."""
+    return sum(math.prod(leaf.shape) for leaf in jax.tree_util.tree_leaves(params))
+
+
+MODEL_PRESETS: dict[str, MMDiTConfig] = {
+    # CPU tests and debugging.
+    "tiny": MMDiTConfig(width=64, depth=2, num_heads=4, context_dim=64),
+    # The size of Psi-0's action expert (~500M parameters). context_dim 2048 is the hidden size
+    # of Qwen3-VL-2B, Psi-0's System-2. Head dim 64 suits cuDNN flash attention.
+    "psi0": MMDiTConfig(
+        width=1024,
+        depth=14,
+        num_heads=16,
+        context_dim=2048,
+        dtype="bfloat16",
+        param_dtype="float32",
+    ),
+}
+
+
+def get_model_preset(name: str) -> MMDiTConfig:
+    if name not in MODEL_PRESETS:
+        hints = difflib.get_close_matches(name, MODEL_PRESETS, n=3, cutoff=0.5)
+        hint = f" Did you mean {' or '.join(repr(h) for h in hints)}?" if hints else ""
+        raise KeyError(f"unknown MM-DiT preset {name!r}.{hint} Known: {', '.join(MODEL_PRESETS)}")
+    return MODEL_PRESETS[name]
+
+
+def forward_flops_per_sample(config: MMDiTConfig, chunk_len: int, num_context_tokens: int) -> float:
+    """Matmul FLOPs (2*m*k*n per [m,k]@[k,n]) of one forward pass for one sample.
+
+    Counts every projection, the per-sample modulation and time MLP, and both attention matmuls
+    over all tokens (padding included: it is computed). Elementwise work is left out. A training
+    step costs about 3x this (forward plus a backward of twice the forward).
+    """
+    width = config.width
+    mlp_width = int(width * config.mlp_ratio)
+    num_context = num_context_tokens + 1  # + the proprio token
+    num_keys = num_context + chunk_len
+
+    def matmul(m: int, k: int, n: int) -> float:
+        return 2.0 * m * k * n
+
+    def full_stream(num_tokens: int) -> float:
+        return (matmul(1, width, 6 * width)  # adaLN modulation, once per sample
+                + matmul(num_tokens, width, 3 * width)  # q, k, v
+                + matmul(num_tokens, width, width)  # attention output
+                + 2 * matmul(num_tokens, width, mlp_width))  # MLP in and out
+
+    flops = matmul(1, config.time_embed_dim, width) + matmul(1, width, width)
+    flops += (matmul(num_context_tokens, config.context_dim, width)
+              + matmul(1, config.proprio_dim, width)
+              + matmul(chunk_len, config.action_dim, width))
+    for index in range(config.depth):
+        flops += full_stream(chunk_len)
+        if index == config.depth - 1:  # pre-only context: modulation and k, v
+            flops += matmul(1, width, 2 * width) + matmul(num_context, width, 2 * width)
+            num_queries = chunk_len
+        else:
+            flops += full_stream(num_context)
+            num_queries = num_keys
+        # scores q @ k^T and weighted sum p @ v, summed over heads (heads * head_dim = width)
+        flops += 2 * matmul(num_queries, width, num_keys)
+    flops += matmul(1, width, 2 * width) + matmul(chunk_len, width, config.action_dim)
+    return flops
