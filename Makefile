@@ -7,7 +7,7 @@ ARGS   ?=
 STAMP  := $(VENV)/.installed-stamp
 config_flag = $(if $(CONFIG),--config $(CONFIG),)
 
-.PHONY: install test test-all demo pretrain bench lint clean
+.PHONY: install test test-all demo pretrain rl eval-rl bench lint clean
 
 $(STAMP): pyproject.toml constraints.txt
 	python3 -m venv $(VENV)
@@ -29,6 +29,14 @@ demo: install
 
 pretrain: install
 	$(PY) -m psi0_jax.train.pretrain $(config_flag) $(ARGS)
+
+# System-0 PPO (CONFIG=debug: the G1 at tiny scale on CPU; point_mass; g1_locomotion on a GPU).
+rl: install
+	$(PY) -m psi0_jax.rl.train $(config_flag) $(ARGS)
+
+# Evaluate a System-0 run (default runs/rl/<CONFIG>; ARGS="--run-dir DIR" for another).
+eval-rl: install
+	$(PY) -m psi0_jax.eval.system0 $(config_flag) $(ARGS)
 
 bench: install
 	$(PY) -m psi0_jax.bench $(ARGS)

@@ -1,0 +1,223 @@
+"""System-0's policy artefacts: what a PPO checkpoint holds and how a policy comes back out.
+
+A run directory's `checkpoints/` folder (orbax, via `psi0_jax.train.checkpoints.Checkpointer`)
+holds, for every saved update, three items:
+
+- `train_state`: the whole `ppo.TrainState` (params, optimiser moments, observation statistics,
+  every world's env state and the run key), so a resumed run continues exactly where it stopped;
+- `params`: the deployment `PolicyParams` (actor weights + the actor input's mean/std);
+- `assets`: JSON with the resolved `RLConfig`, the env's name, observation shapes, action size
+  and, for the G1, the controlled joints in action order with their default pose and the action
+  scale, so that the three-tier pipeline can turn actions into joint targets.
+
+`restore_policy(path)` rebuilds the networks from the assets alone (no env is constructed) and
+returns the pure, deterministic `policy(params, obs) -> action`; `load_policy(path)` binds the
+params into a jitted `policy_fn(obs) -> action`.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from brax.envs.base import Env
+from brax.training.acme import running_statistics
+from jaxtyping import Array
+
+from psi0_jax.configs.base import from_dict, to_dict
+from psi0_jax.configs.rl import RLConfig
+from psi0_jax.rl.networks import ActorCritic, Observation, PolicyParams, make_actor_critic
+from psi0_jax.train.checkpoints import Checkpointer, CheckpointError, checkpoint_dir_of
+
+ASSETS_FORMAT = "psi0_jax.system0.v1"  # bump when the assets' meaning changes
+
+Policy = Callable[[PolicyParams, Observation], Array]
+
+
+# ----------------------------------------------------------------------------------------------
+# Assets
+# ----------------------------------------------------------------------------------------------
+
+
+def observation_shapes(env: Env) -> dict[str, list[int]] | list[int]:
+    """One unbatched observation's shapes, traced abstractly (no compile, no physics)."""
+    obs = jax.eval_shape(env.reset, jax.random.PRNGKey(0)).obs
+    if isinstance(obs, Mapping):
+        return {name: list(leaf.shape) for name, leaf in obs.items()}
+    return list(obs.shape)
+
+
+def obs_spec_from_shapes(shapes: Mapping[str, Any] | list[int]) -> Observation:
+    if isinstance(shapes, Mapping):
+        return {name: jax.ShapeDtypeStruct(tuple(shape), jnp.float32)
+                for name, shape in shapes.items()}
+    return jax.ShapeDtypeStruct(tuple(shapes), jnp.float32)
+
+
+def _g1_assets(env: Any) -> dict[str, Any]:
+    """What turns a G1 action into joint targets, by joint name (never by index)."""
+    from psi0_jax.envs.g1 import constants as c
+    from psi0_jax.envs.g1.model import default_qpos
+    from psi0_jax.envs.locomotion import COMMANDS
+
+    config = env.config
+    qpos0 = default_qpos(env.mj_model, config.robot)
+    qpos_index = c.joint_indices(env.mj_model, c.LOWER_BODY_JOINTS, "qpos")
+    return {
+        "controlled_joints": list(c.LOWER_BODY_JOINTS),
+        "default_joint_pos": [float(x) for x in qpos0[qpos_index]],
+        "action_scale": float(config.action_scale),  # target = default + scale * clip(action)
+        "action_clip": float(config.action_clip),
+        "ctrl_dt": float(env.dt),
+        "obs_history": int(config.obs_history),
+        "commands": [[name, width] for name, width in COMMANDS.fields],
+    }
+
+
+def make_assets(config: RLConfig, env: Env) -> dict[str, Any]:
+    assets: dict[str, Any] = {
+        "format": ASSETS_FORMAT,
+        "config": to_dict(config),
+        "env_name": config.env_name,
+        "obs_shapes": observation_shapes(env),
+        "action_size": int(env.action_size),
+        "actor_obs_key": config.ppo.actor_obs_key,
+    }
+    if config.env_name == "g1_locomotion":
+        assets.update(_g1_assets(env))
+    else:
+        # The point mass has no joints; its two action dims are forces along x and y.
+        assets["controlled_joints"] = ["force_x", "force_y"]
+    return assets
+
+
+def config_from_assets(assets: Mapping[str, Any], source: str) -> RLConfig:
+    if assets.get("format") != ASSETS_FORMAT:
+        raise CheckpointError(f"{source}: assets format is {assets.get('format')!r}, expected "
+                              f"{ASSETS_FORMAT!r} (not a System-0 checkpoint?)")
+    if "config" not in assets:
+        raise CheckpointError(f"{source}: assets item has no 'config' entry")
+    return from_dict(RLConfig, assets["config"])
+
+
+# Fields that shape the saved arrays: a resume (or a restore) with different values cannot work.
+_STRUCTURAL_PPO_FIELDS = ("num_envs", "actor_hidden_sizes", "critic_hidden_sizes",
+                          "normalize_observations", "actor_obs_key", "critic_obs_key")
+
+
+def check_resume_compatible(saved: Mapping[str, Any], wanted: Mapping[str, Any], source: str
+                            ) -> None:
+    """A resume may change cadence, length and loss weights, but not what the arrays mean."""
+    diffs = [f"{key}: checkpoint has {saved.get(key)!r}, this run has {wanted.get(key)!r}"
+             for key in ("env_name", "obs_shapes", "action_size")
+             if saved.get(key) != wanted.get(key)]
+    saved_ppo, wanted_ppo = saved["config"]["ppo"], wanted["config"]["ppo"]
+    diffs += [f"ppo.{name}: checkpoint has {saved_ppo.get(name)!r}, this run has "
+              f"{wanted_ppo.get(name)!r}"
+              for name in _STRUCTURAL_PPO_FIELDS
+              if _as_tuple(saved_ppo.get(name)) != _as_tuple(wanted_ppo.get(name))]
+    if diffs:
+        raise CheckpointError(f"{source}: cannot resume, the checkpoint was made for another "
+                              "setup:\n  " + "\n  ".join(diffs))
+
+
+def _as_tuple(value: Any) -> Any:
+    return tuple(value) if isinstance(value, list) else value
+
+
+# ----------------------------------------------------------------------------------------------
+# Saving and restoring the train state
+# ----------------------------------------------------------------------------------------------
+
+
+def _without_empty_arrays(tree: Any) -> Any:
+    """Zero-size leaves as None (an empty subtree). Orbax refuses to save zero-size arrays, and
+    an mjx.Data has several (`act`, `mocap_pos`, ... on a model without them)."""
+    return jax.tree.map(lambda leaf: None if leaf.size == 0 else leaf, tree)
+
+
+def _with_empty_arrays(stored: Any, abstract: Any) -> Any:
+    """Put zeros back where `_without_empty_arrays` left None. Flattening skips None, so the
+    stored leaves line up with the non-empty leaves of `abstract`, in order."""
+    leaves, treedef = jax.tree.flatten(abstract)
+    stored_leaves = iter(jax.tree.leaves(stored))
+    full = [jnp.zeros(leaf.shape, leaf.dtype) if leaf.size == 0 else next(stored_leaves)
+            for leaf in leaves]
+    return treedef.unflatten(full)
+
+
+def save_checkpoint(ckpt: Checkpointer, update: int, train_state: Any, policy_params: Any,
+                    assets: dict[str, Any]) -> None:
+    ckpt.save(update, _without_empty_arrays(train_state), policy_params, assets)
+
+
+def restore_train_state(ckpt: Checkpointer, abstract_state: Any, step: int | None = None) -> Any:
+    """The full train state onto `abstract_state` (ShapeDtypeStructs with shardings)."""
+    stored = ckpt.restore_train_state(_without_empty_arrays(abstract_state), step)
+    return _with_empty_arrays(stored, abstract_state)
+
+
+# ----------------------------------------------------------------------------------------------
+# Restoring the policy
+# ----------------------------------------------------------------------------------------------
+
+
+def networks_from_assets(assets: Mapping[str, Any], source: str = "assets") -> ActorCritic:
+    config = config_from_assets(assets, source)
+    return make_actor_critic(obs_spec_from_shapes(assets["obs_shapes"]),
+                             int(assets["action_size"]), config.ppo)
+
+
+def abstract_policy_params(networks: ActorCritic, obs_spec: Observation) -> PolicyParams:
+    """Shapes and dtypes of the deployment params, placed on the default device (orbax needs a
+    sharding to restore onto)."""
+
+    def build(key):
+        zeros = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), obs_spec)
+        params = networks.init(key, zeros)
+        stats = running_statistics.init_state(networks.normalizer_inputs(obs_spec))
+        return networks.policy_params(params, stats)
+
+    sharding = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    return jax.tree.map(lambda leaf: jax.ShapeDtypeStruct(leaf.shape, leaf.dtype,
+                                                          sharding=sharding),
+                        jax.eval_shape(build, jax.random.PRNGKey(0)))
+
+
+def make_policy(networks: ActorCritic) -> Policy:
+    """The pure deployment function: deterministic action tanh(loc) in [-1, 1]."""
+
+    def policy(params: PolicyParams, obs: Observation) -> Array:
+        return networks.policy(params, obs, deterministic=True)
+
+    return policy
+
+
+def restore_policy(path: str, step: int | None = None
+                   ) -> tuple[Policy, PolicyParams, dict[str, Any]]:
+    """(pure `policy(params, obs)`, its params, the assets) from a run directory or its
+    `checkpoints/` folder; `step=None` takes the newest complete checkpoint."""
+    directory = checkpoint_dir_of(path)
+    ckpt = Checkpointer(directory, read_only=True)
+    try:
+        step = ckpt.latest_step() if step is None else step
+        if step is None:
+            raise CheckpointError(f"no complete checkpoint in {directory}")
+        assets = ckpt.restore_assets(step)
+        networks = networks_from_assets(assets, directory)
+        abstract = abstract_policy_params(networks, obs_spec_from_shapes(assets["obs_shapes"]))
+        params = ckpt.restore_params(abstract, step)
+    finally:
+        ckpt.close()
+    return make_policy(networks), params, {**assets, "checkpoint_step": int(step)}
+
+
+def load_policy(path: str, step: int | None = None
+                ) -> tuple[Callable[[Observation], Array], dict[str, Any]]:
+    """(`policy_fn(obs) -> action`, jitted with the params bound; the assets). `obs` may be one
+    observation or a batch (the networks broadcast over leading axes)."""
+    policy, params, assets = restore_policy(path, step)
+    return functools.partial(jax.jit(policy), params), assets

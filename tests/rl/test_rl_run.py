@@ -1,0 +1,273 @@
+"""System-0's run loop on the toy env: artefacts, exact resume, overwrite refusal, the
+non-finite stop, policy loading from the checkpoint directory alone; one tiny G1 run (slow)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import shutil
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from psi0_jax.cli import config_from_cli
+from psi0_jax.configs.base import ConfigError, from_dict, to_dict
+from psi0_jax.configs.ppo import PPO_CONFIGS
+from psi0_jax.configs.rl import RL_CONFIGS, EvalConfig, RLConfig, get_rl_config
+from psi0_jax.rl import checkpoint as rl_checkpoint
+from psi0_jax.rl import ppo
+from psi0_jax.rl import train as rl_train
+from psi0_jax.rl.toy_envs import PointMassReach
+from psi0_jax.train.checkpoints import Checkpointer
+from psi0_jax.train.metrics import read_metrics
+
+NUM_UPDATES = 4
+
+
+def small_config(run_dir: str, **overrides) -> RLConfig:
+    """The point-mass task at a size that compiles and runs in a few seconds."""
+    ppo_config = dataclasses.replace(
+        PPO_CONFIGS.get("point_mass"), num_envs=8, unroll_length=10, episode_length=20,
+        num_updates=NUM_UPDATES, update_epochs=2, num_minibatches=2, actor_hidden_sizes=(16,),
+        critic_hidden_sizes=(16,))
+    config = RLConfig(name="test", env_name="point_mass", ppo=ppo_config,
+                      evaluation=EvalConfig(at_end=False), run_dir=run_dir, updates_per_call=2,
+                      log_every=2, checkpoint_every=2, keep_checkpoints=5)
+    return dataclasses.replace(config, **overrides)
+
+
+def with_updates(config: RLConfig, num_updates: int, **overrides) -> RLConfig:
+    return dataclasses.replace(config, ppo=dataclasses.replace(config.ppo, num_updates=num_updates),
+                               **overrides)
+
+
+class NaNRewardPointMass(PointMassReach):
+    """Same observations and actions as the point mass, but every reward is NaN."""
+
+    def step(self, state, action):
+        stepped = super().step(state, action)
+        return stepped.replace(reward=stepped.reward * jnp.nan)
+
+
+@pytest.fixture(scope="module")
+def full_run(tmp_path_factory):
+    run_dir = str(tmp_path_factory.mktemp("rl") / "full")
+    config = small_config(run_dir)
+    return config, rl_train.train(config)
+
+
+def _records(run_dir: str) -> dict[int, dict[str, float]]:
+    return {int(r["step"]): r for r in read_metrics(os.path.join(run_dir, "metrics.jsonl"))}
+
+
+# ----------------------------------------------------------------------------------------------
+# Configs
+# ----------------------------------------------------------------------------------------------
+
+
+def test_every_registered_rl_config_validates_and_round_trips():
+    for name in RL_CONFIGS.names():
+        config = get_rl_config(name)
+        assert config.name == name
+        assert from_dict(RLConfig, json.loads(json.dumps(to_dict(config)))) == config
+    assert get_rl_config("debug").env_name == "g1_locomotion"
+    assert get_rl_config("g1_locomotion").ppo.num_envs >= 4096
+
+
+@pytest.mark.parametrize(("change", "field"), [
+    (lambda c: dataclasses.replace(c, ppo=dataclasses.replace(c.ppo, episode_length=7)),
+     "ppo.episode_length"),
+    (lambda c: dataclasses.replace(c, log_every=3), "log_every"),
+    (lambda c: dataclasses.replace(c, env_name="g1_locomotoin"), "env_name"),
+    (lambda c: dataclasses.replace(c, evaluation=EvalConfig(video_width=321)),
+     "evaluation.video_width"),
+    (lambda c: dataclasses.replace(c, overwrite=True, resume=True), "resume"),
+])
+def test_config_errors_name_the_field(change, field):
+    with pytest.raises(ConfigError, match=f"'{field}'"):
+        change(get_rl_config("debug")).validate()
+
+
+def test_cli_picks_entry_and_overrides_fields():
+    config = config_from_cli(RL_CONFIGS, "debug",
+                             ["--config", "point_mass", "--ppo.num-updates", "30",
+                              "--run-dir", "/tmp/x", "--overwrite"])
+    assert (config.name, config.ppo.num_updates, config.run_dir, config.overwrite) == (
+        "point_mass", 30, "/tmp/x", True)
+    with pytest.raises(SystemExit, match="point_mass"):
+        config_from_cli(RL_CONFIGS, "debug", ["--config", "point_mas"])
+
+
+# ----------------------------------------------------------------------------------------------
+# Host-loop helpers
+# ----------------------------------------------------------------------------------------------
+
+
+def test_first_nonfinite_update_finds_the_first_bad_one():
+    ok = {"loss/total": np.ones(3), "optim/grad_norm": np.ones(3)}
+    assert rl_train.first_nonfinite_update(ok) is None
+    bad = {"loss/total": np.array([1.0, 1.0, np.nan]), "optim/grad_norm": np.array([1.0, np.inf, 1.0])}
+    assert rl_train.first_nonfinite_update(bad) == 1
+
+
+def test_window_summary_weights_episodes_by_count():
+    records = [
+        {"episode/return": np.array([10.0, np.nan]), "episode/count": np.array([1.0, 0.0]),
+         "loss/total": np.array([1.0, 3.0]), "env_steps": np.array([10.0, 20.0])},
+        {"episode/return": np.array([4.0, 1.0]), "episode/count": np.array([3.0, 0.0]),
+         "loss/total": np.array([5.0, 7.0]), "env_steps": np.array([30.0, 40.0])},
+    ]
+    summary = rl_train.summarize_window(records)
+    # (10 * 1 + 4 * 3) / 4; the update with no finished episode carries no weight
+    assert summary["episode/return"] == pytest.approx(5.5)
+    assert summary["episode/count"] == 4.0
+    assert summary["loss/total"] == pytest.approx(4.0)
+    assert summary["env_steps"] == 40.0
+    none_finished = [{"episode/return": np.array([np.nan]), "episode/count": np.array([0.0]),
+                      "loss/total": np.array([1.0]), "env_steps": np.array([1.0])}]
+    assert "episode/return" not in rl_train.summarize_window(none_finished)
+
+
+# ----------------------------------------------------------------------------------------------
+# The run on the toy env
+# ----------------------------------------------------------------------------------------------
+
+
+def test_run_writes_metrics_checkpoints_assets_and_plot(full_run):
+    config, result = full_run
+    records = _records(result.run_dir)
+    assert sorted(records) == [2, 4]
+    last = records[4]
+    for key in ("loss/total", "optim/grad_norm", "reward/proximity", "reward/control",
+                "env_steps", "time/wall_seconds", "time/env_steps_per_second"):
+        assert key in last, key
+    assert last["env_steps"] == NUM_UPDATES * config.ppo.env_steps_per_update
+    assert records[4]["time/wall_seconds"] > records[2]["time/wall_seconds"]
+    assert os.listdir(os.path.join(result.run_dir, "tensorboard"))
+    assert os.path.getsize(result.plot_path) > 0
+    assert result.final_update == NUM_UPDATES
+
+    ckpt = Checkpointer(result.checkpoint_dir, read_only=True)
+    assert ckpt.all_steps() == [2, 4]
+    assets = ckpt.restore_assets()
+    ckpt.close()
+    assert assets["format"] == rl_checkpoint.ASSETS_FORMAT
+    assert assets["env_name"] == "point_mass"
+    assert assets["obs_shapes"] == {"state": [4], "privileged_state": [6]}
+    assert assets["action_size"] == 2
+    assert assets["controlled_joints"] == ["force_x", "force_y"]
+    assert assets["update"] == 4
+    assert from_dict(RLConfig, assets["config"]) == config
+
+
+def test_resume_continues_exactly_the_uninterrupted_run(full_run, tmp_path):
+    config, result = full_run
+    run_dir = str(tmp_path / "resumed")
+    os.makedirs(run_dir)
+    with open(os.path.join(run_dir, "stale.txt"), "w") as f:  # --overwrite must clear this
+        f.write("old run")
+    first = with_updates(small_config(run_dir), 2, overwrite=True)
+    rl_train.train(first)
+    assert not os.path.exists(os.path.join(run_dir, "stale.txt"))
+    rl_train.train(with_updates(small_config(run_dir), NUM_UPDATES, resume=True))
+
+    resumed, uninterrupted = _records(run_dir), _records(result.run_dir)
+    assert sorted(resumed) == [2, 4]  # no repeated stretch of the curve
+    for key, value in uninterrupted[4].items():
+        if not key.startswith("time/"):
+            np.testing.assert_allclose(resumed[4][key], value, rtol=1e-5, atol=1e-7, err_msg=key)
+    policy_a, params_a, _ = rl_checkpoint.restore_policy(result.run_dir)
+    _, params_b, _ = rl_checkpoint.restore_policy(run_dir)
+    for a, b in zip(jax.tree.leaves(params_a), jax.tree.leaves(params_b), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7)
+
+
+def test_occupied_run_dir_is_refused_without_overwrite(full_run):
+    config, result = full_run
+    metrics_path = os.path.join(result.run_dir, "metrics.jsonl")
+    before = open(metrics_path).read()
+    with pytest.raises(rl_train.RunDirExistsError, match="--overwrite"):
+        rl_train.train(config)
+    assert open(metrics_path).read() == before
+
+
+def test_nonfinite_loss_stops_with_the_update_and_keeps_the_last_checkpoint(full_run, tmp_path):
+    _, result = full_run
+    run_dir = str(tmp_path / "nan")
+    shutil.copytree(result.run_dir, run_dir)
+    config = with_updates(small_config(run_dir), NUM_UPDATES + 4, resume=True)
+    with pytest.raises(rl_train.NonFiniteError, match=r"update 5\b.*update 4"):
+        rl_train.train(config, env=NaNRewardPointMass())
+    ckpt = Checkpointer(os.path.join(run_dir, "checkpoints"), read_only=True)
+    assert ckpt.latest_step() == NUM_UPDATES
+    ckpt.close()
+    _, params, _ = rl_checkpoint.restore_policy(run_dir)
+    assert all(np.all(np.isfinite(leaf)) for leaf in jax.tree.leaves(params))
+
+
+def test_load_policy_from_the_checkpoint_directory_alone(full_run, tmp_path):
+    config, result = full_run
+    copy = str(tmp_path / "only_checkpoints")
+    shutil.copytree(result.checkpoint_dir, copy)
+    policy_fn, assets = rl_checkpoint.load_policy(copy)
+    assert assets["checkpoint_step"] == NUM_UPDATES
+
+    env = PointMassReach()
+    obs = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(5), 6)).obs
+    action = np.asarray(policy_fn(obs))
+    assert action.shape == (6, 2)
+    assert np.all(np.abs(action) <= 1.0)
+    np.testing.assert_array_equal(action, np.asarray(policy_fn(obs)))  # deterministic
+    # The actor alone suffices: what the robot measures, no privileged inputs.
+    np.testing.assert_allclose(np.asarray(policy_fn({"state": obs["state"]})), action)
+
+    # The params item is the train state's actor and statistics, not something else.
+    program = ppo.make_program(env, config.ppo)
+    abstract = rl_train._abstract_on_device(
+        jax.eval_shape(program.init, jax.random.PRNGKey(config.seed)))
+    ckpt = Checkpointer(copy, read_only=True)
+    state = rl_checkpoint.restore_train_state(ckpt, abstract)
+    ckpt.close()
+    expected = program.networks.policy(program.policy_params(state), obs, deterministic=True)
+    np.testing.assert_allclose(action, np.asarray(expected), rtol=1e-6, atol=1e-6)
+
+
+def test_resume_refuses_a_checkpoint_of_another_shape(full_run, tmp_path):
+    config, result = full_run
+    run_dir = str(tmp_path / "other")
+    shutil.copytree(result.run_dir, run_dir)
+    wider = dataclasses.replace(config.ppo, num_updates=6, actor_hidden_sizes=(32,))
+    with pytest.raises(rl_checkpoint.CheckpointError, match="actor_hidden_sizes"):
+        rl_train.train(dataclasses.replace(config, ppo=wider, run_dir=run_dir, resume=True))
+
+
+# ----------------------------------------------------------------------------------------------
+# The G1 at tiny scale (two MJX compiles: ~2-3 minutes on a 2-core CPU)
+# ----------------------------------------------------------------------------------------------
+
+
+@pytest.mark.slow
+def test_g1_debug_run_trains_checkpoints_and_evaluates(tmp_path):
+    pytest.importorskip("imageio_ffmpeg")
+    base = get_rl_config("debug")
+    config = dataclasses.replace(
+        base, run_dir=str(tmp_path / "g1"),
+        ppo=dataclasses.replace(base.ppo, num_updates=2),
+        evaluation=EvalConfig(num_episodes=2, episode_length=10, video_steps=5))
+    result = rl_train.train(config)
+    records = _records(result.run_dir)
+    assert sorted(records) == [2]
+    assert "reward/tracking_lin_vel" in records[2] and np.isfinite(records[2]["loss/total"])
+    policy_fn, assets = rl_checkpoint.load_policy(result.run_dir)
+    assert assets["controlled_joints"][0] == "left_hip_pitch_joint"
+    assert len(assets["controlled_joints"]) == len(assets["default_joint_pos"]) == 15
+    with open(result.eval_path) as f:
+        evaluation = json.load(f)
+    for dim in ("vx", "vy", "yaw_rate", "base_height", "torso_roll", "torso_pitch",
+                "torso_yaw"):
+        assert evaluation[f"tracking_error/{dim}"] >= 0.0
+    assert 0.0 <= evaluation["episode/fall_rate"] <= 1.0
+    assert os.path.getsize(result.video_path) > 0
