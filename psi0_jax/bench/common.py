@@ -47,12 +47,16 @@ def time_calls(fn: Callable[[], Any], warmup: int, repeats: int) -> dict[str, fl
             "max_s": max(times), "repeats": repeats}
 
 
-def write_results(name: str, rows: list[dict[str, Any]], out_dir: str) -> str:
+def write_results(name: str, rows: list[dict[str, Any]], out_dir: str,
+                  summary: dict[str, Any] | None = None) -> str:
     os.makedirs(out_dir, exist_ok=True)
     tag = jax.devices()[0].device_kind.replace(" ", "_").replace("/", "_")
     path = os.path.join(out_dir, f"{name}_{tag}.json")
+    record = {"device": device_name(), "jax": jax.__version__, "rows": rows}
+    if summary is not None:
+        record["summary"] = summary
     with open(path, "w") as f:
-        json.dump({"device": device_name(), "jax": jax.__version__, "rows": rows}, f, indent=2)
+        json.dump(record, f, indent=2)
     return path
 
 

@@ -82,6 +82,7 @@ class RLConfig:
     point_mass: PointMassConfig = PointMassConfig()  # used when env_name == "point_mass"
     ppo: PPOConfig = PPOConfig()  # rollout shape, optimisation, networks (ppo.seed is unused)
     evaluation: EvalConfig = EvalConfig()  # evaluation and video after training
+    domain_randomization: bool = True  # G1 only: per-world friction, masses, PD gains (g1.randomization)
     seed: int = 0  # root of every RNG stream of the run (network init, worlds, rollouts)
     run_dir: str = ""  # checkpoints, metrics, plots, eval.json, video; "" = runs/rl/<name>
     overwrite: bool = False  # allow replacing an existing run directory

@@ -28,6 +28,7 @@ Choices worth knowing:
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -36,78 +37,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-from brax.envs.base import Env, State, Wrapper
-from brax.envs.wrappers.training import EpisodeWrapper, VmapWrapper
+from brax.envs.base import Env, State
 from brax.training.acme import running_statistics
 from jaxtyping import Array, Float, Int
 
 from psi0_jax.configs.ppo import PPOConfig
+from psi0_jax.envs.wrappers import wrap_for_training
 from psi0_jax.rl.gae import compute_gae
 from psi0_jax.rl.networks import ActorCritic, ActorCriticParams, Observation, make_actor_critic
 
 Metrics = dict[str, Array]
-
-# ----------------------------------------------------------------------------------------------
-# Environment wrapping
-# ----------------------------------------------------------------------------------------------
-
-# info keys the episode bookkeeping owns; a fresh reset must not overwrite them, because the
-# finished episode's totals are read from them on the step that ends it.
-_BOOKKEEPING_KEYS = ("steps", "truncation", "episode_done", "episode_metrics",
-                     "pre_reset_obs", "reset_rng")
-
-
-class FreshAutoResetWrapper(Wrapper):
-    """Resets every finished world to a freshly sampled initial state, and records the
-    observation the step produced before that reset in `info["pre_reset_obs"]` (the state a
-    time limit cut off, needed to bootstrap it). Expects batched worlds under an EpisodeWrapper.
-    """
-
-    def reset(self, rng: Array) -> State:  # rng: [B, 2] raw keys
-        reset_rng, carry_rng = _split_each(rng)
-        state = self.env.reset(reset_rng)
-        state.info["pre_reset_obs"] = state.obs
-        state.info["reset_rng"] = carry_rng
-        return state
-
-    def step(self, state: State, action: Array) -> State:
-        info = dict(state.info)
-        info["episode_metrics"] = dict(info["episode_metrics"])  # the wrapper below mutates it
-        if "steps" in info:  # a world that just finished starts counting again
-            info["steps"] = jnp.where(state.done > 0, jnp.zeros_like(info["steps"]), info["steps"])
-        stepped = self.env.step(state.replace(done=jnp.zeros_like(state.done), info=info), action)
-
-        reset_rng, carry_rng = _split_each(state.info["reset_rng"])
-        fresh = self.env.reset(reset_rng)
-        done = stepped.done
-
-        def pick(fresh_leaf, stepped_leaf):
-            mask = jnp.reshape(done, done.shape + (1,) * (stepped_leaf.ndim - done.ndim))
-            return jnp.where(mask > 0, fresh_leaf, stepped_leaf)
-
-        new_info = dict(stepped.info)
-        for name, value in fresh.info.items():
-            if name not in _BOOKKEEPING_KEYS:
-                new_info[name] = jax.tree.map(pick, value, stepped.info[name])
-        new_info["pre_reset_obs"] = stepped.obs
-        new_info["reset_rng"] = carry_rng
-        return stepped.replace(
-            pipeline_state=jax.tree.map(pick, fresh.pipeline_state, stepped.pipeline_state),
-            obs=jax.tree.map(pick, fresh.obs, stepped.obs),
-            info=new_info,
-        )
-
-
-def _split_each(keys: Array) -> tuple[Array, Array]:
-    pairs = jax.vmap(jax.random.split)(keys)  # [B, 2, 2]
-    return pairs[:, 0], pairs[:, 1]
-
-
-def wrap_for_training(env: Env, episode_length: int, action_repeat: int = 1) -> Env:
-    """vmap over worlds + time limit and episode totals (brax's EpisodeWrapper) + fresh
-    auto-reset. `reset` then takes one raw key per world, shape [B, 2]."""
-    return FreshAutoResetWrapper(EpisodeWrapper(VmapWrapper(env), episode_length, action_repeat))
-
+RandomizationFn = Callable[..., tuple[Any, Any]]  # (sys, rng=[worlds] keys) -> (sys batch, in_axes)
 
 # ----------------------------------------------------------------------------------------------
 # State
@@ -447,36 +387,46 @@ def _raw_key(key: Array) -> Array:
     return key
 
 
-def make_program(env: Env, config: PPOConfig) -> PPOProgram:
-    """Validate the config, wrap the env and build the networks (nothing is traced yet)."""
+def make_program(
+    env: Env, config: PPOConfig, randomization_fn: RandomizationFn | None = None
+) -> PPOProgram:
+    """Validate the config, wrap the env and build the networks (nothing is traced yet).
+    `randomization_fn(sys, rng) -> (sys_batch, in_axes)` gives each world its own model
+    (domain randomisation, brax's convention); the batch of keys fixes the number of worlds."""
     config.validate()
     obs_spec = jax.eval_shape(env.reset, jax.random.PRNGKey(0)).obs
     networks = make_actor_critic(obs_spec, env.action_size, config)
-    wrapped = wrap_for_training(env, config.episode_length, config.action_repeat)
+    if randomization_fn is not None:
+        world_keys = jax.random.split(jax.random.PRNGKey(config.seed), config.num_envs)
+        randomization_fn = functools.partial(randomization_fn, rng=world_keys)
+    wrapped = wrap_for_training(env, config.episode_length, config.action_repeat, randomization_fn)
     return PPOProgram(env=wrapped, networks=networks, config=config, obs_spec=obs_spec)
 
 
-def make_init(env: Env, config: PPOConfig) -> Callable[..., TrainState]:
+def make_init(
+    env: Env, config: PPOConfig, randomization_fn: RandomizationFn | None = None
+) -> Callable[..., TrainState]:
     """Jitted `init(key, hparams=None) -> TrainState`."""
-    return jax.jit(make_program(env, config).init)
+    return jax.jit(make_program(env, config, randomization_fn).init)
 
 
 def make_update_step(
-    env: Env, config: PPOConfig, updates_per_call: int = 1
+    env: Env, config: PPOConfig, updates_per_call: int = 1,
+    randomization_fn: RandomizationFn | None = None,
 ) -> Callable[[TrainState], tuple[TrainState, Metrics]]:
     """Jitted `step(state) -> (state, metrics)` running `updates_per_call` updates; the input
     state is donated, so do not reuse it. Metrics have a leading [updates_per_call] axis."""
     if updates_per_call <= 0:
         raise ValueError(f"updates_per_call must be positive, got {updates_per_call}")
-    program = make_program(env, config)
+    program = make_program(env, config, randomization_fn)
     return jax.jit(lambda state: program.run(state, updates_per_call), donate_argnums=0)
 
 
 def make_train(
-    env: Env, config: PPOConfig
+    env: Env, config: PPOConfig, randomization_fn: RandomizationFn | None = None
 ) -> Callable[..., tuple[TrainState, Metrics]]:
     """Jitted `train(key, hparams=None) -> (final TrainState, metrics [num_updates])`."""
-    program = make_program(env, config)
+    program = make_program(env, config, randomization_fn)
 
     def train(key: Array, hparams: PPOHParams | None = None) -> tuple[TrainState, Metrics]:
         return program.run(program.init(key, hparams), config.num_updates)

@@ -21,7 +21,6 @@ import dataclasses
 import json
 import math
 import os
-import shutil
 import time
 from collections.abc import Callable
 from typing import Any
@@ -37,6 +36,7 @@ from psi0_jax.rl import checkpoint as rl_checkpoint
 from psi0_jax.rl import ppo
 from psi0_jax.train.checkpoints import Checkpointer, CheckpointError
 from psi0_jax.train.metrics import MetricsWriter, read_metrics
+from psi0_jax.train.run_dir import NonFiniteError, RunDirExistsError, prepare_run_dir
 
 # Metrics whose window value is a per-episode average, weighted by how many episodes finished.
 _EPISODE_KEYS = ("episode/return", "episode/length", "episode/truncated_fraction")
@@ -44,12 +44,8 @@ _EPISODE_KEYS = ("episode/return", "episode/length", "episode/truncated_fraction
 GUARDED_METRICS = ("loss/total", "loss/policy", "loss/value", "optim/grad_norm")
 
 
-class RunDirExistsError(FileExistsError):
-    """The run directory holds a previous run and neither --overwrite nor --resume was given."""
 
 
-class NonFiniteError(FloatingPointError):
-    """A PPO update produced a non-finite loss or gradient norm; the run stopped before saving."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -80,19 +76,15 @@ def make_env(config: RLConfig) -> Env:
     return PointMassReach(**dataclasses.asdict(config.point_mass))
 
 
-def prepare_run_dir(config: RLConfig) -> str:
-    run_dir = config.resolved_run_dir
-    occupied = os.path.isdir(run_dir) and any(os.scandir(run_dir))
-    if occupied and not (config.resume or config.overwrite):
-        raise RunDirExistsError(
-            f"run directory {run_dir} already exists; pass --overwrite to replace it or "
-            "--resume to continue it")
-    if config.resume and not os.path.isdir(os.path.join(run_dir, "checkpoints")):
-        raise CheckpointError(f"--resume: no checkpoints folder in {run_dir}")
-    if occupied and config.overwrite:
-        shutil.rmtree(run_dir)
-    os.makedirs(run_dir, exist_ok=True)
-    return run_dir
+def make_randomization(config: RLConfig) -> ppo.RandomizationFn | None:
+    """Per-world model randomisation for PPO's vmapped worlds (brax's convention), or None."""
+    if config.env_name != "g1_locomotion" or not config.domain_randomization:
+        return None
+    from psi0_jax.envs.g1.randomize import make_randomization_fn
+
+    return make_randomization_fn(config.g1.randomization)
+
+
 
 
 def first_nonfinite_update(metrics: dict[str, np.ndarray]) -> int | None:
@@ -180,12 +172,12 @@ def train(config: RLConfig, env: Env | None = None) -> RLRunResult:
     config names (tests inject faulty envs this way; the assets still record the config's)."""
     config.validate()  # before anything is allocated or written
     cfg = config.ppo
-    run_dir = prepare_run_dir(config)
+    run_dir = prepare_run_dir(config.resolved_run_dir, config.overwrite, config.resume)
     env = make_env(config) if env is None else env
     assets = rl_checkpoint.make_assets(config, env)
     ckpt = Checkpointer(os.path.join(run_dir, "checkpoints"), config.keep_checkpoints)
 
-    program = ppo.make_program(env, cfg)
+    program = ppo.make_program(env, cfg, make_randomization(config))
     init = jax.jit(program.init)
     init_key = jax.random.PRNGKey(config.seed)
     if config.resume:

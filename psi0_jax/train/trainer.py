@@ -9,7 +9,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import shutil
 import time
 from typing import Any
 
@@ -27,18 +26,15 @@ from psi0_jax.system2.text_features import FeatureSource, make_feature_source
 from psi0_jax.train import checkpoints, sharding
 from psi0_jax.train.metrics import MetricsWriter, plot_loss
 from psi0_jax.train.optimizer import make_optimizer, make_schedule
+from psi0_jax.train.run_dir import NonFiniteError, prepare_run_dir
 from psi0_jax.train.state import TrainState, create_train_state
 from psi0_jax.train.step import jit_train_step, make_train_step
 
 FEATURE_SEED = 0  # the built-in System-2 projection is fixed, so checkpoints stay portable
 
 
-class RunDirExistsError(FileExistsError):
-    pass
 
 
-class NonFiniteError(FloatingPointError):
-    pass
 
 
 @dataclasses.dataclass(frozen=True)
@@ -51,20 +47,6 @@ class TrainResult:
     final_loss: float
 
 
-def prepare_run_dir(config: TrainConfig) -> str:
-    run_dir = config.resolved_run_dir
-    occupied = os.path.isdir(run_dir) and any(os.scandir(run_dir))
-    if occupied and not (config.resume or config.overwrite):
-        raise RunDirExistsError(
-            f"run directory {run_dir} already exists; pass --overwrite to replace it or "
-            "--resume to continue it"
-        )
-    if config.resume and not os.path.isdir(os.path.join(run_dir, "checkpoints")):
-        raise checkpoints.CheckpointError(f"--resume: no checkpoints folder in {run_dir}")
-    if occupied and config.overwrite:
-        shutil.rmtree(run_dir)
-    os.makedirs(run_dir, exist_ok=True)
-    return run_dir
 
 
 def feature_source_for(config: TrainConfig) -> FeatureSource:
@@ -100,7 +82,7 @@ def train(config: TrainConfig, devices: list[jax.Device] | None = None) -> Train
     config.validate()  # before anything is allocated or written
     mesh = sharding.make_mesh(config.mesh, devices)
     sharding.check_batch_divisible(config.data.batch_size, mesh)
-    run_dir = prepare_run_dir(config)
+    run_dir = prepare_run_dir(config.resolved_run_dir, config.overwrite, config.resume)
     ckpt = checkpoints.Checkpointer(os.path.join(run_dir, "checkpoints"), config.keep_checkpoints)
 
     restored_assets = None
