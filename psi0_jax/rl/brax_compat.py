@@ -15,6 +15,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+_BRAX_PMAP_AXIS = "i"  # brax.training.agents.{ppo,sac,apg}.train._PMAP_AXIS_NAME
+
 
 def device_put_replicated(tree: Any, devices: Sequence[jax.Device]) -> Any:
     """Every leaf stacked `len(devices)` times along a new leading axis, slice i on devices[i]:
@@ -22,7 +24,12 @@ def device_put_replicated(tree: Any, devices: Sequence[jax.Device]) -> Any:
     devices = list(devices)
     if not devices:
         raise ValueError("device_put_replicated needs at least one device")
-    sharding = NamedSharding(Mesh(np.array(devices), ("replica",)), PartitionSpec("replica"))
+    # The mesh axis is named like brax's pmap axis ('i' in its PPO, SAC and APG): jax's pmap
+    # returns arrays sharded over a mesh axis of that name, and an input laid out on a mesh
+    # named otherwise is a different sharding, so brax's second `training_epoch` call would
+    # compile the whole program again (measured on CPU: ~7 s of a 14 s point-mass run).
+    sharding = NamedSharding(Mesh(np.array(devices), (_BRAX_PMAP_AXIS,)),
+                             PartitionSpec(_BRAX_PMAP_AXIS))
 
     def put(leaf):
         leaf = jnp.asarray(leaf)

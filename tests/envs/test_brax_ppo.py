@@ -5,7 +5,6 @@ from __future__ import annotations
 import functools
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -13,15 +12,7 @@ from psi0_jax.configs.envs import get_env_config
 from psi0_jax.envs.g1.randomize import make_randomization_fn
 from psi0_jax.envs.locomotion import G1LocomotionEnv
 from psi0_jax.envs.wrappers import wrap_for_training
-
-
-def _device_put_replicated(tree, devices):
-    """The stacking copy brax 0.14 still calls and newer jax dropped (same result)."""
-    return jax.tree.map(
-        lambda x: jax.device_put_sharded([x] * len(devices), devices)
-        if hasattr(jax, "device_put_sharded") else jax.device_put(jnp.stack([x] * len(devices))),
-        tree,
-    )
+from psi0_jax.rl.brax_compat import device_put_replicated
 
 
 @pytest.mark.slow
@@ -29,10 +20,8 @@ def test_brax_ppo_runs_one_iteration(monkeypatch):
     from brax.training.agents.ppo import networks as ppo_networks
     from brax.training.agents.ppo import train as ppo
 
-    try:
-        jax.device_put_replicated  # noqa: B018
-    except AttributeError:
-        monkeypatch.setattr(jax, "device_put_replicated", _device_put_replicated, raising=False)
+    if not hasattr(jax, "device_put_replicated"):  # brax 0.14 calls it; newer jax dropped it
+        monkeypatch.setattr(jax, "device_put_replicated", device_put_replicated, raising=False)
     config = get_env_config("debug")
     env = G1LocomotionEnv(config)
     network_factory = functools.partial(

@@ -62,3 +62,13 @@ def test_ensure_defines_it_only_where_missing(monkeypatch):
     monkeypatch.setattr(jax, "device_put_replicated", existing, raising=False)
     brax_compat.ensure_brax_compat()
     assert jax.device_put_replicated is existing
+
+
+def test_layout_matches_what_pmap_returns():
+    # brax feeds pmap's outputs back into the same pmapped function; if the first input were
+    # laid out differently, that second call would compile the whole program again.
+    devices = jax.local_devices()[:1]
+    state = brax_compat.device_put_replicated({"x": jnp.arange(3.0), "n": jnp.int32(0)}, devices)
+    stepped = jax.pmap(lambda s: jax.tree.map(lambda v: v + 1, s), axis_name="i")(state)
+    for before, after in zip(jax.tree.leaves(state), jax.tree.leaves(stepped), strict=True):
+        assert before.sharding == after.sharding

@@ -13,7 +13,8 @@ from psi0_jax.configs.registry import get_train_config
 from psi0_jax.eval.system1 import load_action_expert
 from psi0_jax.train import checkpoints
 from psi0_jax.train.metrics import read_metrics
-from psi0_jax.train.trainer import NonFiniteError, RunDirExistsError, train
+from psi0_jax.train.run_dir import NonFiniteError, RunDirExistsError
+from psi0_jax.train.trainer import train
 
 
 def debug_config(tmp_path, name, **overrides):
