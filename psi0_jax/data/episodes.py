@@ -1,0 +1,112 @@
+"""Joint-space demonstrations: what humanoid recordings become and what post-training reads.
+
+A `JointEpisode` is one demonstration in a registered action layout (humanoid data is recorded
+in `g1_36` at 30 Hz): per frame t, the proprioceptive state `states[t]` and the action
+`actions[t]` commanded at that frame (the LeRobot convention: both rows share a timestamp).
+States and actions share the layout, so one set of normalisation statistics fits both.
+
+Construction validates everything once (shapes, finiteness, layout width, fps), so code that
+holds a `JointEpisode` never re-checks; a bad episode raises `EpisodeFormatError` naming where it
+came from, the field and what was expected.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+from jaxtyping import Float
+
+from psi0_jax.layouts import get_layout
+
+
+class EpisodeFormatError(ValueError):
+    """An episode (or the file it came from) is malformed; names the file, field, expectation."""
+
+    def __init__(self, path: str, field: str, expected: str):
+        self.path = str(path)
+        self.field = field
+        self.expected = expected
+        super().__init__(f"{self.path}: field {field!r}: expected {expected}")
+
+
+def _as_frames(path: str, field: str, value: object) -> np.ndarray:
+    array = np.asarray(value)
+    if array.dtype == object or not (
+        np.issubdtype(array.dtype, np.floating) or np.issubdtype(array.dtype, np.integer)
+    ):
+        raise EpisodeFormatError(path, field, f"a real-valued [T, D] array, got dtype {array.dtype}")
+    if array.ndim != 2:
+        raise EpisodeFormatError(path, field, f"a 2-D array [T, D], got shape {array.shape}")
+    # Copy, so that freezing the array below never freezes (or aliases) the caller's buffer.
+    # Checked after the cast: float64 values beyond float32's range become inf here, which
+    # the finiteness check below reports (so numpy's overflow warning would only be noise).
+    with np.errstate(over="ignore"):
+        frames = np.array(array, dtype=np.float32, order="C", copy=True)
+    finite = np.isfinite(frames)
+    if not finite.all():
+        rows, cols = np.nonzero(~finite)
+        raise EpisodeFormatError(
+            path, field,
+            f"finite values, got NaN/inf in {rows.size} entries, first at frame {int(rows[0])}, "
+            f"dim {int(cols[0])}",
+        )
+    frames.setflags(write=False)
+    return frames
+
+
+@dataclasses.dataclass(frozen=True, eq=False)  # arrays: compare with np, not ==
+class JointEpisode:
+    """One demonstration in a joint-space layout (float32 arrays, read-only after construction)."""
+
+    path: str  # where it came from (a file, or `file#episode_index=i` for a shared file)
+    states: Float[np.ndarray, "T D"]  # proprioceptive state per frame, layout order
+    actions: Float[np.ndarray, "T D"]  # action commanded at each frame, layout order
+    instruction: str  # task text
+    layout: str  # registered action layout name, e.g. "g1_36"; D == its dim
+    fps: float  # frames per second (30 for the humanoid recordings)
+
+    def __post_init__(self):
+        path = str(self.path)
+        object.__setattr__(self, "path", path)
+        try:
+            layout = get_layout(self.layout)
+        except KeyError as err:
+            raise EpisodeFormatError(path, "layout", f"a registered action layout ({err})") from err
+        states = _as_frames(path, "states", self.states)
+        actions = _as_frames(path, "actions", self.actions)
+        if states.shape[0] == 0:
+            raise EpisodeFormatError(path, "states", "at least one frame, got 0")
+        if actions.shape[0] != states.shape[0]:
+            raise EpisodeFormatError(
+                path, "actions",
+                f"one row per state frame ({states.shape[0]}), got {actions.shape[0]}",
+            )
+        for field, array in (("states", states), ("actions", actions)):
+            if array.shape[1] != layout.dim:
+                raise EpisodeFormatError(
+                    path, field,
+                    f"width {layout.dim} of layout {layout.name!r}, got {array.shape[1]}",
+                )
+        if not isinstance(self.instruction, str):
+            raise EpisodeFormatError(
+                path, "instruction", f"a str, got {type(self.instruction).__name__}"
+            )
+        try:
+            fps = float(self.fps)
+        except (TypeError, ValueError) as err:
+            raise EpisodeFormatError(path, "fps", f"a number, got {self.fps!r}") from err
+        if not math.isfinite(fps) or fps <= 0:
+            raise EpisodeFormatError(path, "fps", f"a finite rate > 0, got {self.fps!r}")
+        object.__setattr__(self, "states", states)
+        object.__setattr__(self, "actions", actions)
+        object.__setattr__(self, "fps", fps)
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.states.shape[0])
+
+    @property
+    def dim(self) -> int:
+        return int(self.states.shape[1])
