@@ -45,6 +45,16 @@ RMS_NORM_EPS = 1e-6
 # Shape strings of one axis are written " b": the leading space stops linters from reading
 # "b" as a forward-referenced name.
 
+# The parameters whose meaning depends on the action layout: the projections that read the
+# proprio vector and the noisy actions, and the one that writes the velocity. Everything else
+# (time embedding, context projection, blocks, final adaLN) is the layout-agnostic trunk that a
+# later stage on another embodiment keeps. Paths into the params tree, as MMDiT names them.
+LAYOUT_SPECIFIC_PARAMS: tuple[tuple[str, ...], ...] = (
+    ("proprio_in",),
+    ("action_in",),
+    ("final_layer", "out"),
+)
+
 
 # ----------------------------------------------------------------------------------------------
 # Numerics helpers (norms, modulation and RoPE run in float32, whatever the compute dtype)
@@ -116,6 +126,40 @@ def _attention_implementation(config: MMDiTConfig) -> str:
 
 # ----------------------------------------------------------------------------------------------
 # Modules
+
+
+# cuDNN's fused attention with a mask (passed as a bias) trains only on even sequence lengths;
+# padding both lengths to a multiple of 8 also keeps its tiles aligned. Padded keys are masked
+# out and padded queries are dropped, so the result equals the unpadded attention.
+CUDNN_SEQ_MULTIPLE = 8
+
+
+def joint_attention(
+    queries: Float[Array, "b t heads dh"],
+    keys: Float[Array, "b s heads dh"],
+    values: Float[Array, "b s heads dh"],
+    key_mask: Bool[Array, "b s"],
+    implementation: str,
+    pad_multiple: int | None = None,
+) -> Float[Array, "b t heads dh"]:
+    """Attention of `queries` over the valid `keys`, in the [B, T, N, H] layout; both sequence
+    lengths are padded to `pad_multiple` first (default: what the implementation needs)."""
+    num_queries = queries.shape[1]
+    if pad_multiple is None:
+        pad_multiple = CUDNN_SEQ_MULTIPLE if implementation == "cudnn" else 1
+    if pad_multiple > 1:
+        pad_q = -num_queries % pad_multiple
+        pad_k = -keys.shape[1] % pad_multiple
+        queries = jnp.pad(queries, ((0, 0), (0, pad_q), (0, 0), (0, 0)))
+        keys = jnp.pad(keys, ((0, 0), (0, pad_k), (0, 0), (0, 0)))
+        values = jnp.pad(values, ((0, 0), (0, pad_k), (0, 0), (0, 0)))
+        key_mask = jnp.pad(key_mask, ((0, 0), (0, pad_k)))
+    batch, padded_queries = queries.shape[:2]
+    mask = jnp.broadcast_to(key_mask[:, None, None, :],
+                            (batch, 1, padded_queries, key_mask.shape[1]))
+    attended = jax.nn.dot_product_attention(queries, keys, values, mask=mask,
+                                            implementation=implementation)
+    return attended[:, :num_queries]
 
 
 class HeadRMSNorm(nn.Module):
@@ -239,12 +283,8 @@ class JointBlock(nn.Module):
         # Nothing reads a pre-only context's new state, so only action tokens need to query.
         queries = action_q if self.context_pre_only else jnp.concatenate(
             [context_q, action_q], axis=1)
-        batch, num_queries = queries.shape[:2]
-        mask = jnp.broadcast_to(key_mask[:, None, None, :],
-                                (batch, 1, num_queries, key_mask.shape[1]))
-        attended = jax.nn.dot_product_attention(
-            queries, keys, values, mask=mask,
-            implementation=_attention_implementation(self.config))
+        attended = joint_attention(queries, keys, values, key_mask,
+                                   _attention_implementation(self.config))
 
         num_context = context.shape[1]
         action_out = action_layers.residual_update(action, attended[:, -action.shape[1]:],

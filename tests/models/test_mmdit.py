@@ -200,3 +200,19 @@ def test_forward_flops(tiny_params, inputs):
 def test_unknown_preset_suggests_a_name():
     with pytest.raises(KeyError, match="psi0"):
         get_model_preset("psi")
+
+
+def test_padded_joint_attention_equals_unpadded():
+    # The padding cuDNN needs (odd lengths, as with 30 actions + 64 context + 1 proprio token)
+    # must not change the result: padded keys are masked, padded queries dropped.
+    from psi0_jax.models.mmdit import joint_attention
+
+    keys_rng = jax.random.split(jax.random.key(0), 3)
+    q = jax.random.normal(keys_rng[0], (2, 31, 4, 16))
+    k = jax.random.normal(keys_rng[1], (2, 95, 4, 16))
+    v = jax.random.normal(keys_rng[2], (2, 95, 4, 16))
+    mask = jnp.arange(95)[None, :] < jnp.array([[95], [70]])
+    plain = joint_attention(q, k, v, mask, "xla", pad_multiple=1)
+    padded = joint_attention(q, k, v, mask, "xla", pad_multiple=8)
+    assert padded.shape == plain.shape == (2, 31, 4, 16)
+    np.testing.assert_allclose(np.asarray(padded), np.asarray(plain), rtol=1e-5, atol=1e-6)
