@@ -7,7 +7,7 @@ ARGS   ?=
 STAMP  := $(VENV)/.installed-stamp
 config_flag = $(if $(CONFIG),--config $(CONFIG),)
 
-.PHONY: install test test-all demo pretrain rl eval-rl bench lint clean
+.PHONY: install test test-all demo pretrain posttrain finetune rl eval-rl bench lint clean
 
 $(STAMP): pyproject.toml constraints.txt
 	python3 -m venv $(VENV)
@@ -29,6 +29,14 @@ demo: install
 
 pretrain: install
 	$(PY) -m psi0_jax.train.pretrain $(config_flag) $(ARGS)
+
+# Joint-space stages (default configs posttrain_g1 / finetune_g1; CONFIG=posttrain_debug and
+# finetune_debug chain from `make pretrain CONFIG=debug` on CPU). ARGS="--init-from ''": scratch.
+posttrain: install
+	$(PY) -m psi0_jax.train.posttrain $(config_flag) $(ARGS)
+
+finetune: install
+	$(PY) -m psi0_jax.train.finetune $(config_flag) $(ARGS)
 
 # System-0 PPO (CONFIG=debug: the G1 at tiny scale on CPU; point_mass; g1_locomotion on a GPU).
 rl: install

@@ -67,7 +67,8 @@ def main(argv: list[str] | None = None) -> None:
         data=dataclasses.replace(loaded.config.data, path=os.path.join(result.run_dir, "heldout"),
                                  num_synthetic_episodes=8),
     )
-    dataset = build_dataset(heldout_config, result.run_dir, loaded.stats)
+    dataset = build_dataset(heldout_config, result.run_dir, loaded.state_stats,
+                            loaded.action_stats)
     batch = next(dataset.batches(64, seed=12345))
     errors = chunk_errors(loaded, batch, jax.random.key(7))
     eval_path = os.path.join(result.run_dir, "eval.json")

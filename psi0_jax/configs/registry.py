@@ -86,5 +86,74 @@ def _pretrain_synthetic() -> TrainConfig:
     )
 
 
+# Post-training and fine-tuning in the 36-D g1_36 joint space (Psi-0's stages 2 and 3). Each
+# starts from the previous stage's run directory; `--init-from ''` trains from scratch instead
+# (the ablation). Their data are LeRobot datasets of G1 demonstrations at `data.path`.
+
+
+@TRAIN_CONFIGS.register("posttrain_g1")
+def _posttrain_g1() -> TrainConfig:
+    # Psi-0's post-training recipe: chunk 16, lr 1e-4 constant. Batch and warmup follow our
+    # pretraining (the recipe fixes only chunk and schedule for this stage).
+    return TrainConfig(
+        name="posttrain_g1",
+        model=_model("psi0"),
+        data=DataConfig(source="lerobot", path="data/g1_posttrain", action_layout="g1_36",
+                        chunk_len=16, batch_size=128, num_context_tokens=16, prefetch=4),
+        flow=FlowConfig(time_sampler="uniform"),
+        optim=OptimizerConfig(learning_rate=1e-4, schedule="constant", warmup_steps=1000),
+        num_steps=30_000,
+        log_every=50,
+        checkpoint_every=5_000,
+        init_from="runs/pretrain_egodex",
+    )
+
+
+@TRAIN_CONFIGS.register("finetune_g1")
+def _finetune_g1() -> TrainConfig:
+    # Psi-0's fine-tuning recipe: chunk 30, global batch 128, lr 1e-4 cosine, 40k steps, bf16
+    # compute (fp32 master weights). Same layout as post-training, so every weight carries over.
+    return TrainConfig(
+        name="finetune_g1",
+        model=_model("psi0", dtype="bfloat16"),
+        data=DataConfig(source="lerobot", path="data/g1_finetune", action_layout="g1_36",
+                        chunk_len=30, batch_size=128, num_context_tokens=16, prefetch=4),
+        flow=FlowConfig(time_sampler="uniform"),
+        optim=OptimizerConfig(learning_rate=1e-4, schedule="cosine", warmup_steps=1000),
+        num_steps=40_000,
+        log_every=50,
+        checkpoint_every=5_000,
+        init_from="runs/posttrain_g1",
+    )
+
+
+@TRAIN_CONFIGS.register("posttrain_debug")
+def _posttrain_debug() -> TrainConfig:
+    # `debug` -> posttrain_debug -> finetune_debug: the same chain at tiny scale on CPU, on a
+    # generated g1_36 LeRobot dataset (psi0_jax.data.synthetic_g1) written into the run dir.
+    debug = _debug()
+    return dataclasses.replace(
+        debug,
+        name="posttrain_debug",
+        data=dataclasses.replace(debug.data, source="synthetic_g1", action_layout="g1_36",
+                                 num_synthetic_episodes=5, synthetic_episode_len=48,
+                                 chunk_len=16),
+        optim=dataclasses.replace(debug.optim, schedule="constant"),
+        init_from="runs/debug",
+    )
+
+
+@TRAIN_CONFIGS.register("finetune_debug")
+def _finetune_debug() -> TrainConfig:
+    posttrain = _posttrain_debug()
+    return dataclasses.replace(
+        posttrain,
+        name="finetune_debug",
+        data=dataclasses.replace(posttrain.data, chunk_len=30),
+        optim=dataclasses.replace(posttrain.optim, schedule="cosine"),
+        init_from="runs/posttrain_debug",
+    )
+
+
 def get_train_config(name: str) -> TrainConfig:
     return TRAIN_CONFIGS.get(name)

@@ -7,6 +7,7 @@ allocated, with a message naming the field.
 from __future__ import annotations
 
 import dataclasses
+import os
 
 from psi0_jax.configs.base import check, check_choice
 from psi0_jax.layouts import ACTION_LAYOUTS, MAX_ACTION_DIM
@@ -15,7 +16,15 @@ DTYPES = ("float32", "bfloat16")
 TIME_SAMPLERS = ("uniform", "logit_normal", "beta")
 SCHEDULES = ("cosine", "constant")
 ATTENTION_IMPLS = ("xla", "cudnn")
-DATA_SOURCES = ("synthetic", "egodex")
+# Task-space sources give EgoDex poses (actions = future states); joint-space sources give
+# LeRobot episodes whose `action` column holds the commanded targets.
+TASK_SPACE_SOURCES = ("synthetic", "egodex")
+JOINT_SPACE_SOURCES = ("lerobot", "synthetic_g1")
+DATA_SOURCES = TASK_SPACE_SOURCES + JOINT_SPACE_SOURCES
+# Layouts each kind of source can produce (the EgoDex reader computes egodex48 from poses; a
+# LeRobot dataset may hold any registered layout, the generator writes g1_36 only).
+SOURCE_LAYOUTS = {"synthetic": ("egodex48",), "egodex": ("egodex48",),
+                  "lerobot": tuple(ACTION_LAYOUTS), "synthetic_g1": ("g1_36",)}
 NORMALIZATIONS = ("zscore", "quantile")
 FEATURE_SOURCES = ("text_projection",)  # psi0_jax.system2; a real VLM adds its name here
 
@@ -82,37 +91,55 @@ class FlowConfig:
 class DataConfig:
     """Where demonstrations come from and how they become batches."""
 
-    source: str = "synthetic"  # "synthetic" writes EgoDex-format files first; "egodex" reads `path`
-    path: str = ""  # folder of EgoDex HDF5 files; "" means <run_dir>/data for synthetic data
+    # "synthetic" writes EgoDex-format files first, "egodex" reads `path` (both task space);
+    # "lerobot" reads the LeRobot dataset at `path`, "synthetic_g1" writes one first (joint space)
+    source: str = "synthetic"
+    path: str = ""  # EgoDex folder or LeRobot dataset root; "" = <run_dir>/data for synthetic
     action_layout: str = "egodex48"  # layout the actions are stored in (psi0_jax.layouts)
-    num_synthetic_episodes: int = 16  # episodes the synthetic generator writes
+    num_synthetic_episodes: int = 16  # episodes the synthetic generators write
     synthetic_episode_len: int = 90  # frames per synthetic episode (30 Hz: 3 s)
     chunk_len: int = 16  # action chunk length H (Psi-0: 16 post-training, 30 fine-tuning)
     batch_size: int = 8  # global batch size, split across data-parallel devices
     num_context_tokens: int = 8  # System-2 feature tokens per sample
     feature_source: str = "text_projection"  # built-in System-2 stand-in (see README)
     normalization: str = "zscore"  # "zscore" (mean/std) or "quantile" (q01/q99 to [-1, 1])
-    min_confidence: float = 0.0  # frames whose joint confidence falls below are dropped
+    min_confidence: float = 0.0  # EgoDex frames below this are dropped (joint data has none)
     prefetch: int = 2  # batches kept ready on device ahead of the train step
     max_samples: int = 0  # cap on chunks used (0 = all); 8 lets tests overfit a tiny set
+
+    @property
+    def joint_space(self) -> bool:
+        """True when actions are recorded commands (LeRobot), not future task-space states."""
+        return self.source in JOINT_SPACE_SOURCES
+
+    @property
+    def window_frames(self) -> int:
+        """Frames one window spans: the state at t plus actions t+1..t+H in task space, the
+        state and actions t..t+H-1 in joint space (an action shares its state's timestamp)."""
+        return self.chunk_len if self.joint_space else self.chunk_len + 1
 
     def validate(self, prefix: str = "data") -> None:
         check_choice(self.source, DATA_SOURCES, f"{prefix}.source")
         check_choice(self.action_layout, tuple(ACTION_LAYOUTS), f"{prefix}.action_layout")
+        check(self.action_layout in SOURCE_LAYOUTS[self.source], f"{prefix}.action_layout",
+              f"source {self.source!r} gives layouts {SOURCE_LAYOUTS[self.source]}, "
+              f"got {self.action_layout!r}")
         check_choice(self.normalization, NORMALIZATIONS, f"{prefix}.normalization")
         check_choice(self.feature_source, FEATURE_SOURCES, f"{prefix}.feature_source")
         check(self.source != "egodex" or bool(self.path), f"{prefix}.path",
               "must name a folder of EgoDex HDF5 files when source='egodex'")
+        check(self.source != "lerobot" or bool(self.path), f"{prefix}.path",
+              "must name a LeRobot dataset root (with meta/info.json) when source='lerobot'")
         for name in ("num_synthetic_episodes", "synthetic_episode_len", "chunk_len", "batch_size",
                      "num_context_tokens"):
             check(getattr(self, name) > 0, f"{prefix}.{name}", f"must be positive, got {getattr(self, name)}")
         check(self.prefetch >= 0, f"{prefix}.prefetch", "must be >= 0")
         check(self.max_samples >= 0, f"{prefix}.max_samples", "must be >= 0")
         check(0.0 <= self.min_confidence <= 1.0, f"{prefix}.min_confidence", "must lie in [0, 1]")
-        if self.source == "synthetic":
-            check(self.chunk_len < self.synthetic_episode_len, f"{prefix}.chunk_len",
-                  f"chunk of {self.chunk_len} frames is not shorter than an episode "
-                  f"({self.synthetic_episode_len} frames)")
+        if self.source in ("synthetic", "synthetic_g1"):
+            check(self.window_frames <= self.synthetic_episode_len, f"{prefix}.chunk_len",
+                  f"a window of {self.window_frames} frames (chunk of {self.chunk_len}) does not "
+                  f"fit in an episode of {self.synthetic_episode_len} frames")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -173,6 +200,10 @@ class TrainConfig:
     keep_checkpoints: int = 3  # newest checkpoints kept on disk
     tensorboard: bool = True  # also write TensorBoard event files
     progress_bar: bool = True  # show a tqdm bar with throughput and ETA
+    # Run dir (or checkpoints folder) of an earlier stage whose EMA weights start this run; its
+    # layout-specific projections are re-initialised when its action layout differs. "" = from
+    # scratch. Ignored on resume, where the train state already holds everything.
+    init_from: str = ""
 
     def validate(self) -> None:
         self.model.validate()
@@ -189,6 +220,12 @@ class TrainConfig:
         check(self.optim.warmup_steps <= self.num_steps, "optim.warmup_steps",
               f"{self.optim.warmup_steps} exceeds num_steps={self.num_steps}")
         check(not (self.overwrite and self.resume), "resume", "resume and overwrite exclude each other")
+        if self.init_from:
+            # --overwrite would delete the weights before they are read.
+            source = os.path.abspath(self.init_from)
+            run_dir = os.path.abspath(self.resolved_run_dir)
+            check(source != run_dir and not source.startswith(run_dir + os.sep), "init_from",
+                  f"{self.init_from!r} lies inside this run's own directory {run_dir!r}")
 
     @property
     def resolved_run_dir(self) -> str:

@@ -3,7 +3,8 @@
 A `JointEpisode` is one demonstration in a registered action layout (humanoid data is recorded
 in `g1_36` at 30 Hz): per frame t, the proprioceptive state `states[t]` and the action
 `actions[t]` commanded at that frame (the LeRobot convention: both rows share a timestamp).
-States and actions share the layout, so one set of normalisation statistics fits both.
+States and actions share the layout but not their statistics (a measured position is not a
+commanded target), so training normalises each with its own.
 
 Construction validates everything once (shapes, finiteness, layout width, fps), so code that
 holds a `JointEpisode` never re-checks; a bad episode raises `EpisodeFormatError` naming where it

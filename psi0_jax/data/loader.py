@@ -1,11 +1,15 @@
-"""Action-chunk batches from EgoDex-format episodes, on the host, in numpy.
+"""Action-chunk batches from demonstrations, on the host, in numpy.
 
-A sample is a window of one episode starting at frame t: the proprioceptive state at t and the
-action chunk of the next H = `chunk_len` states (t+1 .. t+H), both egodex48 vectors normalised
-with one shared NormStats (actions and proprio are the same kind of vector) and zero-padded to
-MAX_ACTION_DIM with a mask marking the layout's dims. Only windows that lie fully inside an
-episode and whose H + 1 frames all reach `min_confidence` are kept, so a tracking dropout never
-appears as proprio or as an action target.
+A sample is a window of one episode starting at frame t: the proprioceptive state at t and an
+action chunk of H = `chunk_len` vectors, both normalised and zero-padded to MAX_ACTION_DIM with a
+mask marking the layout's dims. Two kinds of data give the chunk differently:
+- task space (EgoDex, egodex48): there are only poses, so the actions are the next H states
+  (t+1 .. t+H) and one NormStats fits proprio and actions (they are the same kind of vector).
+  Only windows whose H + 1 frames all reach `min_confidence` are kept, so a tracking dropout
+  never appears as proprio or as an action target;
+- joint space (LeRobot, e.g. g1_36): the actions are the recorded commands `actions[t .. t+H-1]`
+  (a command shares its state's timestamp), and states and commands get a NormStats each, since
+  a measured joint position and a commanded target are different quantities.
 
 Order: the sample sequence is an endless concatenation of per-epoch permutations, each drawn
 from (seed, epoch) alone, and step s takes positions s*B .. s*B+B-1 of it. A batch is therefore a
@@ -17,6 +21,7 @@ take its own rows of `window_indices` (not done here yet).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import queue
@@ -33,15 +38,15 @@ from jaxtyping import Bool, Float, Int
 from psi0_jax.configs.base import ConfigError
 from psi0_jax.configs.system1 import DataConfig
 from psi0_jax.data.egodex import Episode, find_episode_files, read_episode
+from psi0_jax.data.lerobot import INFO_PATH, read_lerobot_dataset
 from psi0_jax.data.normalize import NormStats, StreamingStats, normalize
 from psi0_jax.data.synthetic_egodex import write_synthetic_dataset
+from psi0_jax.data.synthetic_g1 import write_synthetic_g1_dataset
 from psi0_jax.layouts import MAX_ACTION_DIM, ActionLayout, get_layout
 from psi0_jax.system2.text_features import FeatureSource
 
 BATCH_KEYS = ("context_tokens", "context_mask", "proprio", "actions", "action_mask")
 SYNTHETIC_MARKER = "synthetic_dataset.json"
-# Layouts the EgoDex reader can produce.
-_READABLE_LAYOUTS = ("egodex48",)
 
 Batch = dict[str, np.ndarray]
 
@@ -52,25 +57,33 @@ class ChunkDataset:
     def __init__(
         self,
         frames: Float[np.ndarray, "F D"],  # normalised states of all episodes, concatenated
+        action_frames: Float[np.ndarray, "F D"],  # normalised actions, row-aligned with frames
         window_starts: Int[np.ndarray, " W"],  # row in `frames` of each window's proprio state
         window_episode: Int[np.ndarray, " W"],  # episode index of each window
         context_tokens: Float[np.ndarray, "E N C"],  # per-episode System-2 tokens
         context_mask: Bool[np.ndarray, "E N"],
-        stats: NormStats,
+        state_stats: NormStats,
+        action_stats: NormStats,
         layout: ActionLayout,
         chunk_len: int,
+        action_offset: int,  # chunk of window t is action_frames[t+offset .. t+offset+H-1]
         normalization: str,
         episode_paths: tuple[str, ...],
         instructions: tuple[str, ...],
     ):
         if len(window_starts) == 0:
             raise ValueError("ChunkDataset needs at least one window")
+        if frames.shape != action_frames.shape:
+            raise ValueError(f"frames {frames.shape} and action_frames {action_frames.shape} "
+                             "must be row-aligned")
         self.frames = frames
+        self.action_frames = action_frames
         self.window_starts = window_starts
         self.window_episode = window_episode
         self.context_tokens = context_tokens
         self.context_mask = context_mask
-        self.stats = stats
+        self.state_stats = state_stats
+        self.action_stats = action_stats
         self.layout = layout
         self.chunk_len = chunk_len
         self.normalization = normalization
@@ -78,8 +91,15 @@ class ChunkDataset:
         self.instructions = instructions
         self.action_mask = np.zeros(MAX_ACTION_DIM, bool)
         self.action_mask[: layout.dim] = True
-        self._chunk_offsets = np.arange(1, chunk_len + 1)
+        self._chunk_offsets = np.arange(chunk_len) + action_offset
         self._permutations: dict[tuple[int, int], np.ndarray] = {}
+
+    @property
+    def stats(self) -> NormStats:
+        """The one NormStats of task-space data (proprio and actions share it)."""
+        if self.state_stats is not self.action_stats:
+            raise AttributeError("joint-space data has separate state_stats and action_stats")
+        return self.state_stats
 
     @classmethod
     def from_config(
@@ -88,38 +108,38 @@ class ChunkDataset:
         root: str | os.PathLike,
         feature_source: FeatureSource,
         stats: NormStats | None = None,
+        action_stats: NormStats | None = None,
         num_workers: int = 4,
     ) -> ChunkDataset:
         """Read every episode under `root`, cut windows, and (unless given) compute NormStats.
 
-        Pass the checkpoint's `stats` when resuming or fine-tuning, so the model keeps seeing
-        the scale it was trained on.
+        `stats` normalises the states (proprio), and in task space the actions too;
+        `action_stats` normalises joint-space actions (give both or neither). Pass the
+        checkpoint's stats when resuming, so the model keeps seeing the scale it was trained on.
         """
         config.validate()
         layout = get_layout(config.action_layout)
-        if layout.name not in _READABLE_LAYOUTS:
-            raise ConfigError(
-                f"config field 'data.action_layout': EgoDex files give {_READABLE_LAYOUTS}, "
-                f"got {layout.name!r}"
-            )
         if feature_source.num_tokens != config.num_context_tokens:
             raise ConfigError(
                 f"config field 'data.num_context_tokens': {config.num_context_tokens} but the "
                 f"feature source {feature_source.name!r} gives {feature_source.num_tokens} tokens"
             )
-        if stats is not None:
-            stats.check_layout(layout)
+        if config.joint_space and (stats is None) != (action_stats is None):
+            raise ValueError("joint-space data needs both state and action NormStats, or neither")
+        if not config.joint_space and action_stats is not None:
+            raise ValueError("task-space actions are future states: pass `stats` alone")
+        for given in (stats, action_stats):
+            if given is not None:
+                given.check_layout(layout)
 
-        files = find_episode_files(root)
-        with ThreadPoolExecutor(max_workers=max(1, min(num_workers, len(files)))) as pool:
-            episodes: list[Episode] = list(pool.map(read_episode, files))
-
-        chunk_len = config.chunk_len
+        episodes = _read_episodes(config, root, layout, num_workers)
+        window_frames = config.window_frames
         starts, owners, offset = [], [], 0
         too_short = []
         for index, episode in enumerate(episodes):
-            valid = _valid_window_starts(episode.confidences, chunk_len, config.min_confidence)
-            if episode.num_frames <= chunk_len:
+            valid = _valid_window_starts(episode.confidences, window_frames,
+                                         config.min_confidence)
+            if episode.num_frames < window_frames:
                 too_short.append(episode)
             starts.append(valid + offset)
             owners.append(np.full(valid.size, index, np.int64))
@@ -129,40 +149,51 @@ class ChunkDataset:
         if window_starts.size == 0:
             longest = max(episodes, key=lambda e: e.num_frames)
             reason = (
-                f"chunk_len={chunk_len} needs episodes of at least {chunk_len + 1} frames; the "
-                f"longest, {longest.path}, has {longest.num_frames}"
+                f"chunk_len={config.chunk_len} needs episodes of at least {window_frames} "
+                f"frames; the longest, {longest.path}, has {longest.num_frames}"
                 if len(too_short) == len(episodes)
-                else f"every window of {chunk_len + 1} frames contains a frame with confidence "
+                else f"every window of {window_frames} frames contains a frame with confidence "
                 f"below data.min_confidence={config.min_confidence}"
             )
             raise ConfigError(f"config field 'data.chunk_len': no action chunk fits: {reason}")
         if too_short:
             warnings.warn(
-                f"{len(too_short)} episode(s) shorter than data.chunk_len + 1 = {chunk_len + 1} "
-                f"frames give no windows, e.g. {too_short[0].path} ({too_short[0].num_frames})",
+                f"{len(too_short)} episode(s) shorter than a window of {window_frames} frames "
+                f"give no windows, e.g. {too_short[0].path} ({too_short[0].num_frames})",
                 stacklevel=2,
             )
         if config.max_samples:
             window_starts = window_starts[: config.max_samples]
             window_episode = window_episode[: config.max_samples]
 
-        raw = np.concatenate([episode.states for episode in episodes])
+        raw_states = np.concatenate([episode.states for episode in episodes])
         if stats is None:
             confident = np.concatenate([e.confidences for e in episodes]) >= config.min_confidence
-            stats = compute_stats(raw[confident], layout)
+            stats = compute_stats(raw_states[confident], layout)
         # Default clipping (QUANTILE_CLIP in quantile mode), the same as inference applies.
-        frames = normalize(raw, stats, config.normalization).astype(np.float32)
+        frames = normalize(raw_states, stats, config.normalization).astype(np.float32)
+        if config.joint_space:
+            raw_actions = np.concatenate([episode.actions for episode in episodes])
+            if action_stats is None:
+                action_stats = compute_stats(raw_actions, layout)
+            action_frames = normalize(raw_actions, action_stats,
+                                      config.normalization).astype(np.float32)
+        else:
+            action_stats, action_frames = stats, frames
 
         features = [feature_source(episode.instruction) for episode in episodes]
         return cls(
             frames=frames,
+            action_frames=action_frames,
             window_starts=window_starts,
             window_episode=window_episode,
             context_tokens=np.stack([f.tokens for f in features]).astype(np.float32),
             context_mask=np.stack([f.mask for f in features]).astype(bool),
-            stats=stats,
+            state_stats=stats,
+            action_stats=action_stats,
             layout=layout,
-            chunk_len=chunk_len,
+            chunk_len=config.chunk_len,
+            action_offset=config.window_frames - config.chunk_len,
             normalization=config.normalization,
             episode_paths=tuple(e.path for e in episodes),
             instructions=tuple(e.instruction for e in episodes),
@@ -209,7 +240,7 @@ class ChunkDataset:
         proprio = np.zeros((batch_size, MAX_ACTION_DIM), np.float32)
         actions = np.zeros((batch_size, self.chunk_len, MAX_ACTION_DIM), np.float32)
         proprio[:, :dim] = self.frames[starts]
-        actions[:, :, :dim] = self.frames[starts[:, None] + self._chunk_offsets]
+        actions[:, :, :dim] = self.action_frames[starts[:, None] + self._chunk_offsets]
         return {
             "context_tokens": self.context_tokens[episode],
             "context_mask": self.context_mask[episode],
@@ -226,16 +257,44 @@ class ChunkDataset:
             step += 1
 
 
+@dataclasses.dataclass(frozen=True, eq=False)
+class _Recording:
+    """What windowing needs of an episode of either kind."""
+
+    path: str
+    states: Float[np.ndarray, "T D"]
+    actions: Float[np.ndarray, "T D"] | None  # recorded commands; None in task space
+    confidences: Float[np.ndarray, " T"]  # all ones where the source records none
+    instruction: str
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.states.shape[0])
+
+
+def _read_episodes(config: DataConfig, root: str | os.PathLike, layout: ActionLayout,
+                   num_workers: int) -> list[_Recording]:
+    if config.joint_space:
+        # Recorded joint data carries no tracking confidence: every frame counts.
+        return [_Recording(e.path, e.states, e.actions, np.ones(e.num_frames, np.float32),
+                           e.instruction)
+                for e in read_lerobot_dataset(root, expected_layout=layout.name)]
+    files = find_episode_files(root)
+    with ThreadPoolExecutor(max_workers=max(1, min(num_workers, len(files)))) as pool:
+        episodes: list[Episode] = list(pool.map(read_episode, files))
+    return [_Recording(e.path, e.states, None, e.confidences, e.instruction) for e in episodes]
+
+
 def _valid_window_starts(
-    confidences: Float[np.ndarray, " T"], chunk_len: int, min_confidence: float
+    confidences: Float[np.ndarray, " T"], window_frames: int, min_confidence: float
 ) -> Int[np.ndarray, " W"]:
-    """Starts t whose frames t .. t+chunk_len all exist and all reach min_confidence."""
-    num_windows = confidences.size - chunk_len
+    """Starts t whose frames t .. t+window_frames-1 all exist and all reach min_confidence."""
+    num_windows = confidences.size - window_frames + 1
     if num_windows <= 0:
         return np.zeros(0, np.int64)
     bad = np.concatenate([[0], np.cumsum(confidences < min_confidence)])
     t = np.arange(num_windows)
-    return t[bad[t + chunk_len + 1] - bad[t] == 0].astype(np.int64)
+    return t[bad[t + window_frames] - bad[t] == 0].astype(np.int64)
 
 
 def compute_stats(
@@ -251,20 +310,22 @@ def compute_stats(
 
 
 def resolve_data_root(config: DataConfig, run_dir: str, seed: int = 0) -> str:
-    """The folder of episode files for `config`, writing the synthetic set first if needed.
+    """The dataset folder for `config`, writing the synthetic set first if needed.
 
-    Synthetic data goes to `config.path` or `<run_dir>/data`; a marker file records the
-    generator's arguments so that a folder generated with other arguments is never silently
-    reused.
+    Synthetic data (EgoDex files, or a g1_36 LeRobot dataset) goes to `config.path` or
+    `<run_dir>/data`; a marker file records the generator and its arguments so that a folder
+    generated otherwise is never silently reused.
     """
-    if config.source == "egodex":
+    if config.source in ("egodex", "lerobot"):
         return config.path
     root = config.path or os.path.join(run_dir, "data")
-    params = {
+    params: dict[str, Any] = {
         "num_episodes": config.num_synthetic_episodes,
         "episode_len": config.synthetic_episode_len,
         "seed": seed,
     }
+    if config.source == "synthetic_g1":
+        params = {"generator": "synthetic_g1", **params}
     marker = os.path.join(root, SYNTHETIC_MARKER)
     if os.path.exists(marker):
         with open(marker) as f:
@@ -275,13 +336,25 @@ def resolve_data_root(config: DataConfig, run_dir: str, seed: int = 0) -> str:
                 f"{found}, not {params}; delete it or point data.path elsewhere"
             )
         return root
-    if os.path.isdir(root) and any(n.endswith(".hdf5") for _, _, ns in os.walk(root) for n in ns):
-        raise ConfigError(
-            f"config field 'data.path': {root!r} already holds .hdf5 files that the synthetic "
-            "generator did not write; use data.source='egodex' or another folder"
-        )
-    write_synthetic_dataset(root, config.num_synthetic_episodes, config.synthetic_episode_len,
-                            seed)
+    if config.source == "synthetic_g1":
+        if os.path.isdir(root) and os.listdir(root):
+            raise ConfigError(
+                f"config field 'data.path': {root!r} already holds files that the synthetic g1 "
+                "generator did not write"
+                + ("; use data.source='lerobot'" if os.path.exists(os.path.join(root, INFO_PATH))
+                   else "; point data.path elsewhere")
+            )
+        write_synthetic_g1_dataset(root, config.num_synthetic_episodes,
+                                   config.synthetic_episode_len, seed)
+    else:
+        if os.path.isdir(root) and any(n.endswith(".hdf5") for _, _, ns in os.walk(root)
+                                       for n in ns):
+            raise ConfigError(
+                f"config field 'data.path': {root!r} already holds .hdf5 files that the "
+                "synthetic generator did not write; use data.source='egodex' or another folder"
+            )
+        write_synthetic_dataset(root, config.num_synthetic_episodes,
+                                config.synthetic_episode_len, seed)
     partial = marker + ".partial"
     with open(partial, "w") as f:
         json.dump(params, f)

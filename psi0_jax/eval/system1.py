@@ -1,7 +1,9 @@
 """Load a System-1 checkpoint from its directory alone and act with it.
 
 Everything needed (config, normalisation statistics, action layout, feature source) comes from
-the checkpoint's `assets` item, so a checkpoint moved to another machine still evaluates.
+the checkpoint's `assets` item, so a checkpoint moved to another machine still evaluates. States
+go in with the state statistics and actions come out with the action statistics (the same ones
+for task-space checkpoints).
 """
 
 from __future__ import annotations
@@ -28,7 +30,8 @@ class LoadedExpert:
     expert: ActionExpert
     params: Any
     config: TrainConfig
-    stats: NormStats
+    state_stats: NormStats  # normalises the proprio states fed in
+    action_stats: NormStats  # un-normalises the sampled actions
     layout: ActionLayout
     features: FeatureSource
     step: int
@@ -44,7 +47,8 @@ class LoadedExpert:
                              f"has {self.layout.dim}")
         tokens, masks = zip(*(self.features(text) for text in instructions), strict=True)
         proprio = np.zeros((len(states), self.expert.model_config.proprio_dim), np.float32)
-        proprio[:, : self.layout.dim] = normalize(states, self.stats, self.config.data.normalization)
+        proprio[:, : self.layout.dim] = normalize(states, self.state_stats,
+                                                   self.config.data.normalization)
         return {"context_tokens": jnp.asarray(np.stack(tokens)),
                 "context_mask": jnp.asarray(np.stack(masks)), "proprio": jnp.asarray(proprio)}
 
@@ -61,7 +65,7 @@ class LoadedExpert:
 
     def to_physical(self, normalised: Float[Array, "b h a"]) -> Float[np.ndarray, "b h d"]:
         real = np.asarray(normalised)[..., : self.layout.dim]
-        return unnormalize(real, self.stats, self.config.data.normalization)
+        return unnormalize(real, self.action_stats, self.config.data.normalization)
 
 
 @functools.partial(jax.jit, static_argnums=(0, 4))
@@ -72,7 +76,8 @@ def _sample(expert, params, observation, key, chunk_len, num_steps):
 def load_action_expert(
     path: str, expected_layout: str | None = None, step: int | None = None
 ) -> LoadedExpert:
-    """`path` is a run directory or its checkpoints folder."""
+    """`path` is a run directory or its checkpoints folder; with `expected_layout`, a checkpoint
+    trained on another action layout is refused (CheckpointError naming both)."""
     ckpt = checkpoints.Checkpointer(checkpoints.checkpoint_dir_of(path), read_only=True)
     try:
         assets = ckpt.restore_assets(step)
@@ -85,12 +90,13 @@ def load_action_expert(
             jax.random.key(0),
         )
         params = ckpt.restore_params(abstract, step)
+        state_stats, action_stats = checkpoints.stats_from_assets(assets, ckpt.directory)
         feature_info = assets["feature_source"]
         features = make_feature_source(feature_info["name"], feature_info["num_tokens"],
                                        feature_info["feature_dim"], seed=feature_info["seed"])
         return LoadedExpert(
             expert=expert, params=params, config=config,
-            stats=NormStats.from_json_dict(assets["norm_stats"]),
+            state_stats=state_stats, action_stats=action_stats,
             layout=get_layout(assets["action_layout"]), features=features,
             step=int(assets.get("step", ckpt.latest_step())),
         )

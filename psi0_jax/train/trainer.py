@@ -1,6 +1,7 @@
 """The System-1 training run: data, model, sharded train step, metrics and checkpoints.
 
-`train(config)` is what `make pretrain` (and later post-training and fine-tuning) calls. The
+`train(config)` is what `make pretrain`, `make posttrain` and `make finetune` call; the stages
+differ only in their configs (data source and layout, chunk length, schedule, `init_from`). The
 jitted step is pure; this module is the thin host loop around it.
 """
 
@@ -16,14 +17,16 @@ import jax
 import numpy as np
 from tqdm import tqdm
 
+from psi0_jax.cli import config_from_cli
 from psi0_jax.configs.base import to_dict, to_json
+from psi0_jax.configs.registry import TRAIN_CONFIGS
 from psi0_jax.configs.system1 import TrainConfig
 from psi0_jax.data.loader import ChunkDataset, prefetch_to_device, resolve_data_root
 from psi0_jax.data.normalize import NormStats
 from psi0_jax.models.action_expert import ActionExpert
 from psi0_jax.models.mmdit import count_params
 from psi0_jax.system2.text_features import FeatureSource, make_feature_source
-from psi0_jax.train import checkpoints, sharding
+from psi0_jax.train import checkpoints, init_from, sharding
 from psi0_jax.train.metrics import MetricsWriter, plot_loss
 from psi0_jax.train.optimizer import make_optimizer, make_schedule
 from psi0_jax.train.run_dir import NonFiniteError, prepare_run_dir
@@ -31,10 +34,6 @@ from psi0_jax.train.state import TrainState, create_train_state
 from psi0_jax.train.step import jit_train_step, make_train_step
 
 FEATURE_SEED = 0  # the built-in System-2 projection is fixed, so checkpoints stay portable
-
-
-
-
 
 
 @dataclasses.dataclass(frozen=True)
@@ -47,8 +46,6 @@ class TrainResult:
     final_loss: float
 
 
-
-
 def feature_source_for(config: TrainConfig) -> FeatureSource:
     return make_feature_source(
         config.data.feature_source, config.data.num_context_tokens, config.model.context_dim,
@@ -56,20 +53,29 @@ def feature_source_for(config: TrainConfig) -> FeatureSource:
     )
 
 
-def build_dataset(config: TrainConfig, run_dir: str, stats: NormStats | None = None) -> ChunkDataset:
+def build_dataset(config: TrainConfig, run_dir: str, stats: NormStats | None = None,
+                  action_stats: NormStats | None = None) -> ChunkDataset:
+    """`stats` normalises states (and task-space actions), `action_stats` joint-space actions."""
     root = resolve_data_root(config.data, run_dir, seed=config.seed)
-    return ChunkDataset.from_config(config.data, root, feature_source_for(config), stats)
+    if not config.data.joint_space:
+        action_stats = None  # task-space actions are future states: they share `stats`
+    return ChunkDataset.from_config(config.data, root, feature_source_for(config), stats,
+                                    action_stats)
 
 
-def make_assets(config: TrainConfig, stats: NormStats, num_params: int) -> dict[str, Any]:
+def make_assets(config: TrainConfig, dataset: ChunkDataset, num_params: int,
+                init_record: dict[str, Any] | None = None) -> dict[str, Any]:
     features = feature_source_for(config)
     return {
         "config": to_dict(config),
         "action_layout": config.data.action_layout,
-        "norm_stats": stats.to_json_dict(),
+        "norm_stats": dataset.state_stats.to_json_dict(),
+        "action_norm_stats": dataset.action_stats.to_json_dict(),
         "feature_source": {"name": features.name, "num_tokens": features.num_tokens,
                            "feature_dim": features.feature_dim, "seed": FEATURE_SEED},
         "num_params": num_params,
+        # Where the weights started (None: from scratch) and which params were re-initialised.
+        "init": init_record,
     }
 
 
@@ -82,16 +88,22 @@ def train(config: TrainConfig, devices: list[jax.Device] | None = None) -> Train
     config.validate()  # before anything is allocated or written
     mesh = sharding.make_mesh(config.mesh, devices)
     sharding.check_batch_divisible(config.data.batch_size, mesh)
+    # Checked before the run directory is touched, so a wrong path costs nothing.
+    init_source = (init_from.open_init_source(config)
+                   if config.init_from and not config.resume else None)
     run_dir = prepare_run_dir(config.resolved_run_dir, config.overwrite, config.resume)
     ckpt = checkpoints.Checkpointer(os.path.join(run_dir, "checkpoints"), config.keep_checkpoints)
 
     restored_assets = None
+    init_record = None  # what the assets record about the starting weights
     if config.resume:
         restored_assets = ckpt.restore_assets()
         saved = checkpoints.config_from_assets(restored_assets, ckpt.directory)
         checkpoints.check_model_matches(saved.model, config.model, ckpt.directory)
-    stats = NormStats.from_json_dict(restored_assets["norm_stats"]) if restored_assets else None
-    dataset = build_dataset(config, run_dir, stats)
+        init_record = restored_assets.get("init")
+    state_stats, action_stats = (checkpoints.stats_from_assets(restored_assets, ckpt.directory)
+                                 if restored_assets else (None, None))
+    dataset = build_dataset(config, run_dir, state_stats, action_stats)
     with open(os.path.join(run_dir, "config.json"), "w") as f:
         f.write(to_json(config))
 
@@ -101,9 +113,11 @@ def train(config: TrainConfig, devices: list[jax.Device] | None = None) -> Train
     init_key, train_key = jax.random.split(root_key)
     del root_key
 
+    def init_params(key):
+        return expert.init(key, config.data.chunk_len, config.data.num_context_tokens)
+
     def init_state(key):
-        params = expert.init(key, config.data.chunk_len, config.data.num_context_tokens)
-        return create_train_state(params, optimizer)
+        return create_train_state(init_params(key), optimizer)
 
     abstract_state = jax.eval_shape(init_state, init_key)
     state_shardings = sharding.tree_shardings(mesh, abstract_state)
@@ -113,10 +127,19 @@ def train(config: TrainConfig, devices: list[jax.Device] | None = None) -> Train
             abstract_state, state_shardings,
         )
         state: TrainState = ckpt.restore_train_state(target)
-    else:
+    elif init_source is None:
         state = jax.jit(init_state, out_shardings=state_shardings)(init_key)
+    else:
+        # Fresh params (the same draw as a from-scratch run) supply whatever the source lacks.
+        fresh = jax.jit(init_params, out_shardings=state_shardings.params)(init_key)
+        params, init_record = init_from.initial_params(init_source, config, fresh)
+        state = jax.jit(lambda p: create_train_state(p, optimizer),
+                        out_shardings=state_shardings)(params)
+        print(f"[psi0_jax] init from {init_source.checkpoint_dir} step {init_source.step} "
+              f"({init_source.action_layout}); re-initialised: "
+              f"{', '.join(init_record['reinitialised']) or 'nothing'}")
     num_params = count_params(state.params)
-    assets = make_assets(config, dataset.stats, num_params)
+    assets = make_assets(config, dataset, num_params, init_record)
 
     step_fn = jit_train_step(
         make_train_step(expert, optimizer, config.optim.ema_decay), mesh, abstract_state
@@ -176,3 +199,14 @@ def train(config: TrainConfig, devices: list[jax.Device] | None = None) -> Train
         json.dump({"final_step": config.num_steps, "final_loss": last_loss,
                    "num_params": num_params}, f, indent=2)
     return TrainResult(run_dir, ckpt.directory, writer.path, plot_path, config.num_steps, last_loss)
+
+
+def train_from_cli(default_config: str, prog: str, argv: list[str] | None = None) -> TrainResult:
+    """What every System-1 entry point does: pick a registry config, override fields, train."""
+    config = config_from_cli(TRAIN_CONFIGS, default_config, argv, prog=prog)
+    result = train(config)
+    print(f"[psi0_jax] done: step {result.final_step}, loss {result.final_loss:.4f}")
+    print(f"  checkpoints: {result.checkpoint_dir}")
+    print(f"  metrics:     {result.metrics_path}")
+    print(f"  loss plot:   {result.plot_path}")
+    return result

@@ -62,3 +62,27 @@ def test_cli_overrides_any_field():
 def test_cli_unknown_config_exits_with_hint():
     with pytest.raises(SystemExit, match="did you mean|Did you mean"):
         config_from_cli(TRAIN_CONFIGS, "debug", ["--config", "dmeo"])
+
+
+def test_joint_space_stages_follow_psi0s_recipe():
+    post, fine = get_train_config("posttrain_g1"), get_train_config("finetune_g1")
+    assert (post.data.chunk_len, post.optim.learning_rate, post.optim.schedule) == (16, 1e-4,
+                                                                                     "constant")
+    assert (fine.data.chunk_len, fine.optim.learning_rate, fine.optim.schedule) == (30, 1e-4,
+                                                                                     "cosine")
+    assert (fine.data.batch_size, fine.num_steps, fine.model.dtype) == (128, 40_000, "bfloat16")
+    for config in (post, fine):
+        assert config.data.action_layout == "g1_36" and config.data.source == "lerobot"
+    assert post.init_from == "runs/pretrain_egodex" and fine.init_from == "runs/posttrain_g1"
+    # The debug chain keeps the debug model, so each stage can start from the one before.
+    debug = get_train_config("debug")
+    for name, parent in (("posttrain_debug", "debug"), ("finetune_debug", "posttrain_debug")):
+        config = get_train_config(name)
+        assert config.model == debug.model and config.init_from == f"runs/{parent}"
+
+
+def test_cli_init_from_empty_trains_from_scratch():
+    config = config_from_cli(TRAIN_CONFIGS, "posttrain_g1", ["--init-from", ""])
+    assert config.init_from == "" and config.name == "posttrain_g1"
+    config = config_from_cli(TRAIN_CONFIGS, "posttrain_g1", ["--init-from", "runs/other"])
+    assert config.init_from == "runs/other"
