@@ -32,6 +32,7 @@ import h5py
 import numpy as np
 from jaxtyping import Float
 
+from psi0_jax.data.episodes import EpisodeFormatError
 from psi0_jax.layouts import EGODEX48, FINGERTIPS, HANDS
 
 CAMERA_JOINT = "camera"
@@ -67,14 +68,8 @@ DESCRIPTION2_ATTR = "llm_description2"
 WHICH_DESCRIPTION_ATTR = "which_llm_description"
 
 
-class EgoDexFormatError(ValueError):
+class EgoDexFormatError(EpisodeFormatError):
     """An EgoDex file is unreadable or does not match the format; names file, field, expectation."""
-
-    def __init__(self, path: str, field: str, expected: str):
-        self.path = str(path)
-        self.field = field
-        self.expected = expected
-        super().__init__(f"{self.path}: field {field!r}: expected {expected}")
 
 
 @dataclasses.dataclass(frozen=True, eq=False)  # arrays: compare with np, not ==
