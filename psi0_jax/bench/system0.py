@@ -15,11 +15,11 @@ What is measured (every jitted program is compiled by its first call, timed apar
   because the two tasks do not step their physics equally often. When the substeps differ,
   ours is also run at Playground's control and physics timesteps, so one row pair compares equal
   substeps.
-- ppo: env steps/s of whole PPO updates (rollout, GAE, epochs x minibatches of SGD): ours
-  through `make_update_step`, Playground's env through brax's `ppo.train` (the trainer
-  Playground ships recipes for), with the same worlds, unroll length, minibatches, epochs,
-  network widths and activation, and updates per jitted call (brax: per training epoch). brax's
-  own `training/sps` of each epoch after the first is what counts for it. Neither side
+- ppo (for the same envs): env steps/s of whole PPO updates (rollout, GAE, epochs x minibatches
+  of SGD): ours through `make_update_step`, Playground's env through brax's `ppo.train` (the
+  trainer Playground ships recipes for), with the same worlds, unroll length, minibatches,
+  epochs, network widths and activation, and updates per jitted call (brax: per training epoch).
+  brax's own `training/sps` of each epoch after the first is what counts for it. Neither side
   randomises the model per world. Each auto-reset does what its trainer does by default: ours
   draws a fresh episode for every finished world (one kinematics pass per world per step),
   Playground's wrapper (`full_reset=False`) swaps in a cached first state.
@@ -37,6 +37,11 @@ it only our rows run. How it is loaded, and why:
 - `import mujoco_playground` imports its dm_control suite, whose swimmer needs lxml, which
   neither our env nor the G1 task uses; where lxml is missing a stand-in module that fails on
   first use is registered for the import only (see `_stand_in_lxml`).
+
+On a CPU with few cores, run it pinned to one (`taskset -c 0 python -m ...`): jaxlib's CPU
+Cholesky (MJX's Newton solver) splits batches over the same thread pool it runs on, and with two
+such calls in flight on a two-thread pool both wait forever (seen at 32 worlds, 10 substeps).
+A pool of one thread runs them inline.
 """
 
 from __future__ import annotations
@@ -46,6 +51,7 @@ import contextlib
 import dataclasses
 import functools
 import importlib.util
+import statistics
 import sys
 import time
 import types
@@ -218,8 +224,9 @@ def make_playground_env() -> EnvUnderTest:
 
 
 def _strip_weak_types(tree):
-    # Python scalars in a reset (e.g. a step counter of 0) come out weakly typed and the step
-    # makes them strong; a carry that changes type would compile the rollout twice.
+    # Python scalars in a reset or a step (e.g. a step counter of 0, a reward term of 0.0) come
+    # out weakly typed, others not; a carry whose type changes between calls would compile the
+    # rollout twice. Converting to the same dtype costs nothing once compiled.
     return jax.tree.map(lambda x: jnp.asarray(x, dtype=jnp.asarray(x).dtype), tree)
 
 
@@ -234,7 +241,7 @@ def bench_env_steps(target: EnvUnderTest, num_worlds: int, num_steps: int, repea
         def body(s, k):
             action = jax.random.uniform(k, (num_worlds, target.action_size), minval=-1.0,
                                         maxval=1.0)
-            return step(s, action), None
+            return _strip_weak_types(step(s, action)), None
 
         return jax.lax.scan(body, state, jax.random.split(key, num_steps))[0]
 
@@ -320,8 +327,9 @@ def bench_our_ppo(target: EnvUnderTest, shape: PPOShape, repeats: int,
 
 def bench_playground_ppo(target: EnvUnderTest, shape: PPOShape, repeats: int,
                          seed: int = 0) -> dict[str, Any]:
-    """brax's `ppo.train` on Playground's env: one compiling epoch, then `repeats` timed ones;
-    brax times each epoch itself (`training/sps`)."""
+    """brax's `ppo.train` on Playground's env: one compiling epoch, one warm-up epoch (where a
+    second compilation would show), then `repeats` timed ones; brax times each epoch itself
+    (`training/sps`)."""
     from brax.training.agents.ppo import networks as ppo_networks
     from brax.training.agents.ppo import train as brax_ppo
     from mujoco_playground import wrapper
@@ -330,7 +338,8 @@ def bench_playground_ppo(target: EnvUnderTest, shape: PPOShape, repeats: int,
 
     shape.check()
     ensure_brax_compat()
-    epochs = 1 + repeats
+    skipped = 2  # the compiling epoch and a warm-up, as our side's first call and warm-up
+    epochs = skipped + repeats
     epoch_steps = shape.updates_per_call * shape.env_steps_per_update
     reports: list[tuple[float, dict]] = []
     network_factory = functools.partial(
@@ -350,11 +359,10 @@ def bench_playground_ppo(target: EnvUnderTest, shape: PPOShape, repeats: int,
     rates = [float(m["training/sps"]) for _, m in reports if "training/sps" in m]
     if len(rates) != epochs:
         raise RuntimeError(f"brax reported {len(rates)} training epochs, expected {epochs}")
-    timed = sorted(rates[1:])
-    rate = timed[len(timed) // 2] if len(timed) % 2 else 0.5 * (timed[len(timed) // 2 - 1]
-                                                                + timed[len(timed) // 2])
+    rate = statistics.median(rates[skipped:])
     row = _ppo_row(target, shape, epoch_steps / rates[0], epoch_steps / rate, rate, repeats)
     row["trainer"] = "brax.training.agents.ppo.train"
+    row["epoch_env_steps_per_s"] = rates  # every epoch, the compiling one first
     # Everything in the call (wrapping, init, every epoch), for the record.
     row["train_call_s"] = total_s
     return row
@@ -398,6 +406,7 @@ def summarize(rows: list[dict], equal_impl: str | None) -> dict[str, Any]:
                "ppo_speedup_vs_playground": speedup(rows, "ppo", OURS)}
     if equal_impl is not None:
         summary["env_speedup_vs_playground_equal_substeps"] = speedup(rows, "env_step", equal_impl)
+        summary["ppo_speedup_vs_playground_equal_substeps"] = speedup(rows, "ppo", equal_impl)
     return summary
 
 
@@ -419,7 +428,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
                         help="comma-separated numbers of worlds for the env-step rows")
     parser.add_argument("--steps", type=int, default=100 if on_gpu else 20,
                         help="control steps per timed call")
-    parser.add_argument("--repeats", type=int, default=5 if on_gpu else 2)
+    parser.add_argument("--repeats", type=int, default=3 if on_gpu else 2)
     parser.add_argument("--warmup", type=int, default=1)
     parser.add_argument("--env-config", default="g1_locomotion", help="our env config name")
     parser.add_argument("--playground", choices=("auto", "on", "off"), default="auto",
@@ -479,22 +488,22 @@ def main(argv: list[str] | None = None) -> list[dict]:
             for t in targets:
                 record(bench_env_steps(t, num_worlds, args.steps, args.repeats, args.warmup))
     if "ppo" in parts:
-        ppo_targets = [t for t in targets if t.impl in (OURS, PLAYGROUND)]
         for num_worlds in args.ppo_worlds:
             shape = PPOShape(num_envs=num_worlds, unroll_length=args.ppo_unroll,
                              num_minibatches=args.ppo_minibatches, update_epochs=args.ppo_epochs,
                              updates_per_call=args.ppo_updates_per_call,
                              hidden_sizes=args.ppo_hidden)
             shape.check()
-            for t in ppo_targets:
+            for t in targets:
                 bench = bench_playground_ppo if t.impl == PLAYGROUND else bench_our_ppo
                 record(bench(t, shape, args.ppo_repeats))
 
     summary = summarize(rows, equal_impl)
-    print_table([r for r in rows if r["bench"] == "env_step"], ENV_COLUMNS)
-    if any(r["bench"] == "ppo" for r in rows):
-        print()
-        print_table([r for r in rows if r["bench"] == "ppo"], PPO_COLUMNS)
+    for bench, columns in (("env_step", ENV_COLUMNS), ("ppo", PPO_COLUMNS)):
+        table = [r for r in rows if r["bench"] == bench]
+        if table:
+            print_table(table, columns)
+            print()
     for name, value in summary.items():
         if value is not None:
             print(f"[bench] {name}: {value['at_largest']:.3g}x at {value['largest_common_num_worlds']}"
