@@ -15,8 +15,8 @@ Order: the sample sequence is an endless concatenation of per-epoch permutations
 from (seed, epoch) alone, and step s takes positions s*B .. s*B+B-1 of it. A batch is therefore a
 pure function of (seed, step, batch size): a resumed run at `start_step` sees exactly the
 batches an uninterrupted run would have seen, and batches may straddle an epoch boundary
-instead of dropping the remainder. Batches are global: on several hosts each process would
-take its own rows of `window_indices` (not done here yet).
+instead of dropping the remainder. Batches are global: on several hosts every process computes
+the same global batch and places only the rows its own devices hold (`put_batch`).
 """
 
 from __future__ import annotations
@@ -381,6 +381,24 @@ def _put_unless_stopped(out: queue.Queue, stop: threading.Event, item: Any) -> b
     return False
 
 
+def put_batch(batch: Any, sharding: Any) -> Any:
+    """`jax.device_put(batch, sharding)`, also when `sharding` spans other processes' devices.
+
+    Since a batch is a pure function of (seed, step, batch size), every process already holds
+    the whole global batch; each one hands over just the slices its local devices own. This
+    needs no communication, unlike `device_put`, which on a multi-process sharding first checks
+    with a collective that all processes passed equal values (a collective per batch, and one
+    issued from the prefetch thread while the train step runs its own). Loading only the local
+    rows would save host work, but building a whole batch costs little next to a train step.
+    """
+    if sharding is None or sharding.is_fully_addressable:
+        return jax.device_put(batch, sharding)
+    return jax.tree.map(
+        lambda x: jax.make_array_from_callback(np.shape(x), sharding, lambda index: x[index]),
+        batch,
+    )
+
+
 def _produce(source: Iterator[Any], sharding: Any, out: queue.Queue,
              stop: threading.Event) -> None:
     # A free function holding no reference to the DevicePrefetcher: when the consumer drops
@@ -388,7 +406,7 @@ def _produce(source: Iterator[Any], sharding: Any, out: queue.Queue,
     try:
         for batch in source:
             if stop.is_set() or not _put_unless_stopped(out, stop,
-                                                        jax.device_put(batch, sharding)):
+                                                        put_batch(batch, sharding)):
                 return
         _put_unless_stopped(out, stop, _END)
     except BaseException as error:  # noqa: B036 - handed to the consumer, not swallowed
@@ -428,7 +446,7 @@ class DevicePrefetcher(Iterator[Any]):
             except StopIteration:
                 self._done = True
                 raise
-            return jax.device_put(batch, self._sharding)
+            return put_batch(batch, self._sharding)
         while True:
             try:
                 item = self._queue.get(timeout=0.1)
@@ -471,5 +489,5 @@ class DevicePrefetcher(Iterator[Any]):
 def prefetch_to_device(
     iterator: Iterable[Any], size: int, sharding: Any = None
 ) -> DevicePrefetcher:
-    """Iterator of `jax.device_put(batch, sharding)` results, `size` batches ahead (0: inline)."""
+    """Iterator of `put_batch(batch, sharding)` results, `size` batches ahead (0: inline)."""
     return DevicePrefetcher(iterator, size, sharding)

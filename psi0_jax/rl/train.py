@@ -29,6 +29,7 @@ import jax
 import numpy as np
 from brax.envs.base import Env
 
+from psi0_jax import distributed
 from psi0_jax.cli import config_from_cli
 from psi0_jax.configs.base import ConfigError
 from psi0_jax.configs.rl import RL_CONFIGS, RLConfig
@@ -267,7 +268,15 @@ def train(config: RLConfig, env: Env | None = None) -> RLRunResult:
 
 
 def main(argv: list[str] | None = None) -> None:
+    distributed.initialize_from_env()  # before any other JAX call; a no-op on one process
     config = config_from_cli(RL_CONFIGS, "debug", argv, prog="python -m psi0_jax.rl.train")
+    if jax.process_count() > 1:
+        # The PPO program keeps every world and the learner on one device; several processes
+        # would each run the whole job into the same run directory.
+        raise SystemExit(
+            f"error: System-0 PPO trains in one process, but {jax.process_count()} joined "
+            f"(unset {', '.join(distributed.ENV_VARS)})"
+        )
     try:
         result = train(config)
     except (ConfigError, RunDirExistsError, CheckpointError, NonFiniteError) as error:

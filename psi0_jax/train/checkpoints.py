@@ -18,6 +18,7 @@ import dataclasses
 import os
 from typing import Any
 
+import jax
 import orbax.checkpoint as ocp
 
 from psi0_jax.configs.base import from_dict
@@ -63,6 +64,14 @@ class Checkpointer:
             raise CheckpointError(f"no complete checkpoint in {self.directory}")
         return step
 
+    @staticmethod
+    def _restore(abstract: Any) -> ocp.args.StandardRestore:
+        # Leaves without a sharding take the saved one; where the saving devices do not exist
+        # here (a checkpoint of a multi-process run, evaluated in one process), they land on
+        # this process's first device instead of failing.
+        return ocp.args.StandardRestore(
+            abstract, fallback_sharding=jax.sharding.SingleDeviceSharding(jax.local_devices()[0]))
+
     def restore_assets(self, step: int | None = None) -> dict[str, Any]:
         step = self._step_or_latest(step)
         restored = self._manager.restore(step, args=ocp.args.Composite(assets=ocp.args.JsonRestore()))
@@ -72,14 +81,14 @@ class Checkpointer:
         """Restore onto `abstract_state` (shapes, dtypes and shardings from jax.eval_shape)."""
         step = self._step_or_latest(step)
         restored = self._manager.restore(
-            step, args=ocp.args.Composite(train_state=ocp.args.StandardRestore(abstract_state))
+            step, args=ocp.args.Composite(train_state=self._restore(abstract_state))
         )
         return restored["train_state"]
 
     def restore_params(self, abstract_params: Any, step: int | None = None) -> Any:
         step = self._step_or_latest(step)
         restored = self._manager.restore(
-            step, args=ocp.args.Composite(params=ocp.args.StandardRestore(abstract_params))
+            step, args=ocp.args.Composite(params=self._restore(abstract_params))
         )
         return restored["params"]
 

@@ -11,22 +11,32 @@ import numpy as np
 
 class MetricsWriter:
     """Appends `{"step": n, ...}` records; on resume, records past the resumed step are dropped
-    so the file continues the same curve instead of repeating a stretch of it."""
+    so the file continues the same curve instead of repeating a stretch of it.
 
-    def __init__(self, run_dir: str, resume_step: int | None = None, tensorboard: bool = True):
+    `active=False` (the non-primary processes of a multi-process run) writes nothing: every
+    process sees the same metrics, and one copy is the record.
+    """
+
+    def __init__(self, run_dir: str, resume_step: int | None = None, tensorboard: bool = True,
+                 active: bool = True):
         self.path = os.path.join(run_dir, "metrics.jsonl")
+        self._file = None
+        self._tb = None
+        if not active:
+            return
         if resume_step is not None and os.path.exists(self.path):
             kept = [r for r in read_metrics(self.path) if r["step"] <= resume_step]
             with open(self.path, "w") as f:
                 f.writelines(json.dumps(r) + "\n" for r in kept)
         self._file = open(self.path, "a")
-        self._tb = None
         if tensorboard:
             from tensorboardX import SummaryWriter
 
             self._tb = SummaryWriter(os.path.join(run_dir, "tensorboard"))
 
     def write(self, step: int, metrics: dict[str, Any]) -> None:
+        if self._file is None:
+            return
         record = {"step": int(step), **{k: float(v) for k, v in metrics.items()}}
         self._file.write(json.dumps(record) + "\n")
         self._file.flush()
@@ -36,7 +46,8 @@ class MetricsWriter:
                     self._tb.add_scalar(name, value, step)
 
     def close(self) -> None:
-        self._file.close()
+        if self._file is not None:
+            self._file.close()
         if self._tb is not None:
             self._tb.close()
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import shutil
 
+from psi0_jax import distributed
 from psi0_jax.train.checkpoints import CheckpointError
 
 
@@ -17,7 +18,12 @@ class NonFiniteError(FloatingPointError):
 
 
 def prepare_run_dir(run_dir: str, overwrite: bool, resume: bool) -> str:
-    """Create `run_dir`; an occupied one is replaced only with `overwrite`, reused with `resume`."""
+    """Create `run_dir`; an occupied one is replaced only with `overwrite`, reused with `resume`.
+
+    With several processes every one checks (so a refusal stops them all, not just one), and
+    only after all have looked does the primary wipe and create the folder; the others then
+    create their own only where the disk is not shared.
+    """
     occupied = os.path.isdir(run_dir) and any(os.scandir(run_dir))
     if occupied and not (resume or overwrite):
         raise RunDirExistsError(
@@ -26,7 +32,11 @@ def prepare_run_dir(run_dir: str, overwrite: bool, resume: bool) -> str:
         )
     if resume and not os.path.isdir(os.path.join(run_dir, "checkpoints")):
         raise CheckpointError(f"--resume: no checkpoints folder in {run_dir}")
-    if occupied and overwrite:
-        shutil.rmtree(run_dir)
+    distributed.barrier("prepare_run_dir:checked")
+    if distributed.is_primary():
+        if occupied and overwrite:
+            shutil.rmtree(run_dir)
+        os.makedirs(run_dir, exist_ok=True)
+    distributed.barrier("prepare_run_dir:created")
     os.makedirs(run_dir, exist_ok=True)
     return run_dir
