@@ -4,10 +4,11 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 CONFIG ?=
 ARGS   ?=
+CKPT   ?=
 STAMP  := $(VENV)/.installed-stamp
 config_flag = $(if $(CONFIG),--config $(CONFIG),)
 
-.PHONY: install test test-all demo pretrain posttrain finetune rl eval-rl bench lint clean
+.PHONY: install test test-all demo pretrain posttrain finetune rl eval-rl eval bench lint clean
 
 $(STAMP): pyproject.toml constraints.txt
 	python3 -m venv $(VENV)
@@ -45,6 +46,12 @@ rl: install
 # Evaluate a System-0 run (default runs/rl/<CONFIG>; ARGS="--run-dir DIR" for another).
 eval-rl: install
 	$(PY) -m psi0_jax.eval.system0 $(config_flag) $(ARGS)
+
+# Closed-loop eval of System-1 (+ System-0 with ARGS="--system0 DIR") on a reach task, e.g.
+# make eval CKPT=runs/posttrain_debug ARGS="--task debug --episodes 16".
+eval: install
+	$(if $(CKPT),,$(error CKPT=<System-1 run dir> is required))
+	$(PY) -m psi0_jax.eval.pipeline --system1 $(CKPT) $(ARGS)
 
 bench: install
 	$(PY) -m psi0_jax.bench $(ARGS)

@@ -1,0 +1,207 @@
+"""The three tiers in one jitted closed loop on the reach task.
+
+Per 30 Hz control step, inside one compiled program:
+
+1. System-2: the episode's context tokens. Instructions are strings, which never enter JAX, so
+   the feature source runs once on the host for every instruction the task can draw, into a
+   table [num_instructions, N, C]; the program indexes it by `info["instruction_id"]`.
+2. System-1: the task's g1_36 proprioception, normalised with the checkpoint's state statistics
+   and zero-padded to the model's proprio width, with the context tokens, is the observation.
+   The chunk executor decides whether to sample a new chunk (`ActionExpert.sample`) and which
+   row to send; the row is un-normalised with the action statistics to physical g1_36.
+3. The task step: the 28 upper-body targets go to the PD actuators; the 8 commands go to the
+   lower-body policy (System-0, or the task's scripted stance), whose 15 targets drive legs and
+   waist at 50 Hz inside the step.
+
+`Pipeline.rollout(key, num_episodes, num_steps)` is a `lax.scan` over steps of a step that is
+vmapped over episodes (the task step, and the per-episode System-1 sample). Written as a scan of
+batched steps rather than `vmap` of a per-episode scan, which compiles to the same program, so
+that the step counter is visibly shared by all episodes: the executor's replan `cond` is then a
+real branch and System-1 is not evaluated on steps that do not replan. Each episode draws its
+reset and its sampling noise from its own key, so episode i is the same whatever `num_episodes`.
+No auto-reset: each world plays exactly one episode; success and falls are latched by the task.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool, Float, Int, Key
+
+from psi0_jax.data.normalize import normalize, unnormalize
+from psi0_jax.envs.base import State
+from psi0_jax.envs.tasks.reach import INSTRUCTIONS, LowerBodyPolicy, ReachTask
+from psi0_jax.eval.system1 import LoadedExpert
+from psi0_jax.layouts import G1_36
+from psi0_jax.pipeline.executors import ChunkExecutor
+
+REQUIRED_LAYOUT = G1_36.name  # the task's action vector; System-1 must speak it
+
+
+class PipelineError(ValueError):
+    """The tiers handed to `Pipeline` do not fit together."""
+
+
+def check_system1_fits(system1: LoadedExpert, task: ReachTask) -> None:
+    """Refuse a System-1 whose action layout, statistics or feature widths are not the task's."""
+    layout = system1.layout.name
+    if layout != REQUIRED_LAYOUT:
+        raise PipelineError(
+            f"System-1 checkpoint was trained on action layout {layout!r}; the closed loop "
+            f"drives the G1 in {REQUIRED_LAYOUT!r} (post-train it on joint-space data first)")
+    if task.action_size != system1.layout.dim:
+        raise PipelineError(f"task actions have {task.action_size} dims, System-1's layout "
+                            f"{layout!r} has {system1.layout.dim}")
+    for name, stats in (("state", system1.state_stats), ("action", system1.action_stats)):
+        if stats.dim != G1_36.dim:
+            raise PipelineError(f"System-1 {name} statistics have {stats.dim} dims, "
+                                f"expected {G1_36.dim} ({REQUIRED_LAYOUT})")
+    model = system1.expert.model_config
+    if model.proprio_dim < G1_36.dim or model.action_dim < G1_36.dim:
+        raise PipelineError(f"System-1 model widths (proprio {model.proprio_dim}, action "
+                            f"{model.action_dim}) cannot hold the {G1_36.dim}-dim g1_36 vectors")
+    if system1.features.feature_dim != model.context_dim:
+        raise PipelineError(f"feature source gives {system1.features.feature_dim}-dim tokens, "
+                            f"the model reads {model.context_dim}")
+
+
+def instruction_token_table(system1: LoadedExpert, instructions: tuple[str, ...] = INSTRUCTIONS
+                            ) -> tuple[Float[np.ndarray, "I N C"], Bool[np.ndarray, "I N"]]:
+    """System-2 features of every instruction the task can draw, indexed by instruction id."""
+    tokens, masks = zip(*(system1.features(text) for text in instructions), strict=True)
+    return np.stack(tokens).astype(np.float32), np.stack(masks).astype(bool)
+
+
+class Pipeline:
+    """System-2 features -> System-1 chunks (through `executor`) -> task with System-0 legs.
+
+    `lower_body_policy=None` keeps the task's own (its scripted stance unless it was built with
+    a System-0); otherwise the task is rebuilt around the given policy, sharing its MuJoCo model.
+    """
+
+    def __init__(self, task: ReachTask, system1: LoadedExpert, executor: ChunkExecutor,
+                 lower_body_policy: LowerBodyPolicy | None = None,
+                 num_sample_steps: int | None = None):
+        check_system1_fits(system1, task)
+        executor.validate(system1.chunk_len)
+        if lower_body_policy is not None:
+            task = ReachTask(task.config, lower_body_policy=lower_body_policy,
+                             mj_model=task.mj_model)
+        self.task = task
+        self.system1 = system1
+        self.executor = executor
+        self.num_sample_steps = int(system1.config.flow.num_sample_steps
+                                    if num_sample_steps is None else num_sample_steps)
+        self.context_tokens, self.context_mask = instruction_token_table(system1)
+        self._normalization = system1.config.data.normalization
+        self._jitted_rollout = jax.jit(self._rollout, static_argnames=("num_episodes",
+                                                                        "num_steps"))
+
+    @property
+    def control_dt(self) -> float:
+        return float(self.task.dt)
+
+    # ------------------------------------------------------------------ System-1 observation
+    def observation(self, obs_state: Float[Array, "b 36"], instruction_id: Int[Array, " b"],
+                    context_tokens: Float[Array, "I N C"], context_mask: Bool[Array, "I N"]
+                    ) -> dict[str, Array]:
+        """What `ActionExpert.sample` reads, built inside the program (as `LoadedExpert.observe`
+        does on the host)."""
+        proprio_dim = self.system1.expert.model_config.proprio_dim
+        state = normalize(obs_state, self.system1.state_stats, self._normalization)
+        proprio = jnp.pad(state, ((0, 0), (0, proprio_dim - G1_36.dim)))
+        return {"context_tokens": context_tokens[instruction_id],
+                "context_mask": context_mask[instruction_id], "proprio": proprio}
+
+    def _sample_chunks(self, params: Any, observation: dict[str, Array],
+                       keys: Key[Array, " b"]) -> Float[Array, "b h a"]:
+        """One chunk per episode, each from its own key (batch 1 inside, vmapped)."""
+        expert, horizon, steps = self.system1.expert, self.system1.chunk_len, self.num_sample_steps
+
+        def one(single_obs, key):
+            batched = jax.tree.map(lambda x: x[None], single_obs)
+            return expert.sample(params, batched, key, horizon, steps)[0]
+
+        return jax.vmap(one)(observation, keys)
+
+    def to_physical(self, action_normalised: Float[Array, "b a"]) -> Float[Array, "b 36"]:
+        return unnormalize(action_normalised[:, :G1_36.dim], self.system1.action_stats,
+                           self._normalization)
+
+    # ------------------------------------------------------------------ rollout
+    def _rollout(self, params: Any, context_tokens: Array, context_mask: Array,
+                 key: Key[Array, ""], num_episodes: int, num_steps: int) -> dict[str, Array]:
+        task = self.task
+        episode_keys = jax.random.split(key, num_episodes)
+        reset_keys, policy_keys = jax.vmap(lambda k: tuple(jax.random.split(k)))(episode_keys)
+        start: State = jax.vmap(task.reset)(reset_keys)
+        instruction_id = start.info["instruction_id"]
+        exec_state = self.executor.init(num_episodes, self.system1.chunk_len,
+                                        self.system1.expert.model_config.action_dim)
+        step_task = jax.vmap(task.step)
+
+        def control_step(carry, t):
+            state, exec_state = carry
+            observation = self.observation(state.obs["state"], instruction_id, context_tokens,
+                                           context_mask)
+
+            def sample_fn():
+                # fold_in per step: a replan at step t draws the same noise in every mode.
+                keys = jax.vmap(lambda k: jax.random.fold_in(k, t))(policy_keys)
+                return self._sample_chunks(params, observation, keys)
+
+            action_normalised, exec_state = self.executor.step(exec_state, t, sample_fn)
+            action = self.to_physical(action_normalised)
+            after = step_task(state, action)
+            record = {
+                "states": state.obs["state"],
+                "actions": action,
+                "actions_normalised": action_normalised[:, :G1_36.dim],
+                "success": after.info["success"],
+                "fallen": after.info["fallen"],
+                "distance": after.metrics["distance"],
+                "nonfinite": after.metrics["nonfinite_resets"] > 0,
+                "next_states": after.obs["state"],
+            }
+            return (after, exec_state), record
+
+        steps = jnp.arange(num_steps, dtype=jnp.int32)
+        _, trajectory = jax.lax.scan(control_step, (start, exec_state), steps)
+        # Episode-major, like the demo recorder: [E, T, ...].
+        trajectory = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), trajectory)
+        return {
+            **trajectory,
+            "instruction_id": instruction_id,
+            "hand": start.info["hand"],
+            "target_robot": start.obs["target"],
+            "target_world": start.info["target_world"],
+        }
+
+    def rollout(self, key: Key[Array, ""], num_episodes: int, num_steps: int
+                ) -> dict[str, Array]:
+        """`num_episodes` seeded episodes of `num_steps` control steps, one compiled program
+        (compiled once per (num_episodes, num_steps)). Returns device arrays:
+
+        - states [E, T, 36]: g1_36 proprioception System-1 saw at each step; next_states
+          [E, T, 36] the proprioception after the step;
+        - actions [E, T, 36]: physical g1_36 action sent (rad, then the 8 commands);
+          actions_normalised [E, T, 36]: the executor's row before un-normalising;
+        - success, fallen, nonfinite [E, T] (bool; success and fallen latched by the task),
+          distance [E, T]: fingertip-to-target distance after each step (m);
+        - instruction_id, hand [E] (int32); target_robot, target_world [E, 3].
+        """
+        if num_episodes < 1 or num_steps < 1:
+            raise ValueError(f"num_episodes ({num_episodes}) and num_steps ({num_steps}) must "
+                             "be >= 1")
+        if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
+            key = jax.random.key_data(key)  # the task carries raw uint32 keys in its info
+        return self._jitted_rollout(self.system1.params, self.context_tokens, self.context_mask,
+                                    key, num_episodes=int(num_episodes),
+                                    num_steps=int(num_steps))
+
+    def instructions_of(self, instruction_ids: Any) -> list[str]:
+        return [self.task.instruction(i) for i in np.asarray(instruction_ids)]
+

@@ -1,0 +1,260 @@
+"""The closed loop end to end on CPU: expert demos on the debug reach task -> LeRobot dataset ->
+a tiny g1_36 System-1 post-trained from scratch -> `Pipeline.rollout` -> evaluation metrics;
+and the refusal of a System-1 checkpoint in another action layout.
+
+MJX compiles cost tens of seconds on a CPU, so the fast tests share two compiled programs (the
+demo recorder and one rollout of fixed size, reused by the evaluation test through the same
+`Pipeline`). Evaluating from run directories builds a new pipeline, hence a new compile: slow.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from psi0_jax.configs.registry import get_train_config
+from psi0_jax.configs.tasks import get_task_config
+from psi0_jax.data.lerobot import write_lerobot_dataset
+from psi0_jax.envs.expert import demonstrations_to_episodes, record_demonstrations
+from psi0_jax.envs.tasks.reach import INSTRUCTIONS, ReachTask
+from psi0_jax.eval import pipeline as eval_pipeline
+from psi0_jax.eval.system1 import load_action_expert
+from psi0_jax.layouts import G1_36, G1_UPPER_BODY
+from psi0_jax.pipeline.closed_loop import Pipeline, PipelineError
+from psi0_jax.pipeline.executors import ChunkExecutor, SynchronousExecutor
+from psi0_jax.train.checkpoints import CheckpointError
+from psi0_jax.train.trainer import train
+
+NUM_EPISODES = 2
+NUM_STEPS = 10
+REPLAN_EVERY = 4
+POSTTRAIN_STEPS = 30  # only to get a g1_36 checkpoint, not a good policy
+
+
+@pytest.fixture(scope="module")
+def task():
+    return ReachTask(get_task_config("debug").task)
+
+
+@pytest.fixture(scope="module")
+def system1_run(task, tmp_path_factory):
+    """A g1_36 System-1 post-trained from scratch on 8 recorded expert episodes."""
+    tmp = tmp_path_factory.mktemp("closed_loop")
+    demos = record_demonstrations(task, 8, 60, jax.random.PRNGKey(0))
+    episodes = demonstrations_to_episodes(demos)
+    assert episodes, "the scripted expert should succeed in some debug episodes"
+    root = write_lerobot_dataset(tmp / "reach_demos", episodes)
+    base = get_train_config("posttrain_debug")
+    config = dataclasses.replace(
+        base, run_dir=str(tmp / "system1"), init_from="", num_steps=POSTTRAIN_STEPS,
+        log_every=POSTTRAIN_STEPS, checkpoint_every=POSTTRAIN_STEPS, tensorboard=False,
+        data=dataclasses.replace(base.data, source="lerobot", path=root))
+    return train(config).run_dir
+
+
+@pytest.fixture(scope="module")
+def egodex_run(tmp_path_factory):
+    """A task-space (egodex48) pretraining checkpoint: what the pipeline must refuse."""
+    tmp = tmp_path_factory.mktemp("egodex")
+    base = get_train_config("debug")
+    config = dataclasses.replace(
+        base, run_dir=str(tmp / "pretrain"), num_steps=5, log_every=5, checkpoint_every=5,
+        tensorboard=False, data=dataclasses.replace(base.data, path=str(tmp / "data")))
+    return train(config).run_dir
+
+
+@pytest.fixture(scope="module")
+def pipeline(task, system1_run):
+    system1 = load_action_expert(system1_run, expected_layout="g1_36")
+    return Pipeline(task, system1, SynchronousExecutor(replan_every=REPLAN_EVERY))
+
+
+@pytest.fixture(scope="module")
+def records(pipeline):
+    return jax.device_get(pipeline.rollout(jax.random.PRNGKey(1), NUM_EPISODES, NUM_STEPS))
+
+
+# ------------------------------------------------------------------------------ executor
+def test_synchronous_executor_replans_every_k_and_plays_rows_in_order():
+    batch, horizon, width, k = 3, 6, 5, 4
+    executor = SynchronousExecutor(replan_every=k)
+    assert isinstance(executor, ChunkExecutor)
+
+    @jax.jit
+    def run(state):
+        def body(carry, t):
+            exec_state, calls = carry
+
+            def sample_fn():
+                # Row r of the chunk sampled at step t is t * 100 + r in every entry.
+                rows = t * 100.0 + jnp.arange(horizon, dtype=jnp.float32)
+                return jnp.broadcast_to(rows[None, :, None], (batch, horizon, width))
+
+            replans = (t % k == 0).astype(jnp.int32)
+            action, exec_state = executor.step(exec_state, t, sample_fn)
+            return (exec_state, calls + replans), action
+
+        return jax.lax.scan(body, (state, 0), jnp.arange(10, dtype=jnp.int32))
+
+    (_, _), actions = run(executor.init(batch, horizon, width))
+    assert actions.shape == (10, batch, width)
+    expected = [(t // k) * k * 100 + t % k for t in range(10)]
+    np.testing.assert_array_equal(np.asarray(actions[:, 0, 0]), expected)
+    np.testing.assert_array_equal(np.asarray(actions[:, :, :]),
+                                  np.broadcast_to(np.asarray(expected, np.float32)[:, None, None],
+                                                  (10, batch, width)))
+
+
+def test_synchronous_executor_rejects_replan_beyond_chunk():
+    with pytest.raises(ValueError, match="replan_every=9"):
+        SynchronousExecutor(replan_every=9).validate(8)
+    with pytest.raises(ValueError, match="replan_every=0"):
+        SynchronousExecutor(replan_every=0).validate(8)
+
+
+# ------------------------------------------------------------------------------ closed loop
+def test_rollout_shapes_and_finite(records, pipeline):
+    e, t, d = NUM_EPISODES, NUM_STEPS, G1_36.dim
+    for name in ("states", "next_states", "actions", "actions_normalised"):
+        assert records[name].shape == (e, t, d), name
+        assert np.isfinite(records[name]).all(), name
+    for name in ("success", "fallen", "nonfinite"):
+        assert records[name].shape == (e, t) and records[name].dtype == bool, name
+    assert records["distance"].shape == (e, t) and np.isfinite(records["distance"]).all()
+    assert records["instruction_id"].shape == (e,) and records["hand"].shape == (e,)
+    assert records["target_world"].shape == (e, 3) and records["target_robot"].shape == (e, 3)
+    assert ((0 <= records["instruction_id"]) & (records["instruction_id"] < len(INSTRUCTIONS))
+            ).all()
+    assert not records["nonfinite"].any()
+    # The task's proprio at step t+1 is what the loop observed at t+1.
+    np.testing.assert_allclose(records["next_states"][:, :-1], records["states"][:, 1:])
+
+
+def test_rollout_actions_are_unnormalised_chunk_rows(records, pipeline):
+    """The physical action is the executor's row through the checkpoint's action statistics."""
+    physical = np.asarray(pipeline.to_physical(jnp.asarray(records["actions_normalised"]
+                                                           .reshape(-1, G1_36.dim))))
+    np.testing.assert_allclose(records["actions"].reshape(-1, G1_36.dim), physical,
+                               rtol=1e-5, atol=1e-5)
+
+
+def test_rollout_is_seeded_and_compiled_once(pipeline, records):
+    again = jax.device_get(pipeline.rollout(jax.random.PRNGKey(1), NUM_EPISODES, NUM_STEPS))
+    np.testing.assert_array_equal(again["actions"], records["actions"])
+    assert pipeline._jitted_rollout._cache_size() == 1
+    other = jax.device_get(pipeline.rollout(jax.random.PRNGKey(2), NUM_EPISODES, NUM_STEPS))
+    assert not np.allclose(other["actions"], records["actions"])
+
+
+def test_observation_matches_host_observe(pipeline, records):
+    """The in-program observation equals `LoadedExpert.observe` on the host."""
+    system1 = pipeline.system1
+    states = records["states"][:, 0]
+    ids = records["instruction_id"]
+    host = system1.observe([INSTRUCTIONS[i] for i in ids], states)
+    device = pipeline.observation(jnp.asarray(states), jnp.asarray(ids),
+                                  jnp.asarray(pipeline.context_tokens),
+                                  jnp.asarray(pipeline.context_mask))
+    for name in ("context_tokens", "context_mask", "proprio"):
+        np.testing.assert_allclose(np.asarray(device[name]), np.asarray(host[name]), atol=1e-5)
+
+
+# ------------------------------------------------------------------------------ refusals
+def test_egodex_checkpoint_is_refused(egodex_run, task, tmp_path):
+    with pytest.raises(CheckpointError, match="egodex48"):
+        load_action_expert(egodex_run, expected_layout="g1_36")
+    # The evaluation refuses it before building or compiling anything.
+    with pytest.raises(CheckpointError, match="'egodex48'.*'g1_36'"):
+        eval_pipeline.evaluate_pipeline(egodex_run, None, "debug", 2, 0, str(tmp_path / "out"))
+    assert not (tmp_path / "out").exists()
+    with pytest.raises(SystemExit, match="egodex48"):
+        eval_pipeline.main(["--system1", egodex_run, "--episodes", "2"])
+    # A System-1 loaded without the layout check is refused by the pipeline itself.
+    loaded = load_action_expert(egodex_run)
+    with pytest.raises(PipelineError, match="'egodex48'"):
+        Pipeline(task, loaded, SynchronousExecutor(replan_every=2))
+
+
+def test_pipeline_refuses_replan_longer_than_chunk(pipeline):
+    with pytest.raises(ValueError, match="replan_every"):
+        Pipeline(pipeline.task, pipeline.system1,
+                 SynchronousExecutor(replan_every=pipeline.system1.chunk_len + 1))
+
+
+# ------------------------------------------------------------------------------ evaluation
+def test_wilson_interval_by_hand():
+    lo, hi = eval_pipeline.wilson_interval(8, 10)
+    # p = 0.8, n = 10, z = 1.96: centre (0.8 + 0.19207) / 1.38415, half-width
+    # 1.96 * sqrt(0.016 + 0.0096040) / 1.38415.
+    assert lo == pytest.approx(0.4902, abs=1e-3) and hi == pytest.approx(0.9433, abs=1e-3)
+    assert eval_pipeline.wilson_interval(0, 5)[0] == 0.0 < eval_pipeline.wilson_interval(0, 5)[1]
+    assert eval_pipeline.wilson_interval(5, 5)[1] == pytest.approx(1.0)
+    assert eval_pipeline.wilson_interval(0, 0) == (0.0, 1.0)
+
+
+def test_metrics_on_handmade_records():
+    e, t, dt = 4, 8, 0.1
+    actions = np.zeros((e, t, G1_36.dim))
+    # Episode 0's first upper-body target follows t^3 (rad at t steps): third difference 6.
+    actions[0, :, G1_UPPER_BODY.start] = np.arange(t) ** 3
+    success = np.zeros((e, t), bool)
+    success[0, 3:] = True  # first holds at step index 3 -> 0.4 s
+    success[1, 5:] = True  # 0.6 s
+    success[2, 6:] = True  # but diverged: a failure
+    nonfinite = np.zeros((e, t), bool)
+    nonfinite[2, 2] = True
+    fallen = np.zeros((e, t), bool)
+    fallen[3, 4:] = True
+    records = {"success": success, "fallen": fallen, "nonfinite": nonfinite,
+               "distance": np.full((e, t), 0.2), "actions": actions,
+               "next_states": np.zeros((e, t, G1_36.dim)), "hand": np.array([0, 1, 0, 1])}
+    m = eval_pipeline.summarize_rollout(records, dt)
+    assert m["successes"] == 2 and m["success_rate"] == 0.5
+    assert m["success_ci95"] == pytest.approx(list(eval_pipeline.wilson_interval(2, 4)))
+    assert m["time_to_success_s"] == pytest.approx(0.5)  # median of 0.4 and 0.6
+    assert m["fall_rate"] == 0.25 and m["nonfinite_reset_rate"] == 0.25
+    upper = len(range(*G1_UPPER_BODY.indices(G1_36.dim)))
+    expected_jerk = 6.0 * (t - 3) / (e * (t - 3) * upper) / dt ** 3
+    assert m["action_jerk"] == pytest.approx(expected_jerk)
+    assert m["success_rate_by_hand"] == {"left": 0.5, "right": 0.5}
+    assert m["command_tracking_error"]["torso_roll"] == 0.0
+
+
+def test_evaluate_writes_metrics_plot_and_summary(pipeline, records, tmp_path, capsys):
+    info = eval_pipeline.RunInfo(task="debug", system1="system1", system1_step=POSTTRAIN_STEPS,
+                                 system0=eval_pipeline.STANCE_NOTE, system0_step=None,
+                                 replan_every=REPLAN_EVERY, chunk_len=pipeline.system1.chunk_len,
+                                 num_sample_steps=pipeline.num_sample_steps)
+    # Same sizes as the `records` fixture: the compiled rollout is reused.
+    metrics = eval_pipeline.evaluate(pipeline, info, NUM_EPISODES, seed=1,
+                                     out_dir=str(tmp_path), num_steps=NUM_STEPS)
+    assert pipeline._jitted_rollout._cache_size() == 1
+    saved = json.loads((tmp_path / "metrics.json").read_text())
+    for key in ("success_rate", "success_ci95", "time_to_success_s", "fall_rate",
+                "action_jerk", "command_tracking_error", "final_distance_m"):
+        assert key in saved, key
+    assert saved["num_episodes"] == NUM_EPISODES and saved["num_steps"] == NUM_STEPS
+    assert 0.0 <= saved["success_ci95"][0] <= saved["success_rate"] <= saved["success_ci95"][1]
+    assert math.isfinite(saved["action_jerk"])
+    assert metrics["final_distance_m"] == pytest.approx(float(records["distance"][:, -1].mean()))
+    assert (tmp_path / "pipeline.png").stat().st_size > 0
+    summary = (tmp_path / "summary.txt").read_text()
+    assert "scripted stance" in summary and "Wilson" in summary
+    assert len(summary.splitlines()) <= 20  # one screen
+    assert "success" in capsys.readouterr().out
+
+
+@pytest.mark.slow
+def test_evaluate_pipeline_from_run_dirs_and_cli(system1_run, tmp_path):
+    out = tmp_path / "eval"
+    eval_pipeline.main(["--system1", system1_run, "--episodes", "2", "--steps", "6",
+                        "--replan-every", "3", "--out-dir", str(out)])
+    saved = json.loads((out / "metrics.json").read_text())
+    assert saved["num_episodes"] == 2 and saved["run"]["replan_every"] == 3
+    assert saved["run"]["system0_step"] is None
