@@ -709,8 +709,9 @@ def test_column_to_numpy_refuses_null_rows():
         column_to_numpy(FakeColumn([[1.0], None]))
 
 
-def test_column_to_numpy_with_real_datasets_if_installed():
-    datasets = pytest.importorskip("datasets")
+def test_column_to_numpy_with_real_datasets():
+    import datasets  # a dev dependency: the library whose Column objects changed the API
+
     values = np.random.default_rng(2).normal(size=(5, 36)).astype(np.float32)
     ds = datasets.Dataset.from_dict({"action": values.tolist()})
     np.testing.assert_array_equal(column_to_numpy(ds["action"]), values)
