@@ -106,17 +106,11 @@ class G1LocomotionEnv(MjxEnv):
         m = mj_model
         qpos0 = default_qpos(m, config.robot)
         self._qpos0 = qpos0
-        self._root_qpos = int(c.joint_indices(m, [c.ROOT_JOINT], "qpos")[0])
-        self._root_qvel = int(c.joint_indices(m, [c.ROOT_JOINT], "qvel")[0])
-        self._lower_qpos = c.joint_indices(m, c.LOWER_BODY_JOINTS, "qpos")
-        self._lower_qvel = c.joint_indices(m, c.LOWER_BODY_JOINTS, "qvel")
-        self._lower_act = c.joint_indices(m, c.LOWER_BODY_JOINTS, "actuator")
-        self._upper_qpos = c.joint_indices(m, c.UPPER_BODY_JOINTS_G1_36, "qpos")
-        self._upper_act = c.joint_indices(m, c.UPPER_BODY_JOINTS_G1_36, "actuator")
+        self._addr = c.g1_addresses(m)
         hinge_dofs = c.joint_indices(m, c.ALL_ACTUATED_JOINTS, "qvel")
         self._hinge_dofs = hinge_dofs
-        self._default_lower = qpos0[self._lower_qpos]
-        self._default_upper = qpos0[self._upper_qpos]
+        self._default_lower = qpos0[self._addr.lower_qpos]
+        self._default_upper = qpos0[self._addr.upper_qpos]
         lower_range = m.jnt_range[c.joint_ids(m, c.LOWER_BODY_JOINTS)]
         upper_range = m.jnt_range[c.joint_ids(m, c.UPPER_BODY_JOINTS_G1_36)]
         self._lower_range = lower_range.astype(np.float32)
@@ -137,8 +131,8 @@ class G1LocomotionEnv(MjxEnv):
         self._foot_stance_z = data.site_xpos[self._foot_sites, 2].copy()
         self._weight = float(m.body_mass.sum()) * _GRAVITY
         self._nominal_mass = float(m.body_mass.sum())
-        self._nominal_kp = m.actuator_gainprm[self._lower_act, 0].copy()
-        self._nominal_kd = -m.actuator_biasprm[self._lower_act, 2].copy()
+        self._nominal_kp = m.actuator_gainprm[self._addr.lower_act, 0].copy()
+        self._nominal_kd = -m.actuator_biasprm[self._addr.lower_act, 2].copy()
         floor = c.geom_ids(m, [c.FLOOR_GEOM])[0]
         self._floor_pairs = np.flatnonzero((m.pair_geom1 == floor) | (m.pair_geom2 == floor))
         self._nominal_friction = float(m.pair_friction[self._floor_pairs[0], 0])
@@ -237,7 +231,7 @@ class G1LocomotionEnv(MjxEnv):
     def _ctrl(self, lower_target: Float[Array, "15"], upper_target: Float[Array, "28"]
               ) -> Float[Array, " nu"]:
         ctrl = jnp.zeros(self.mj_model.nu)
-        return ctrl.at[self._lower_act].set(lower_target).at[self._upper_act].set(upper_target)
+        return ctrl.at[self._addr.lower_act].set(lower_target).at[self._addr.upper_act].set(upper_target)
 
     # ---------------------------------------------------------------- episodes
     def _new_episode(self, rng: Key[Array, ""]) -> tuple[mjx.Data, dict]:
@@ -254,13 +248,13 @@ class G1LocomotionEnv(MjxEnv):
                                                        maxval=math.pi), 0.0)
         qpos = jnp.asarray(self._qpos0, dtype=jnp.float32)
         quat = jnp.array([jnp.cos(yaw / 2), 0.0, 0.0, jnp.sin(yaw / 2)])
-        qpos = qpos.at[self._root_qpos + 3:self._root_qpos + 7].set(quat)
+        qpos = qpos.at[self._addr.root_qpos + 3:self._addr.root_qpos + 7].set(quat)
         lower = self._default_lower + jax.random.uniform(
             k_joint, (self.action_size,), minval=-r.init_joint_noise, maxval=r.init_joint_noise)
         lower = jnp.clip(lower, self._lower_range[:, 0], self._lower_range[:, 1])
         upper_params = self._sample_upper_body(k_upper)
         upper = self._upper_body_target(upper_params, jnp.zeros(()))
-        qpos = qpos.at[self._lower_qpos].set(lower).at[self._upper_qpos].set(upper)
+        qpos = qpos.at[self._addr.lower_qpos].set(lower).at[self._addr.upper_qpos].set(upper)
         data = mjx.make_data(self.sys)
         data = data.replace(qpos=qpos, qvel=jnp.zeros(self.mj_model.nv),
                             ctrl=self._ctrl(jnp.asarray(self._default_lower, jnp.float32), upper))
@@ -308,7 +302,7 @@ class G1LocomotionEnv(MjxEnv):
         push_now = (info["push_countdown"] <= 0) & (cfg.randomization.push_velocity > 0)
         kick = jax.random.uniform(k_push, (2,), minval=-1.0, maxval=1.0)
         kick = kick * cfg.randomization.push_velocity * push_now
-        data = data.replace(qvel=data.qvel.at[self._root_qvel:self._root_qvel + 2].add(kick))
+        data = data.replace(qvel=data.qvel.at[self._addr.root_qvel:self._addr.root_qvel + 2].add(kick))
         countdown = jnp.where(push_now, self._sample_push_countdown(k_interval),
                               info["push_countdown"] - 1)
 
@@ -321,11 +315,11 @@ class G1LocomotionEnv(MjxEnv):
         yaw = _yaw_of(pelvis_rot)
         heading_rot = _rotation_z(yaw)
         qvel = data.qvel
-        velocity_world = qvel[self._root_qvel:self._root_qvel + 3]
-        angular_body = qvel[self._root_qvel + 3:self._root_qvel + 6]
+        velocity_world = qvel[self._addr.root_qvel:self._addr.root_qvel + 3]
+        angular_body = qvel[self._addr.root_qvel + 3:self._addr.root_qvel + 6]
         velocity_heading = heading_rot.T @ velocity_world
         yaw_rate = (pelvis_rot @ angular_body)[2]
-        height = data.qpos[self._root_qpos + 2]
+        height = data.qpos[self._addr.root_qpos + 2]
         torso_rpy = _roll_pitch_yaw(heading_rot.T @ data.xmat[self._torso])
         contact, _ = self._foot_contacts(data)
         air_time, first_contact, touchdown_air = rw.update_air_time(
@@ -352,9 +346,9 @@ class G1LocomotionEnv(MjxEnv):
                                               rc.air_time_threshold, moving.astype(jnp.float32)),
             "feet_clearance": rw.feet_clearance(foot_height, foot_speed, rc.clearance_target),
             "upright": rw.upright(gravity),
-            "torque": rw.torque(data.actuator_force[self._lower_act]),
+            "torque": rw.torque(data.actuator_force[self._addr.lower_act]),
             "action_rate": rw.action_rate(action, info["last_action"]),
-            "joint_limit": rw.joint_limit(data.qpos[self._lower_qpos], self._lower_range[:, 0],
+            "joint_limit": rw.joint_limit(data.qpos[self._addr.lower_qpos], self._lower_range[:, 0],
                                           self._lower_range[:, 1], rc.soft_limit_factor),
             "termination": rw.termination(fell),
         }
@@ -432,27 +426,27 @@ class G1LocomotionEnv(MjxEnv):
         qvel = data.qvel
         frame = jnp.concatenate([
             -pelvis_rot[2],
-            qvel[self._root_qvel + 3:self._root_qvel + 6],
-            data.qpos[self._lower_qpos] - self._default_lower,
-            qvel[self._lower_qvel],
+            qvel[self._addr.root_qvel + 3:self._addr.root_qvel + 6],
+            data.qpos[self._addr.lower_qpos] - self._default_lower,
+            qvel[self._addr.lower_qvel],
             info["last_action"],
             command_obs,
-            data.qpos[self._upper_qpos] - self._default_upper,
+            data.qpos[self._addr.upper_qpos] - self._default_upper,
         ])
         frame = jnp.nan_to_num(frame)
         noise = jax.random.uniform(rng, frame.shape, minval=-1.0, maxval=1.0) * self._obs_noise
         contact, force = self._foot_contacts(data)
         sys = self.sys
         extras = jnp.concatenate([
-            pelvis_rot.T @ qvel[self._root_qvel:self._root_qvel + 3],
-            data.qpos[self._root_qpos + 2:self._root_qpos + 3],
+            pelvis_rot.T @ qvel[self._addr.root_qvel:self._addr.root_qvel + 3],
+            data.qpos[self._addr.root_qpos + 2:self._addr.root_qpos + 3],
             contact,
             force / self._weight,
             data.site_xpos[self._foot_sites, 2] - self._foot_stance_z,
             sys.pair_friction[self._floor_pairs[0], 0:1] / self._nominal_friction,
             jnp.sum(sys.body_mass, keepdims=True) / self._nominal_mass,
-            jnp.mean(sys.actuator_gainprm[self._lower_act, 0] / self._nominal_kp, keepdims=True),
-            jnp.mean(-sys.actuator_biasprm[self._lower_act, 2] / self._nominal_kd, keepdims=True),
+            jnp.mean(sys.actuator_gainprm[self._addr.lower_act, 0] / self._nominal_kp, keepdims=True),
+            jnp.mean(-sys.actuator_biasprm[self._addr.lower_act, 2] / self._nominal_kd, keepdims=True),
         ])
         privileged = jnp.nan_to_num(jnp.concatenate([frame, extras]))
         return frame + noise, privileged

@@ -7,6 +7,7 @@ holds a magic index and a reordered XML cannot silently scramble an action.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 
 import mujoco
@@ -152,3 +153,28 @@ def joint_indices(mj_model: mujoco.MjModel, names: Sequence[str], kind: str = "q
             raise KeyError(f"no actuator drives joint(s) {missing}")
         return np.asarray([by_joint[int(j)] for j in ids], dtype=np.int32)
     raise ValueError(f"kind must be 'qpos', 'qvel' or 'actuator', got {kind!r}")
+
+
+@dataclasses.dataclass(frozen=True)
+class G1Addresses:
+    """The qpos / qvel / actuator addresses every G1 task slices with, resolved once by name."""
+
+    root_qpos: int  # first qpos entry of the free root joint (position, then quaternion)
+    root_qvel: int  # first qvel entry of the free root joint (linear, then angular velocity)
+    lower_qpos: np.ndarray  # [15] legs + waist, in LOWER_BODY_JOINTS order
+    lower_qvel: np.ndarray  # [15]
+    lower_act: np.ndarray  # [15] actuators driving them
+    upper_qpos: np.ndarray  # [28] hands then arms, in g1_36 order
+    upper_act: np.ndarray  # [28]
+
+
+def g1_addresses(mj_model: mujoco.MjModel) -> G1Addresses:
+    return G1Addresses(
+        root_qpos=int(joint_indices(mj_model, [ROOT_JOINT], "qpos")[0]),
+        root_qvel=int(joint_indices(mj_model, [ROOT_JOINT], "qvel")[0]),
+        lower_qpos=joint_indices(mj_model, LOWER_BODY_JOINTS, "qpos"),
+        lower_qvel=joint_indices(mj_model, LOWER_BODY_JOINTS, "qvel"),
+        lower_act=joint_indices(mj_model, LOWER_BODY_JOINTS, "actuator"),
+        upper_qpos=joint_indices(mj_model, UPPER_BODY_JOINTS_G1_36, "qpos"),
+        upper_act=joint_indices(mj_model, UPPER_BODY_JOINTS_G1_36, "actuator"),
+    )

@@ -155,15 +155,9 @@ class ReachTask(MjxEnv):
         m = mj_model
         qpos0 = default_qpos(m, config.robot)
         self._qpos0 = qpos0.astype(np.float32)
-        self._root_qpos = int(c.joint_indices(m, [c.ROOT_JOINT], "qpos")[0])
-        self._root_qvel = int(c.joint_indices(m, [c.ROOT_JOINT], "qvel")[0])
-        self._lower_qpos = c.joint_indices(m, c.LOWER_BODY_JOINTS, "qpos")
-        self._lower_qvel = c.joint_indices(m, c.LOWER_BODY_JOINTS, "qvel")
-        self._lower_act = c.joint_indices(m, c.LOWER_BODY_JOINTS, "actuator")
-        self._upper_qpos = c.joint_indices(m, c.UPPER_BODY_JOINTS_G1_36, "qpos")
-        self._upper_act = c.joint_indices(m, c.UPPER_BODY_JOINTS_G1_36, "actuator")
-        self.default_lower = self._qpos0[self._lower_qpos]
-        self.default_upper = self._qpos0[self._upper_qpos]
+        self._addr = c.g1_addresses(m)
+        self.default_lower = self._qpos0[self._addr.lower_qpos]
+        self.default_upper = self._qpos0[self._addr.upper_qpos]
         self.upper_range = m.jnt_range[c.joint_ids(m, c.UPPER_BODY_JOINTS_G1_36)].astype(
             np.float32)
         # Per side, the arm joints' addresses: [2, 7] each.
@@ -186,7 +180,7 @@ class ReachTask(MjxEnv):
         self.default_com_offset = (data.subtree_com[self._pelvis, :2]
                                    - data.site_xpos[self._foot_sites, :2].mean(axis=0)
                                    ).astype(np.float32)
-        self.default_height = float(qpos0[self._root_qpos + 2])
+        self.default_height = float(qpos0[self._addr.root_qpos + 2])
         self._ticks = config.physics_steps_per_system0
         self.lower_body_policy = (make_stance_policy(self) if lower_body_policy is None
                                   else lower_body_policy)
@@ -228,7 +222,7 @@ class ReachTask(MjxEnv):
                               ) -> Float[Array, "3"]:
         """The target relative to the pelvis, in its heading frame (x forward, z up)."""
         _, heading = self._heading(data)
-        pelvis = data.qpos[self._root_qpos:self._root_qpos + 3]
+        pelvis = data.qpos[self._addr.root_qpos:self._addr.root_qpos + 3]
         return heading.T @ (target_world - pelvis)
 
     def proprioception(self, data: mjx.Data) -> Float[Array, "36"]:
@@ -236,13 +230,13 @@ class ReachTask(MjxEnv):
         yaw, heading = self._heading(data)
         pelvis_rot = data.xmat[self._pelvis]
         qvel = data.qvel
-        velocity = heading.T @ qvel[self._root_qvel:self._root_qvel + 3]
-        yaw_rate = (pelvis_rot @ qvel[self._root_qvel + 3:self._root_qvel + 6])[2]
+        velocity = heading.T @ qvel[self._addr.root_qvel:self._addr.root_qvel + 3]
+        yaw_rate = (pelvis_rot @ qvel[self._addr.root_qvel + 3:self._addr.root_qvel + 6])[2]
         state = jnp.zeros(G1_36.dim)
-        state = state.at[G1_UPPER_BODY].set(data.qpos[self._upper_qpos])
+        state = state.at[G1_UPPER_BODY].set(data.qpos[self._addr.upper_qpos])
         state = state.at[G1_36.slice("torso_rpy")].set(
             _roll_pitch_yaw(heading.T @ data.xmat[self._torso]))
-        state = state.at[G1_36.slice("base_height")].set(data.qpos[self._root_qpos + 2])
+        state = state.at[G1_36.slice("base_height")].set(data.qpos[self._addr.root_qpos + 2])
         state = state.at[G1_36.slice("base_velocity")].set(
             jnp.stack([velocity[0], velocity[1], yaw_rate]))
         state = state.at[G1_36.slice("target_yaw")].set(yaw)
@@ -257,12 +251,12 @@ class ReachTask(MjxEnv):
         qvel = data.qvel
         frame = jnp.concatenate([
             -pelvis_rot[2],
-            qvel[self._root_qvel + 3:self._root_qvel + 6],
-            data.qpos[self._lower_qpos] - self.default_lower,
-            qvel[self._lower_qvel],
+            qvel[self._addr.root_qvel + 3:self._addr.root_qvel + 6],
+            data.qpos[self._addr.lower_qpos] - self.default_lower,
+            qvel[self._addr.lower_qvel],
             last_action,
             command.at[COMMANDS.slice("target_yaw")].set(heading_error),
-            data.qpos[self._upper_qpos] - self.default_upper,
+            data.qpos[self._addr.upper_qpos] - self.default_upper,
         ])
         return jnp.nan_to_num(frame)
 
@@ -273,7 +267,7 @@ class ReachTask(MjxEnv):
         _, heading = self._heading(data)
         feet = jnp.mean(data.site_xpos[self._foot_sites], axis=0)
         com = heading.T @ (data.subtree_com[self._pelvis] - feet)
-        velocity = heading.T @ data.qvel[self._root_qvel:self._root_qvel + 3]
+        velocity = heading.T @ data.qvel[self._addr.root_qvel:self._addr.root_qvel + 3]
         return {"state": history,
                 "com_offset": jnp.nan_to_num(com[:2] - self.default_com_offset),
                 "com_velocity": jnp.nan_to_num(velocity[:2])}
@@ -294,11 +288,11 @@ class ReachTask(MjxEnv):
                         jax.random.uniform(k_yaw, (), minval=-math.pi, maxval=math.pi), 0.0)
         qpos = jnp.asarray(self._qpos0)
         quat = jnp.array([jnp.cos(yaw / 2), 0.0, 0.0, jnp.sin(yaw / 2)])
-        qpos = qpos.at[self._root_qpos + 3:self._root_qpos + 7].set(quat)
+        qpos = qpos.at[self._addr.root_qpos + 3:self._addr.root_qpos + 7].set(quat)
         noise = jax.random.uniform(k_arm, qpos.shape, minval=-1.0, maxval=1.0)
         qpos = qpos + cfg.init_arm_noise * noise * self._arm_qpos_noise_mask
-        upper = jnp.clip(qpos[self._upper_qpos], self.upper_range[:, 0], self.upper_range[:, 1])
-        qpos = qpos.at[self._upper_qpos].set(upper)
+        upper = jnp.clip(qpos[self._addr.upper_qpos], self.upper_range[:, 0], self.upper_range[:, 1])
+        qpos = qpos.at[self._addr.upper_qpos].set(upper)
 
         # Target: a point of the box in the heading frame, mirrored to the chosen hand's side.
         lo = jnp.array([cfg.target_forward[0], cfg.target_outward[0], cfg.target_height[0]])
@@ -306,12 +300,12 @@ class ReachTask(MjxEnv):
         local = jax.random.uniform(k_target, (3,), minval=lo, maxval=hi)
         side_sign = jnp.where(hand == 0, 1.0, -1.0)  # left is +y in the heading frame
         local = local.at[1].multiply(side_sign)
-        target_world = qpos[self._root_qpos:self._root_qpos + 3] + _rotation_z(yaw) @ local
+        target_world = qpos[self._addr.root_qpos:self._addr.root_qpos + 3] + _rotation_z(yaw) @ local
 
         data = mjx.make_data(self.sys)
         mocap = data.mocap_pos.at[self._target_mocap].set(target_world)
-        ctrl = jnp.zeros(self.mj_model.nu).at[self._lower_act].set(self.default_lower)
-        ctrl = ctrl.at[self._upper_act].set(upper)
+        ctrl = jnp.zeros(self.mj_model.nu).at[self._addr.lower_act].set(self.default_lower)
+        ctrl = ctrl.at[self._addr.upper_act].set(upper)
         data = data.replace(qpos=qpos, qvel=jnp.zeros(self.mj_model.nv), ctrl=ctrl,
                             mocap_pos=mocap)
         data = mjx.kinematics(self.sys, data)
@@ -387,8 +381,8 @@ class ReachTask(MjxEnv):
             lower_target = jnp.where(tick, new_target, lower_target)
             last_lower = jnp.where(tick, (new_target - self.default_lower) / scale, last_lower)
             history = jnp.where(tick, stacked.reshape(-1), history)
-            ctrl = data.ctrl.at[self._lower_act].set(lower_target)
-            ctrl = ctrl.at[self._upper_act].set(upper_target)
+            ctrl = data.ctrl.at[self._addr.lower_act].set(lower_target)
+            ctrl = ctrl.at[self._addr.upper_act].set(upper_target)
             data = mjx.step(self.sys, data.replace(ctrl=ctrl))
             return (data, lower_target, last_lower, history, counter + 1), None
 
@@ -409,7 +403,7 @@ class ReachTask(MjxEnv):
         healthy = physics_is_healthy(data, cfg.max_joint_velocity)
 
         pelvis_rot = data.xmat[self._pelvis]
-        height = data.qpos[self._root_qpos + 2]
+        height = data.qpos[self._addr.root_qpos + 2]
         tilt = jnp.arccos(jnp.clip(pelvis_rot[2, 2], -1.0, 1.0))
         fallen = info["fallen"] | (height < cfg.fall_height) | (tilt > cfg.fall_tilt)
         distance = self._distance(data, info)
