@@ -101,24 +101,30 @@ def main(argv: list[str] | None = None) -> list[dict]:
     parser.add_argument("--euler-steps", type=int, default=10)
     parser.add_argument("--repeats", type=int, default=20 if on_gpu else 3)
     parser.add_argument("--attention", default="cudnn" if on_gpu else "xla")
+    parser.add_argument("--parts", default="train,sample", help="which of train,sample to run")
     parser.add_argument("--out", default="bench/results")
+    parser.add_argument("--name", default="system1", help="results file stem")
     args = parser.parse_args(argv)
+    parts = {p.strip() for p in args.parts.split(",") if p.strip()}
+    if not parts or not parts <= {"train", "sample"}:
+        parser.error(f"--parts takes train and/or sample, got {args.parts!r}")
 
     model_config = dataclasses.replace(
         get_model_preset(args.preset), attention_impl=args.attention,
         dtype="bfloat16" if on_gpu else "float32",
     )
     print(f"[bench] System-1 on {device_name()}, preset {args.preset}")
-    rows = [
-        bench_train_step(model_config, args.batch_size, args.chunk_len, args.context_tokens,
-                         args.repeats),
-        bench_sampling(model_config, args.chunk_len, args.context_tokens, args.euler_steps,
-                       args.repeats),
-    ]
+    rows = []
+    if "train" in parts:
+        rows.append(bench_train_step(model_config, args.batch_size, args.chunk_len,
+                                     args.context_tokens, args.repeats))
+    if "sample" in parts:
+        rows.append(bench_sampling(model_config, args.chunk_len, args.context_tokens,
+                                   args.euler_steps, args.repeats))
     print_table(rows, ["bench", "preset", "num_params", "batch_size", "compile_s", "step_s",
                        "samples_per_s", "tflops", "mfu", "latency_s", "weights_read_bound_s",
                        "latency_over_bound"])
-    print(f"[bench] wrote {write_results('system1', rows, args.out)}")
+    print(f"[bench] wrote {write_results(args.name, rows, args.out)}")
     return rows
 
 

@@ -88,6 +88,7 @@ class RLConfig:
     overwrite: bool = False  # allow replacing an existing run directory
     resume: bool = False  # continue from the newest checkpoint in run_dir
     updates_per_call: int = 10  # PPO updates per jitted call (Python logs between calls)
+    time_limit_s: float = 0.0  # stop (save, evaluate) after the first chunk past this many wall-clock seconds; 0 = none
     log_every: int = 10  # updates per metrics record (a multiple of updates_per_call)
     checkpoint_every: int = 50  # updates between checkpoints (the last update is always saved)
     keep_checkpoints: int = 3  # newest checkpoints kept on disk
@@ -124,6 +125,8 @@ class RLConfig:
                   f"must be a positive multiple of updates_per_call = {self.updates_per_call}, "
                   f"got {value}")
         check(self.keep_checkpoints >= 1, "keep_checkpoints", "must be >= 1")
+        check(math.isfinite(self.time_limit_s) and self.time_limit_s >= 0, "time_limit_s",
+              f"must be >= 0 seconds (0 = no limit), got {self.time_limit_s}")
         check(not (self.overwrite and self.resume), "resume",
               "resume and overwrite exclude each other")
 

@@ -54,7 +54,7 @@ class RLRunResult:
     run_dir: str
     checkpoint_dir: str
     metrics_path: str
-    plot_path: str
+    plot_path: str | None  # None where matplotlib is not installed
     final_update: int
     final_return: float  # mean return of the episodes that finished in the last log window
     eval_path: str | None  # eval.json, when evaluation ran
@@ -124,10 +124,13 @@ def summarize_window(records: list[dict[str, np.ndarray]]) -> dict[str, float]:
     return summary
 
 
-def plot_reward_curve(metrics_path: str, out_path: str) -> str:
+def plot_reward_curve(metrics_path: str, out_path: str) -> str | None:
     """Mean episode return against env steps and against wall-clock seconds, side by side."""
-    import matplotlib
-
+    try:
+        import matplotlib
+    except ImportError:  # a bare accelerator image: metrics.jsonl holds the same curve
+        print("[psi0_jax.rl] matplotlib missing: no reward_curve.png", flush=True)
+        return None
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
@@ -229,7 +232,11 @@ def train(config: RLConfig, env: Env | None = None) -> RLRunResult:
                     f"{'none' if last is None else f'update {last}'} in {ckpt.directory}")
             done += length
             window.append(host)
-            if done % config.log_every == 0 or done == cfg.num_updates:
+            # A wall-clock budget ends the run at a chunk boundary, saved and evaluated like a
+            # finished one (and resumable with --resume).
+            out_of_time = (config.time_limit_s > 0
+                           and time.perf_counter() - run_start >= config.time_limit_s)
+            if done % config.log_every == 0 or done == cfg.num_updates or out_of_time:
                 now = time.perf_counter()
                 record = summarize_window(window)
                 updates_in_window = sum(len(r["loss/total"]) for r in window)
@@ -245,8 +252,12 @@ def train(config: RLConfig, env: Env | None = None) -> RLRunResult:
                       f"{record['loss/total']:.4f}  {record['time/env_steps_per_second']:,.0f} "
                       "steps/s", flush=True)
                 window = []
-            if done % config.checkpoint_every == 0 or done == cfg.num_updates:
+            if done % config.checkpoint_every == 0 or done == cfg.num_updates or out_of_time:
                 save(done, state)
+            if out_of_time:
+                print(f"[psi0_jax.rl] time limit {config.time_limit_s:g} s reached at update "
+                      f"{done}/{cfg.num_updates}; resume with --resume", flush=True)
+                break
             if not window:  # a record was just written: keep save time out of the next one
                 window_start = time.perf_counter()
     finally:
@@ -255,7 +266,9 @@ def train(config: RLConfig, env: Env | None = None) -> RLRunResult:
 
     plot_path = plot_reward_curve(writer.path, os.path.join(run_dir, "reward_curve.png"))
     with open(os.path.join(run_dir, "summary.json"), "w") as f:
-        json.dump({"final_update": done, "env_steps": done * cfg.env_steps_per_update,
+        json.dump({"final_update": done, "num_updates": cfg.num_updates,
+                   "env_steps": done * cfg.env_steps_per_update,
+                   "wall_seconds": _last_wall_seconds(writer.path),
                    "final_return": None if math.isnan(last_return) else last_return}, f, indent=2)
 
     eval_path = video_path = None

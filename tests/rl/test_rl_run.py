@@ -18,6 +18,7 @@ from psi0_jax.configs.base import ConfigError, from_dict, to_dict
 from psi0_jax.configs.ppo import PPO_CONFIGS
 from psi0_jax.configs.rl import RL_CONFIGS, EvalConfig, RLConfig, get_rl_config
 from psi0_jax.rl import checkpoint as rl_checkpoint
+from psi0_jax.rl import export as rl_export
 from psi0_jax.rl import ppo
 from psi0_jax.rl import train as rl_train
 from psi0_jax.rl.toy_envs import PointMassReach
@@ -85,6 +86,7 @@ def test_every_registered_rl_config_validates_and_round_trips():
     (lambda c: dataclasses.replace(c, evaluation=EvalConfig(video_width=321)),
      "evaluation.video_width"),
     (lambda c: dataclasses.replace(c, overwrite=True, resume=True), "resume"),
+    (lambda c: dataclasses.replace(c, time_limit_s=float("nan")), "time_limit_s"),
 ])
 def test_config_errors_name_the_field(change, field):
     with pytest.raises(ConfigError, match=f"'{field}'"):
@@ -233,6 +235,41 @@ def test_load_policy_from_the_checkpoint_directory_alone(full_run, tmp_path):
     ckpt.close()
     expected = program.networks.policy(program.policy_params(state), obs, deterministic=True)
     np.testing.assert_allclose(action, np.asarray(expected), rtol=1e-6, atol=1e-6)
+
+
+def test_exported_policy_loads_without_the_train_state(full_run, tmp_path):
+    _, result = full_run
+    out = str(tmp_path / "exported")
+    step_dir = rl_export.export_policy(result.run_dir, out)
+    assert sorted(os.listdir(out)) == [str(NUM_UPDATES)]
+    assert "train_state" not in os.listdir(step_dir)
+    _, exported, assets = rl_checkpoint.restore_policy(out)
+    _, original, _ = rl_checkpoint.restore_policy(result.run_dir)
+    assert assets["checkpoint_step"] == NUM_UPDATES
+    for a, b in zip(jax.tree.leaves(exported), jax.tree.leaves(original), strict=True):
+        np.testing.assert_array_equal(a, b)
+    with pytest.raises(FileExistsError, match="not empty"):
+        rl_export.export_policy(result.run_dir, out)
+    with pytest.raises(rl_checkpoint.CheckpointError, match="step 3"):
+        rl_export.export_policy(result.run_dir, str(tmp_path / "other"), step=3)
+
+
+def test_time_limit_stops_at_a_chunk_boundary_saved_and_resumable(full_run, tmp_path):
+    _, result = full_run
+    run_dir = str(tmp_path / "timed")
+    # Any positive limit is past after the first chunk (it includes compilation).
+    timed = rl_train.train(small_config(run_dir, time_limit_s=1e-6))
+    assert timed.final_update == 2
+    summary = json.load(open(os.path.join(run_dir, "summary.json")))
+    assert summary["final_update"] == 2 and summary["num_updates"] == NUM_UPDATES
+    assert sorted(_records(run_dir)) == [2]
+    ckpt = Checkpointer(os.path.join(run_dir, "checkpoints"), read_only=True)
+    assert ckpt.latest_step() == 2
+    ckpt.close()
+    rl_train.train(small_config(run_dir, resume=True))
+    resumed, uninterrupted = _records(run_dir), _records(result.run_dir)
+    np.testing.assert_allclose(resumed[4]["loss/total"], uninterrupted[4]["loss/total"],
+                               rtol=1e-5)
 
 
 def test_resume_refuses_a_checkpoint_of_another_shape(full_run, tmp_path):
