@@ -88,7 +88,7 @@ class RLConfig:
     overwrite: bool = False  # allow replacing an existing run directory
     resume: bool = False  # continue from the newest checkpoint in run_dir
     updates_per_call: int = 10  # PPO updates per jitted call (Python logs between calls)
-    time_limit_s: float = 0.0  # stop (save, evaluate) after the first chunk past this many wall-clock seconds; 0 = none
+    time_limit_s: float = 0.0  # wall-clock budget: save and evaluate after the chunk past it; 0 = none
     log_every: int = 10  # updates per metrics record (a multiple of updates_per_call)
     checkpoint_every: int = 50  # updates between checkpoints (the last update is always saved)
     keep_checkpoints: int = 3  # newest checkpoints kept on disk

@@ -19,7 +19,7 @@ import tempfile
 import tyro
 
 from psi0_jax.rl.checkpoint import restore_policy
-from psi0_jax.train.checkpoints import CheckpointError, Checkpointer, checkpoint_dir_of
+from psi0_jax.train.checkpoints import Checkpointer, CheckpointError, checkpoint_dir_of
 
 POLICY_ITEMS = ("params", "assets")
 
