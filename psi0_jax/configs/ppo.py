@@ -55,6 +55,8 @@ class PPOConfig:
     activation: str = "tanh"  # hidden activation of both MLPs
     init_log_std: float = 0.0  # log of the policy's initial (pre-tanh) action std
     min_std: float = 1e-3  # floor on the policy std, keeps log-probs finite late in training
+    # --- devices -----------------------------------------------------------------------------
+    num_devices: int = 1  # local devices the worlds are split over (params replicated); 0 = all
     # --- randomness --------------------------------------------------------------------------
     seed: int = 0  # root seed for drivers: `train(jax.random.PRNGKey(config.seed))`
 
@@ -114,6 +116,23 @@ class PPOConfig:
         check(self.min_std > 0, "min_std", f"must be positive, got {self.min_std}")
         check(math.exp(self.init_log_std) > self.min_std, "init_log_std",
               f"initial std exp({self.init_log_std}) must exceed min_std = {self.min_std}")
+        check(isinstance(self.num_devices, int) and self.num_devices >= 0, "num_devices",
+              f"must be an int >= 0 (0 = all local devices), got {self.num_devices!r}")
+        if self.num_devices > 0:  # 0 is checked once the device count is known
+            self.check_device_count(self.num_devices)
+
+    def check_device_count(self, num_devices: int) -> None:
+        """Every device must hold the same number of worlds and the same share of every
+        minibatch, or the replicated learners would diverge."""
+        check(self.num_envs % num_devices == 0, "num_devices",
+              f"num_envs = {self.num_envs} worlds cannot be split over {num_devices} devices; "
+              f"num_envs must be a multiple of {num_devices} (e.g. "
+              f"{-(-self.num_envs // num_devices) * num_devices}), or num_devices a divisor "
+              f"of {self.num_envs}")
+        check(self.minibatch_size % num_devices == 0, "num_devices",
+              f"minibatch_size = num_envs * unroll_length / num_minibatches = "
+              f"{self.minibatch_size} cannot be split over {num_devices} devices; it must be a "
+              f"multiple of {num_devices} (change num_minibatches or unroll_length)")
 
 
 PPO_CONFIGS: Registry[PPOConfig] = Registry("ppo")

@@ -144,7 +144,9 @@ def _with_empty_arrays(stored: Any, abstract: Any) -> Any:
     stored leaves line up with the non-empty leaves of `abstract`, in order."""
     leaves, treedef = jax.tree.flatten(abstract)
     stored_leaves = iter(jax.tree.leaves(stored))
-    full = [jnp.zeros(leaf.shape, leaf.dtype) if leaf.size == 0 else next(stored_leaves)
+    # Placed like the restored leaves, so a sharded train state stays on one mesh.
+    full = [jnp.zeros(leaf.shape, leaf.dtype, device=getattr(leaf, "sharding", None))
+            if leaf.size == 0 else next(stored_leaves)
             for leaf in leaves]
     return treedef.unflatten(full)
 

@@ -23,6 +23,22 @@ Choices worth knowing:
 - Observation statistics are updated with each rollout before the SGD epochs (brax's order);
   old values for GAE are recomputed under the new statistics so the critic's targets and inputs
   agree, while old log-probs stay those of the behaviour policy that actually acted.
+
+Several devices (`PPOConfig.num_devices`): the program runs under `jax.shard_map` over a 1-D mesh
+axis `worlds`. Each device steps its contiguous slice of the worlds (env state, observations and
+rollouts split on their num_envs axis); params, optimiser state, observation statistics and the
+run key are replicated, and every device applies the same update because gradients, statistics
+and metrics are averaged or summed over the axis. The sharded program computes the same numbers
+as the one-device program (up to float summation order), so runs are comparable and resumable
+across device counts:
+
+- randomness that spans worlds is drawn for the whole batch and each device keeps its rows
+  (`_rows_of_global_draw`), so world b's action noise is the same on 1 or N devices;
+- SGD shuffles the whole batch with the one-device permutation and each device takes its
+  equal, contiguous share of every minibatch; this costs one all-gather of the flat training
+  batch per update (observations, actions, advantages; never the physics state), and every
+  device holds that whole batch during SGD.
+With one device (the default) none of this is traced and the program is exactly the one above.
 """
 
 from __future__ import annotations
@@ -38,16 +54,20 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 from brax.envs.base import Env, State
+from brax.envs.wrappers import training as brax_training
 from brax.training.acme import running_statistics
+from jax.sharding import Mesh, NamedSharding, PartitionSpec, SingleDeviceSharding
 from jaxtyping import Array, Float, Int
 
+from psi0_jax.configs.base import ConfigError
 from psi0_jax.configs.ppo import PPOConfig
-from psi0_jax.envs.wrappers import wrap_for_training
+from psi0_jax.envs.wrappers import FreshAutoResetWrapper, wrap_for_training
 from psi0_jax.rl.gae import compute_gae
 from psi0_jax.rl.networks import ActorCritic, ActorCriticParams, Observation, make_actor_critic
 
 Metrics = dict[str, Array]
 RandomizationFn = Callable[..., tuple[Any, Any]]  # (sys, rng=[worlds] keys) -> (sys batch, in_axes)
+WORLD_AXIS = "worlds"  # the device-mesh axis the worlds are split over
 
 # ----------------------------------------------------------------------------------------------
 # State
@@ -120,6 +140,54 @@ class Batch:
 
 
 # ----------------------------------------------------------------------------------------------
+# Reductions over the world axis (axis_name None: plain jnp, i.e. the one-device program)
+# ----------------------------------------------------------------------------------------------
+
+
+def _mean(x: Array, axis_name: str | None) -> Array:
+    """Mean over every element of every shard. Shards are equal-sized, so the mean of the
+    per-shard means is the global mean."""
+    mean = jnp.mean(x)
+    return mean if axis_name is None else jax.lax.pmean(mean, axis_name)
+
+
+def _sum(x: Array, axis_name: str | None) -> Array:
+    total = jnp.sum(x)
+    return total if axis_name is None else jax.lax.psum(total, axis_name)
+
+
+def _var(x: Array, axis_name: str | None) -> Array:
+    if axis_name is None:
+        return jnp.var(x)
+    # Two passes around the global mean: as stable as jnp.var, unlike E[x^2] - E[x]^2.
+    return _mean(jnp.square(x - _mean(x, axis_name)), axis_name)
+
+
+def _local_rows(rows: Array, axis_name: str | None) -> Array:
+    """This shard's contiguous block of a [num_envs, ...] array that every shard holds whole."""
+    if axis_name is None:
+        return rows
+    num_rows = rows.shape[0] // jax.lax.axis_size(axis_name)
+    return jax.lax.dynamic_slice_in_dim(rows, jax.lax.axis_index(axis_name) * num_rows, num_rows)
+
+
+def _rows_of_global_draw(draw: Callable[[Any], Any], rows: Any, axis_name: str | None) -> Any:
+    """`draw(rows)` for a row-wise random function whose key covers the whole batch, such as a
+    Gaussian sample with one key for every world. Per shard, the result is this shard's block
+    of the draw over the batch concatenated across `axis_name`, so a world's noise does not
+    depend on how many devices share the batch. The shard is tiled up to the global row count
+    (a copy at every shard's offset, its own included) and its block is cut back out; the draw
+    then costs O(global rows) on every device, negligible beside an env step or an MLP."""
+    if axis_name is None:
+        return draw(rows)
+    num_shards = jax.lax.axis_size(axis_name)
+    tiled = jax.tree.map(lambda x: jnp.tile(x, (num_shards,) + (1,) * (x.ndim - 1)), rows)
+    num_rows = jax.tree.leaves(rows)[0].shape[0]
+    start = jax.lax.axis_index(axis_name) * num_rows
+    return jax.tree.map(lambda y: jax.lax.dynamic_slice_in_dim(y, start, num_rows), draw(tiled))
+
+
+# ----------------------------------------------------------------------------------------------
 # Losses (pure, each returns (loss, metrics))
 # ----------------------------------------------------------------------------------------------
 
@@ -164,11 +232,17 @@ def ppo_loss(
     *,
     normalize_advantages: bool = True,
     value_clip_eps: float = 0.0,
+    axis_name: str | None = None,
 ) -> tuple[Array, Metrics]:
     """policy loss + value_coef * value loss - entropy_coef * entropy, on one minibatch.
 
     The entropy of a tanh-squashed Gaussian has no closed form; brax's distribution estimates it
     from one sample drawn with `key`.
+
+    With `axis_name` (inside `shard_map`), `batch` is this device's equal share of a minibatch
+    that spans the axis: advantages are z-scored with the whole minibatch's statistics, the
+    returned loss is this share's (its gradient, averaged over the axis, is the gradient of the
+    whole minibatch's loss) and the metrics are the whole minibatch's.
     """
     dist = networks.action_distribution
     dist_params = networks.distribution_params(params.actor, obs_stats, batch.obs)
@@ -177,13 +251,19 @@ def ppo_loss(
 
     advantage = batch.advantage
     if normalize_advantages:
-        advantage = (advantage - advantage.mean()) / (advantage.std() + 1e-8)
+        if axis_name is None:
+            advantage = (advantage - advantage.mean()) / (advantage.std() + 1e-8)
+        else:
+            mean = _mean(advantage, axis_name)
+            std = jnp.sqrt(_mean(jnp.square(advantage - mean), axis_name))
+            advantage = (advantage - mean) / (std + 1e-8)
     policy_loss, policy_metrics = clipped_surrogate_loss(log_prob, batch.log_prob, advantage,
                                                          hparams.clip_eps)
     v_loss, _ = value_loss(value, batch.value, batch.target, value_clip_eps)
-    entropy = jnp.mean(dist.entropy(dist_params, key))
+    entropy = jnp.mean(_rows_of_global_draw(lambda p: dist.entropy(p, key), dist_params,
+                                            axis_name))
     total = policy_loss + hparams.value_coef * v_loss - hparams.entropy_coef * entropy
-    return total, {
+    metrics = {
         "loss/total": total,
         "loss/policy": policy_loss,
         "loss/value": v_loss,
@@ -191,6 +271,9 @@ def ppo_loss(
         "policy/approx_kl": policy_metrics["approx_kl"],
         "policy/clip_fraction": policy_metrics["clip_fraction"],
     }
+    if axis_name is not None:  # every term is a mean over an equal share: average the shares
+        metrics = jax.lax.pmean(metrics, axis_name)
+    return total, metrics
 
 
 # ----------------------------------------------------------------------------------------------
@@ -198,19 +281,48 @@ def ppo_loss(
 # ----------------------------------------------------------------------------------------------
 
 
-def explained_variance(prediction: Array, target: Array) -> Array:
-    """1 - Var(target - prediction) / Var(target): 1 is perfect, 0 is no better than a constant."""
-    return 1.0 - jnp.var(target - prediction) / (jnp.var(target) + 1e-8)
+def explained_variance(prediction: Array, target: Array, axis_name: str | None = None) -> Array:
+    """1 - Var(target - prediction) / Var(target): 1 is perfect, 0 is no better than a constant.
+    With `axis_name`, the variances are those of the arrays concatenated across the axis."""
+    return 1.0 - _var(target - prediction, axis_name) / (_var(target, axis_name) + 1e-8)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class PPOProgram:
-    """The static parts of one PPO run (env, networks, config) and its two pure functions."""
+    """The static parts of one PPO run (env, networks, config, devices) and its two pure
+    functions, `init` and `run`."""
 
-    env: Env  # wrapped: batched, time-limited, auto-resetting
+    env: Env  # wrapped: batched, time-limited, auto-resetting (over one device's worlds)
     networks: ActorCritic
     config: PPOConfig
     obs_spec: Any  # one unbatched observation as ShapeDtypeStructs
+    mesh: Mesh | None = None  # 1-D over WORLD_AXIS when the worlds are split; None: one device
+
+    @property
+    def axis_name(self) -> str | None:
+        """The mesh axis collectives reduce over, or None in the one-device program."""
+        return None if self.mesh is None else WORLD_AXIS
+
+    @property
+    def num_devices(self) -> int:
+        return 1 if self.mesh is None else self.mesh.size
+
+    def state_specs(self) -> TrainState:
+        """PartitionSpecs of a train state (a pytree prefix of it): the worlds are split over
+        the mesh, everything else is replicated."""
+        replicated = PartitionSpec()
+        return TrainState(params=replicated, opt_state=replicated, obs_stats=replicated,
+                          env_state=PartitionSpec(WORLD_AXIS), hparams=replicated,
+                          key=replicated, update_step=replicated)
+
+    def state_shardings(self, abstract_state: TrainState) -> Any:
+        """A sharding for every leaf of `abstract_state`: what a checkpoint restores onto."""
+        if self.mesh is None:
+            device = SingleDeviceSharding(jax.devices()[0])
+            return jax.tree.map(lambda _: device, abstract_state)
+        return jax.tree.map(
+            lambda spec, subtree: jax.tree.map(lambda _: NamedSharding(self.mesh, spec), subtree),
+            self.state_specs(), abstract_state, is_leaf=lambda x: isinstance(x, PartitionSpec))
 
     def optimizer(self, hparams: PPOHParams) -> optax.GradientTransformation:
         cfg = self.config
@@ -235,14 +347,25 @@ class PPOProgram:
 
     # --- init --------------------------------------------------------------------------------
     def init(self, key: Array, hparams: PPOHParams | None = None) -> TrainState:
+        """The train state before the first update (its worlds split over the mesh, if any)."""
         key = _raw_key(key)
         if hparams is None:
             hparams = PPOHParams.from_config(self.config)
+        if self.mesh is None:
+            return self._init_shard(key, hparams)
+        replicated = PartitionSpec()
+        return jax.shard_map(self._init_shard, mesh=self.mesh, in_specs=(replicated, replicated),
+                             out_specs=self.state_specs())(key, hparams)
+
+    def _init_shard(self, key: Array, hparams: PPOHParams) -> TrainState:
         params_key, env_key, run_key = jax.random.split(key, 3)
         del key
         zeros = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), self.obs_spec)
         params = self.networks.init(params_key, zeros)
-        env_state = self.env.reset(jax.random.split(env_key, self.config.num_envs))
+        # One key per world of the whole run, cut to this device's block: world b starts from
+        # the same state on any number of devices.
+        world_keys = _local_rows(jax.random.split(env_key, self.config.num_envs), self.axis_name)
+        env_state = self.env.reset(world_keys)
         obs_stats = running_statistics.init_state(self.networks.normalizer_inputs(self.obs_spec))
         return TrainState(
             params=params,
@@ -256,7 +379,10 @@ class PPOProgram:
 
     # --- one update --------------------------------------------------------------------------
     def update(self, state: TrainState) -> tuple[TrainState, Metrics]:
+        """One rollout + SGD update of this device's worlds. With a mesh it must run inside
+        `shard_map` over WORLD_AXIS (as `run` does); its collectives reduce over that axis."""
         cfg, nets, hp = self.config, self.networks, state.hparams
+        axis = self.axis_name
         dist = nets.action_distribution
         update_key = jax.random.fold_in(state.key, state.update_step)
         rollout_key, sgd_key = jax.random.split(update_key)
@@ -266,7 +392,8 @@ class PPOProgram:
         def env_step(env_state: State, step_key: Array):
             obs = env_state.obs
             dist_params = nets.distribution_params(state.params.actor, state.obs_stats, obs)
-            raw_action = dist.sample_no_postprocessing(dist_params, step_key)
+            raw_action = _rows_of_global_draw(
+                lambda p: dist.sample_no_postprocessing(p, step_key), dist_params, axis)
             next_state = self.env.step(env_state, dist.postprocess(raw_action))
             record = {
                 "obs": obs,
@@ -289,7 +416,8 @@ class PPOProgram:
         # 2. Observation statistics, then old values under them.
         obs_stats = state.obs_stats
         if cfg.normalize_observations:
-            obs_stats = running_statistics.update(obs_stats, nets.normalizer_inputs(rollout["obs"]))
+            obs_stats = running_statistics.update(
+                obs_stats, nets.normalizer_inputs(rollout["obs"]), pmap_axis_name=axis)
         critic = lambda obs: nets.value(state.params.critic, obs_stats, obs)
         values = critic(rollout["obs"])  # [T, B]
         bootstrap_value = critic(env_state.obs)  # [B]
@@ -306,7 +434,8 @@ class PPOProgram:
             lam=hp.gae_lambda,
             truncation_values=truncation_values,
         )
-        flat = lambda x: jnp.reshape(x, (cfg.batch_size,) + x.shape[2:])
+        # This device's rollout, flat: row t * worlds + b (all worlds on one device).
+        flat = lambda x: jnp.reshape(x, (x.shape[0] * x.shape[1],) + x.shape[2:])
         batch = Batch(
             obs=jax.tree.map(flat, rollout["obs"]),
             raw_action=flat(rollout["raw_action"]),
@@ -320,25 +449,43 @@ class PPOProgram:
         optimizer = self.optimizer(hp)
         loss_fn = lambda params, minibatch, key: ppo_loss(
             params, nets, obs_stats, minibatch, hp, key,
-            normalize_advantages=cfg.normalize_advantages, value_clip_eps=cfg.value_clip_eps)
+            normalize_advantages=cfg.normalize_advantages, value_clip_eps=cfg.value_clip_eps,
+            axis_name=axis)
         grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
 
         def minibatch_step(carry, inputs):
             params, opt_state = carry
             minibatch, key = inputs
-            (_, metrics), grads = grad_fn(params, minibatch, key)
+            if axis is None:
+                (_, metrics), grads = grad_fn(params, minibatch, key)
+            else:
+                # Differentiate this device's share against a device-varying copy of the
+                # replicated params: shard_map would otherwise transpose the implicit broadcast
+                # into a psum, handing back the sum of the shares' gradients. Their mean is the
+                # gradient of the whole minibatch's loss, identical on every device.
+                varying = jax.lax.pcast(params, axis, to="varying")
+                (_, metrics), grads = grad_fn(varying, minibatch, key)
+                grads = jax.lax.pmean(grads, axis)
             updates, opt_state = optimizer.update(grads, opt_state, params)
             params = optax.apply_updates(params, updates)
             metrics["optim/grad_norm"] = optax.tree.norm(grads)
             return (params, opt_state), metrics
 
+        if axis is not None:
+            # Minibatches mix every device's worlds: gather the flat training batch (not the
+            # physics state) once per update, for all epochs.
+            gathered = jax.tree.map(lambda x: jax.lax.all_gather(x, axis, tiled=True), batch)
+
         def epoch(carry, epoch_key):
             perm_key, loss_key = jax.random.split(epoch_key)
             order = jax.random.permutation(perm_key, cfg.batch_size)
-            shuffled = jax.tree.map(
-                lambda x: jnp.reshape(x[order], (cfg.num_minibatches, cfg.minibatch_size)
-                                      + x.shape[1:]),
-                batch)
+            if axis is None:
+                shuffled = jax.tree.map(
+                    lambda x: jnp.reshape(x[order], (cfg.num_minibatches, cfg.minibatch_size)
+                                          + x.shape[1:]),
+                    batch)
+            else:
+                shuffled = _minibatch_shares(gathered, order, cfg, axis)
             loss_keys = jax.random.split(loss_key, cfg.num_minibatches)
             return jax.lax.scan(minibatch_step, carry, (shuffled, loss_keys))
 
@@ -347,21 +494,21 @@ class PPOProgram:
 
         # 5. Metrics: SGD means, episodes that finished in this rollout, env term means.
         metrics = {name: jnp.mean(value) for name, value in sgd_metrics.items()}
+        # (SGD metrics are already the whole minibatch's; the rest reduce over the worlds.)
         finished = rollout["done"]
-        num_finished = jnp.sum(finished)
-        per_episode = lambda x: jnp.where(num_finished > 0,
-                                          jnp.sum(x * finished) / jnp.maximum(num_finished, 1.0),
-                                          jnp.nan)
+        num_finished = _sum(finished, axis)
+        per_episode = lambda x: jnp.where(
+            num_finished > 0, _sum(x * finished, axis) / jnp.maximum(num_finished, 1.0), jnp.nan)
         metrics["episode/return"] = per_episode(rollout["episode_return"])  # NaN: none finished
         metrics["episode/length"] = per_episode(rollout["episode_length"])
         metrics["episode/count"] = num_finished
-        metrics["episode/truncated_fraction"] = jnp.sum(rollout["truncation"]) / jnp.maximum(
+        metrics["episode/truncated_fraction"] = _sum(rollout["truncation"], axis) / jnp.maximum(
             num_finished, 1.0)
-        metrics["value/explained_variance"] = explained_variance(batch.value, batch.target)
-        metrics["value/mean_target"] = jnp.mean(batch.target)
-        metrics["rollout/reward"] = jnp.mean(rollout["reward"])
+        metrics["value/explained_variance"] = explained_variance(batch.value, batch.target, axis)
+        metrics["value/mean_target"] = _mean(batch.target, axis)
+        metrics["rollout/reward"] = _mean(rollout["reward"], axis)
         for name, value in rollout["env_metrics"].items():
-            metrics[name] = jnp.mean(value)
+            metrics[name] = _mean(value, axis)
         metrics["optim/learning_rate"] = self.learning_rate_at(hp, state.update_step)
         # float32: exact to 2**24 steps, then a relative error below 1e-7; for logging only.
         metrics["env_steps"] = ((state.update_step + 1).astype(jnp.float32)
@@ -373,7 +520,14 @@ class PPOProgram:
 
     def run(self, state: TrainState, num_updates: int) -> tuple[TrainState, Metrics]:
         """`num_updates` updates in one scan; metrics gain a leading [num_updates] axis."""
-        return jax.lax.scan(lambda s, _: self.update(s), state, None, length=num_updates)
+        def scan(state: TrainState) -> tuple[TrainState, Metrics]:
+            return jax.lax.scan(lambda s, _: self.update(s), state, None, length=num_updates)
+
+        if self.mesh is None:
+            return scan(state)
+        specs = self.state_specs()
+        return jax.shard_map(scan, mesh=self.mesh, in_specs=(specs,),
+                             out_specs=(specs, PartitionSpec()))(state)
 
     def policy_params(self, state: TrainState):
         """Deployment parameters (actor + its input statistics) from a train state."""
@@ -387,20 +541,105 @@ def _raw_key(key: Array) -> Array:
     return key
 
 
+def _minibatch_shares(gathered: Batch, order: Int[Array, " TB"], config: PPOConfig,
+                      axis_name: str) -> Batch:
+    """This device's share of every minibatch of the one-device shuffle, leaves
+    [num_minibatches, minibatch_size / devices, ...].
+
+    `order` permutes the one-device flat batch (row t * num_envs + b). Minibatch j is
+    order[j*M : (j+1)*M]; device d takes its d-th contiguous piece, so the minibatch is the
+    concatenation of the devices' shares. Those rows come from every device's worlds, so they
+    are read from `gathered`: the devices' flat batches (row t * worlds + b each) stacked in
+    device order by one all-gather per update.
+    """
+    num_shards = jax.lax.axis_size(axis_name)
+    worlds = config.num_envs // num_shards
+    share = config.minibatch_size // num_shards
+    rows = jnp.reshape(order, (config.num_minibatches, num_shards, share))
+    rows = jax.lax.dynamic_index_in_dim(rows, jax.lax.axis_index(axis_name), axis=1,
+                                        keepdims=False)
+    # One-device row t * num_envs + b: device b // worlds, its local row t * worlds + b % worlds.
+    step, world = jnp.divmod(rows, config.num_envs)
+    gathered_rows = ((world // worlds) * (config.unroll_length * worlds) + step * worlds
+                     + world % worlds)
+    return jax.tree.map(lambda x: x[gathered_rows], gathered)
+
+
+class _ShardRandomizationWrapper(brax_training.DomainRandomizationVmapWrapper):
+    """brax's per-world model wrapper for one device's block of the worlds.
+
+    brax's wrapper vmaps over a model batch that holds every world. Inside `shard_map` a
+    device steps only its own worlds, so the batch is cut to this device's block (by
+    `axis_index`) whenever the wrapped reset or step reads it; world b keeps the model it has
+    on one device.
+    """
+
+    @property
+    def _sys_v(self) -> Any:
+        num_shards = jax.lax.axis_size(WORLD_AXIS)
+        index = jax.lax.axis_index(WORLD_AXIS)
+
+        def block(x: Array, axis: int) -> Array:
+            size = x.shape[axis] // num_shards
+            return jax.lax.dynamic_slice_in_dim(x, index * size, size, axis=axis)
+
+        # in_axes is model-shaped: an int on per-world fields, None on shared ones.
+        return jax.tree.map(
+            lambda axis, subtree: subtree if axis is None
+            else jax.tree.map(lambda x: block(x, axis), subtree),
+            self._in_axes, self._all_worlds_sys, is_leaf=lambda axis: axis is None)
+
+    @_sys_v.setter
+    def _sys_v(self, value: Any) -> None:  # brax's __init__ stores every world's model here
+        self._all_worlds_sys = value
+
+
+def resolve_num_devices(config: PPOConfig) -> int:
+    """`config.num_devices` with 0 read as every local device, checked against the devices
+    this process sees and against the config's world and minibatch counts."""
+    available = jax.local_device_count()
+    count = available if config.num_devices == 0 else config.num_devices
+    if count > available:
+        raise ConfigError(f"config field 'num_devices': {count} devices requested, but this "
+                          f"process sees {available} ({jax.default_backend()}); use at most "
+                          f"{available}, or 0 for all of them")
+    config.check_device_count(count)
+    return count
+
+
+def world_mesh(config: PPOConfig) -> Mesh | None:
+    """The 1-D mesh the worlds are split over, or None for the one-device program."""
+    count = resolve_num_devices(config)
+    if count == 1:
+        return None
+    return Mesh(np.asarray(jax.local_devices()[:count]), (WORLD_AXIS,))
+
+
 def make_program(
     env: Env, config: PPOConfig, randomization_fn: RandomizationFn | None = None
 ) -> PPOProgram:
     """Validate the config, wrap the env and build the networks (nothing is traced yet).
     `randomization_fn(sys, rng) -> (sys_batch, in_axes)` gives each world its own model
-    (domain randomisation, brax's convention); the batch of keys fixes the number of worlds."""
+    (domain randomisation, brax's convention); the batch of keys fixes the number of worlds.
+    With `config.num_devices` other than 1, the program splits the worlds over that many local
+    devices (see the module docstring)."""
     config.validate()
+    mesh = world_mesh(config)
     obs_spec = jax.eval_shape(env.reset, jax.random.PRNGKey(0)).obs
     networks = make_actor_critic(obs_spec, env.action_size, config)
     if randomization_fn is not None:
         world_keys = jax.random.split(jax.random.PRNGKey(config.seed), config.num_envs)
         randomization_fn = functools.partial(randomization_fn, rng=world_keys)
-    wrapped = wrap_for_training(env, config.episode_length, config.action_repeat, randomization_fn)
-    return PPOProgram(env=wrapped, networks=networks, config=config, obs_spec=obs_spec)
+    if mesh is not None and randomization_fn is not None:
+        # `wrap_for_training`'s stack, with the model batch cut to each device's worlds.
+        batched = _ShardRandomizationWrapper(env, randomization_fn)
+        wrapped = FreshAutoResetWrapper(
+            brax_training.EpisodeWrapper(batched, config.episode_length, config.action_repeat))
+    else:
+        wrapped = wrap_for_training(env, config.episode_length, config.action_repeat,
+                                    randomization_fn)
+    return PPOProgram(env=wrapped, networks=networks, config=config, obs_spec=obs_spec,
+                      mesh=mesh)
 
 
 def make_init(

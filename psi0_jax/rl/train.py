@@ -13,6 +13,9 @@ donated); this module is the thin host loop around it:
   reward curve (return vs env steps and vs wall-clock seconds) at the end;
 - then evaluates the saved policy, loaded back from the checkpoint directory alone, and renders
   one rollout (`psi0_jax.eval.system0`).
+
+With `--ppo.num-devices N` the worlds are split over N local devices (`psi0_jax.rl.ppo`); the
+checkpoints hold whole arrays, so a run resumes on any device count its config allows.
 """
 
 from __future__ import annotations
@@ -153,10 +156,15 @@ def plot_reward_curve(metrics_path: str, out_path: str) -> str | None:
     return out_path
 
 
-def _abstract_on_device(tree: Any) -> Any:
-    sharding = jax.sharding.SingleDeviceSharding(jax.devices()[0])
-    return jax.tree.map(lambda leaf: jax.ShapeDtypeStruct(leaf.shape, leaf.dtype,
-                                                          sharding=sharding), tree)
+def _abstract_on_device(tree: Any, shardings: Any = None) -> Any:
+    """ShapeDtypeStructs carrying a sharding each (orbax restores onto them): `shardings`, a
+    tree like `tree`, or else the default device for every leaf."""
+    if shardings is None:
+        device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+        shardings = jax.tree.map(lambda _: device, tree)
+    return jax.tree.map(lambda leaf, sharding: jax.ShapeDtypeStruct(leaf.shape, leaf.dtype,
+                                                                    sharding=sharding),
+                        tree, shardings)
 
 
 def _last_wall_seconds(metrics_path: str) -> float:
@@ -176,6 +184,7 @@ def train(config: RLConfig, env: Env | None = None) -> RLRunResult:
     config names (tests inject faulty envs this way; the assets still record the config's)."""
     config.validate()  # before anything is allocated or written
     cfg = config.ppo
+    num_devices = ppo.resolve_num_devices(cfg)  # num_devices = 0 is only checkable here
     run_dir = prepare_run_dir(config.resolved_run_dir, config.overwrite, config.resume)
     env = make_env(config) if env is None else env
     assets = rl_checkpoint.make_assets(config, env)
@@ -187,7 +196,10 @@ def train(config: RLConfig, env: Env | None = None) -> RLRunResult:
     if config.resume:
         saved = ckpt.restore_assets()
         rl_checkpoint.check_resume_compatible(saved, assets, ckpt.directory)
-        abstract = _abstract_on_device(jax.eval_shape(init, init_key))
+        # The checkpoint holds whole arrays, so it restores onto this run's layout (worlds
+        # split over the mesh, or one device) whatever the device count of the saving run.
+        abstract = jax.eval_shape(init, init_key)
+        abstract = _abstract_on_device(abstract, program.state_shardings(abstract))
         state: ppo.TrainState = rl_checkpoint.restore_train_state(ckpt, abstract)
     else:
         state = init(init_key)
@@ -210,8 +222,9 @@ def train(config: RLConfig, env: Env | None = None) -> RLRunResult:
             ckpt, update, train_state, program.policy_params(train_state),
             {**assets, "update": update, "env_steps": update * cfg.env_steps_per_update})
 
-    print(f"[psi0_jax.rl] {config.name}: env {config.env_name}, {cfg.num_envs} worlds x "
-          f"{cfg.unroll_length} steps, updates {start}->{cfg.num_updates}, run dir {run_dir}",
+    devices = "" if num_devices == 1 else f" over {num_devices} devices"
+    print(f"[psi0_jax.rl] {config.name}: env {config.env_name}, {cfg.num_envs} worlds{devices} "
+          f"x {cfg.unroll_length} steps, updates {start}->{cfg.num_updates}, run dir {run_dir}",
           flush=True)
     window: list[dict[str, np.ndarray]] = []
     last_return = math.nan
@@ -284,8 +297,8 @@ def main(argv: list[str] | None = None) -> None:
     distributed.initialize_from_env()  # before any other JAX call; a no-op on one process
     config = config_from_cli(RL_CONFIGS, "debug", argv, prog="python -m psi0_jax.rl.train")
     if jax.process_count() > 1:
-        # The PPO program keeps every world and the learner on one device; several processes
-        # would each run the whole job into the same run directory.
+        # The PPO program splits its worlds over this process's devices only (--ppo.num-devices);
+        # several processes would each run the whole job into the same run directory.
         raise SystemExit(
             f"error: System-0 PPO trains in one process, but {jax.process_count()} joined "
             f"(unset {', '.join(distributed.ENV_VARS)})"
