@@ -8,7 +8,7 @@ CKPT   ?=
 STAMP  := $(VENV)/.installed-stamp
 config_flag = $(if $(CONFIG),--config $(CONFIG),)
 
-.PHONY: install test test-all demo pretrain posttrain finetune rl eval-rl eval bench lint clean
+.PHONY: install test test-all demo demos pretrain posttrain finetune rl eval-rl eval bench lint clean
 
 $(STAMP): pyproject.toml constraints.txt
 	python3 -m venv $(VENV)
@@ -25,8 +25,14 @@ test: install
 test-all: install
 	$(PY) -m pytest -n 2 --dist loadfile -q $(ARGS)
 
+# Every stage at CPU scale (ARGS="--stages pretrain" for one; see python -m psi0_jax.demo -h).
 demo: install
-	$(PY) -m psi0_jax.demo $(config_flag) $(ARGS)
+	$(PY) -m psi0_jax.demo $(ARGS)
+
+# Scripted-expert demonstrations recorded in MJX, written as a LeRobot dataset (TASK=reach|debug).
+TASK ?= debug
+demos: install
+	$(PY) -m psi0_jax.data.record_demos --task $(TASK) $(ARGS)
 
 pretrain: install
 	$(PY) -m psi0_jax.train.pretrain $(config_flag) $(ARGS)

@@ -56,6 +56,39 @@ def _demo() -> TrainConfig:
     )
 
 
+@TRAIN_CONFIGS.register("demo_posttrain")
+def _demo_posttrain() -> TrainConfig:
+    # `make demo`, stage 4: the demo's task-space checkpoint post-trained in joint space (g1_36)
+    # on the scripted expert's MJX reach demonstrations (stage 3 writes them as LeRobot data).
+    # Psi-0's recipe shape (chunk 16, constant lr) at the demo's scale and learning rate.
+    demo = _demo()
+    return dataclasses.replace(
+        demo,
+        name="demo_posttrain",
+        data=dataclasses.replace(demo.data, source="lerobot", path="runs/demo_data/demo",
+                                 action_layout="g1_36", chunk_len=16),
+        optim=dataclasses.replace(demo.optim, schedule="constant", warmup_steps=20),
+        num_steps=600,
+        checkpoint_every=300,
+        init_from="runs/demo",
+    )
+
+
+@TRAIN_CONFIGS.register("demo_finetune")
+def _demo_finetune() -> TrainConfig:
+    # `make demo`, stage 5: fine-tuning (chunk 30, cosine) from the post-trained checkpoint.
+    posttrain = _demo_posttrain()
+    return dataclasses.replace(
+        posttrain,
+        name="demo_finetune",
+        data=dataclasses.replace(posttrain.data, chunk_len=30),
+        optim=dataclasses.replace(posttrain.optim, schedule="cosine"),
+        num_steps=400,
+        checkpoint_every=200,
+        init_from="runs/demo_posttrain",
+    )
+
+
 @TRAIN_CONFIGS.register("pretrain_egodex")
 def _pretrain_egodex() -> TrainConfig:
     # Full-scale task-space pretraining of the ~500M action expert on real EgoDex files

@@ -223,9 +223,25 @@ def format_summary(metrics: dict[str, Any], info: RunInfo, success_radius: float
     return "\n".join(lines)
 
 
+def write_rollout_video(pipeline: Pipeline, qpos: np.ndarray, path: str) -> str | None:
+    """Episode 0 drawn by MuJoCo's renderer on the CPU; None (and a note) where no off-screen
+    GL context exists, so a headless machine still gets its metrics."""
+    from psi0_jax.eval import render as rendering
+
+    model, _, camera = rendering.view_of(pipeline.task)
+    try:
+        frames = rendering.render_frames(model, qpos, width=320, height=240, camera=camera)
+        return rendering.write_mp4(path, frames, fps=1.0 / pipeline.control_dt)
+    except rendering.RenderError as error:
+        print(f"[psi0_jax.eval] no video: {error}", flush=True)
+        return None
+
+
 def evaluate(pipeline: Pipeline, info: RunInfo, num_episodes: int, seed: int, out_dir: str,
-             num_steps: int | None = None, quiet: bool = False) -> dict[str, Any]:
-    """Roll `pipeline` out, write metrics.json, pipeline.png and summary.txt into `out_dir`."""
+             num_steps: int | None = None, quiet: bool = False, render: bool = True
+             ) -> dict[str, Any]:
+    """Roll `pipeline` out, write metrics.json, pipeline.png, summary.txt and (with `render`)
+    rollout.mp4 of episode 0 into `out_dir`."""
     task_config = pipeline.task.config
     num_steps = task_config.episode_length if num_steps is None else int(num_steps)
     start = time.perf_counter()
@@ -241,8 +257,12 @@ def evaluate(pipeline: Pipeline, info: RunInfo, num_episodes: int, seed: int, ou
         json.dump(metrics, f, indent=2)
     plot_rollout(records, metrics, task_config.success_radius,
                  os.path.join(out_dir, "pipeline.png"))
+    written = ["metrics.json", "pipeline.png", "summary.txt"]
+    if render and write_rollout_video(pipeline, np.asarray(records["episode0_qpos"]),
+                                      os.path.join(out_dir, "rollout.mp4")):
+        written.append("rollout.mp4")
     summary = format_summary(metrics, info, task_config.success_radius)
-    summary += f"\n  written          {out_dir}/{{metrics.json, pipeline.png, summary.txt}}"
+    summary += f"\n  written          {out_dir}/{{{', '.join(written)}}}"
     with open(os.path.join(out_dir, "summary.txt"), "w") as f:
         f.write(summary + "\n")
     if not quiet:
@@ -253,7 +273,7 @@ def evaluate(pipeline: Pipeline, info: RunInfo, num_episodes: int, seed: int, ou
 def evaluate_pipeline(system1_path: str, system0_path: str | None, task_config_name: str = "debug",
                       num_episodes: int = 64, seed: int = 0, out_dir: str | None = None,
                       replan_every: int | None = None, num_steps: int | None = None,
-                      quiet: bool = False) -> dict[str, Any]:
+                      quiet: bool = False, render: bool = True) -> dict[str, Any]:
     """Rebuild System-1 (and System-0, or the scripted stance when `system0_path` is None) from
     their checkpoints, run the task's episodes in parallel and write the outputs (module doc).
     `out_dir` defaults to <system1_path>/eval_pipeline/<task>; `replan_every` to half a chunk."""
@@ -284,7 +304,7 @@ def evaluate_pipeline(system1_path: str, system0_path: str | None, task_config_n
         if os.path.basename(run_dir) == "checkpoints":  # given the checkpoints folder itself
             run_dir = os.path.dirname(run_dir)
         out_dir = os.path.join(run_dir, "eval_pipeline", task_config_name)
-    return evaluate(pipeline, info, num_episodes, seed, out_dir, num_steps, quiet)
+    return evaluate(pipeline, info, num_episodes, seed, out_dir, num_steps, quiet, render)
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -302,10 +322,11 @@ def main(argv: list[str] | None = None) -> None:
                         help="control steps between System-1 samples (default: chunk_len // 2)")
     parser.add_argument("--out-dir", default=None,
                         help="default: <system1>/eval_pipeline/<task>")
+    parser.add_argument("--no-render", action="store_true", help="skip rollout.mp4")
     args = parser.parse_args(argv)
     try:
         evaluate_pipeline(args.system1, args.system0, args.task, args.episodes, args.seed,
-                          args.out_dir, args.replan_every, args.steps)
+                          args.out_dir, args.replan_every, args.steps, render=not args.no_render)
     except (CheckpointError, ValueError, KeyError) as error:
         raise SystemExit(f"error: {error}") from None
 

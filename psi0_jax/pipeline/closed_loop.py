@@ -166,14 +166,16 @@ class Pipeline:
                 "nonfinite": after.metrics["nonfinite_resets"] > 0,
                 "next_states": after.obs["state"],
             }
-            return (after, exec_state), record
+            # Episode 0's joint positions alone (not all worlds'), for the rollout video.
+            return (after, exec_state), (record, after.pipeline_state.qpos[0])
 
         steps = jnp.arange(num_steps, dtype=jnp.int32)
-        _, trajectory = jax.lax.scan(control_step, (start, exec_state), steps)
+        _, (trajectory, qpos0) = jax.lax.scan(control_step, (start, exec_state), steps)
         # Episode-major, like the demo recorder: [E, T, ...].
         trajectory = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), trajectory)
         return {
             **trajectory,
+            "episode0_qpos": jnp.concatenate([start.pipeline_state.qpos[:1], qpos0]),
             "instruction_id": instruction_id,
             "hand": start.info["hand"],
             "target_robot": start.obs["target"],
@@ -191,7 +193,8 @@ class Pipeline:
           actions_normalised [E, T, 36]: the executor's row before un-normalising;
         - success, fallen, nonfinite [E, T] (bool; success and fallen latched by the task),
           distance [E, T]: fingertip-to-target distance after each step (m);
-        - instruction_id, hand [E] (int32); target_robot, target_world [E, 3].
+        - instruction_id, hand [E] (int32); target_robot, target_world [E, 3];
+        - episode0_qpos [T + 1, nq]: episode 0's joint positions from its reset on (for video).
         """
         if num_episodes < 1 or num_steps < 1:
             raise ValueError(f"num_episodes ({num_episodes}) and num_steps ({num_steps}) must "

@@ -244,7 +244,12 @@ def test_evaluate_writes_metrics_plot_and_summary(pipeline, records, tmp_path, c
     assert math.isfinite(saved["action_jerk"])
     assert metrics["final_distance_m"] == pytest.approx(float(records["distance"][:, -1].mean()))
     assert (tmp_path / "pipeline.png").stat().st_size > 0
+    # Episode 0's video: one frame per control step plus the reset pose.
+    assert records["episode0_qpos"].shape == (NUM_STEPS + 1, pipeline.task.mj_model.nq)
+    assert np.all(np.isfinite(records["episode0_qpos"]))
+    assert (tmp_path / "rollout.mp4").stat().st_size > 0
     summary = (tmp_path / "summary.txt").read_text()
+    assert "rollout.mp4" in summary
     assert "scripted stance" in summary and "Wilson" in summary
     assert len(summary.splitlines()) <= 20  # one screen
     assert "success" in capsys.readouterr().out
