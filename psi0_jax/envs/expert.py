@@ -1,15 +1,17 @@
-"""A scripted whole-body expert for `ReachTask`, and a recorder that turns thousands of its
-episodes into g1_36 demonstrations with one jitted, vmapped rollout.
+"""A scripted whole-body expert for `ReachTask`, and a recorder that turns thousands of a
+task's expert episodes (reach, or push with `push_expert`) into g1_36 demonstrations with one
+jitted, vmapped rollout.
 
-The expert, per 30 Hz control step (a pure function of the task state):
-- chosen arm: a kinematic reference pose that damped-least-squares IK moves toward the target,
-  dq = J^T (J J^T + lambda^2 I)^-1 e over the arm's 7 joints, with the fingertip and J (`mjx.jac`)
-  evaluated on the model posed at the *reference* (one kinematics + centre-of-mass pass). The
-  fingertip error e is clipped to `max_step` far away and scaled by `ik_gain` near the target,
-  so the reference glides in and lands softly. Closing the loop on the *measured* arm instead
-  rings: the arms' PD (kp 40, kd 1) is lightly damped and lags a control step or more, and an
-  IK that chases the measured tip overshoots by several centimetres. The reference is carried
-  by the previous action (state.info["last_action"]), so the expert stays a function of state;
+The reach expert, per 30 Hz control step (a pure function of the task state):
+- chosen arm: a kinematic reference pose that damped-least-squares IK (`arm_ik.ArmIK`) moves
+  toward the target, dq = J^T (J J^T + lambda^2 I)^-1 e over the arm's 7 joints, with the
+  fingertip and J (`mjx.jac`) evaluated on the model posed at the *reference* (one kinematics +
+  centre-of-mass pass). The fingertip error e is clipped to `max_step` far away and scaled by
+  `ik_gain` near the target, so the reference glides in and lands softly. Closing the loop on
+  the *measured* arm instead rings: the arms' PD (kp 40, kd 1) is lightly damped and lags a
+  control step or more, and an IK that chases the measured tip overshoots by several
+  centimetres. The reference is carried by the previous action (state.info["last_action"]),
+  so the expert stays a function of state;
 - gravity compensation: each arm joint's target gets its bias force / kp added, so the PD holds
   the reference instead of sagging under the arm's weight (a sag of several centimetres at the
   fingertip, about the success radius);
@@ -37,32 +39,24 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Key
-from mujoco import mjx
 
 from psi0_jax.configs.tasks import DemoRecordingConfig, ReachExpertConfig
 from psi0_jax.data.episodes import JointEpisode
+from psi0_jax.envs.arm_ik import ArmIK, ExpertPolicy, curl_pose, g1_36_action
 from psi0_jax.envs.base import State
-from psi0_jax.envs.g1 import constants as c
-from psi0_jax.envs.tasks.reach import ARM_JOINTS_BY_SIDE, HAND_JOINTS_BY_SIDE, ReachTask
-from psi0_jax.layouts import G1_36, G1_LOCOMOTION_COMMANDS, G1_UPPER_BODY
+from psi0_jax.envs.push_expert import make_push_expert
+from psi0_jax.envs.tasks.common import LocoManipulationTask
+from psi0_jax.envs.tasks.push import PushTask
+from psi0_jax.envs.tasks.reach import ReachTask
+from psi0_jax.layouts import G1_36
 
-ExpertPolicy = Callable[[State], Float[Array, "36"]]
+__all__ = ["ExpertPolicy", "demonstrations_to_episodes", "make_demo_rollout",
+           "make_reach_expert", "pointing_pose", "record_demonstrations"]
 
 
 def pointing_pose(task: ReachTask, config: ReachExpertConfig) -> np.ndarray:
     """Per side, the 7 hand joint targets of the pointing pose: [2, 7] (HAND_JOINTS order)."""
-    m = task.mj_model
-    curl = dict(config.pointing_curl)
-    poses = []
-    for side, joints in zip(c.SIDES, HAND_JOINTS_BY_SIDE, strict=True):
-        joint_range = m.jnt_range[c.joint_ids(m, joints)]
-        # The end of each range farthest from 0 is the curling direction on either hand
-        # (the two hands' ranges mirror each other in sign).
-        far = np.where(np.abs(joint_range[:, 1]) >= np.abs(joint_range[:, 0]),
-                       joint_range[:, 1], joint_range[:, 0])
-        parts = [name.removeprefix(f"{side}_hand_").removesuffix("_joint") for name in joints]
-        poses.append(np.asarray([curl[part] for part in parts]) * far)
-    return np.stack(poses).astype(np.float32)
+    return curl_pose(task, config.pointing_curl)
 
 
 def make_reach_expert(task: ReachTask, config: ReachExpertConfig | None = None
@@ -70,70 +64,27 @@ def make_reach_expert(task: ReachTask, config: ReachExpertConfig | None = None
     """`expert_action(state) -> g1_36 action` for `task`: pure, jittable, vmappable."""
     config = ReachExpertConfig() if config is None else config
     config.validate()
-    m = task.mj_model
-    upper = list(c.UPPER_BODY_JOINTS_G1_36)
-    # Where each side's arm and hand joints sit inside the g1_36 vector (by name).
-    arm_slots = jnp.asarray([[upper.index(j) for j in joints] for joints in ARM_JOINTS_BY_SIDE])
-    hand_slots = jnp.asarray([[upper.index(j) for j in joints] for joints in HAND_JOINTS_BY_SIDE])
-    arm_qpos, arm_qvel = jnp.asarray(task.arm_qpos), jnp.asarray(task.arm_qvel)
-    arm_kp = jnp.asarray(np.stack([
-        m.actuator_gainprm[c.joint_indices(m, joints, "actuator"), 0]
-        for joints in ARM_JOINTS_BY_SIDE]), dtype=jnp.float32)
-    arm_range = jnp.asarray(np.stack([m.jnt_range[c.joint_ids(m, joints)]
-                                      for joints in ARM_JOINTS_BY_SIDE]), dtype=jnp.float32)
-    default_upper = jnp.asarray(task.default_upper)
-    default_arms = default_upper[arm_slots]  # [2, 7]
+    ik = ArmIK(task, task.fingertip_sites, config.ik_damping, config.gravity_compensation)
     pointing = jnp.asarray(pointing_pose(task, config))  # [2, 7]
-    sites = jnp.asarray(task.fingertip_sites)
-    bodies = jnp.asarray(task.fingertip_bodies)
     height = task.default_height if config.nominal_height is None else config.nominal_height
-    sides = jnp.arange(len(c.SIDES))
-    damping = config.ik_damping ** 2 * jnp.eye(3)
-
-    def gravity_offset(data: mjx.Data) -> Float[Array, "2 7"]:
-        """Per arm joint, the target offset at which the PD's force balances the bias force."""
-        if not config.gravity_compensation:
-            return jnp.zeros_like(default_arms)
-        return data.qfrc_bias[arm_qvel] / arm_kp
-
-    def reference_step(data: mjx.Data, hand: Array, reference: Float[Array, "7"],
-                       target: Float[Array, "3"]) -> Float[Array, "7"]:
-        """One damped-least-squares step of the arm's reference pose, on the kinematic model
-        posed at the reference (not at the measured arm, whose lag and ringing would feed back)."""
-        posed = data.replace(qpos=data.qpos.at[arm_qpos[hand]].set(reference))
-        posed = mjx.com_pos(task.sys, mjx.kinematics(task.sys, posed))
-        tip = posed.site_xpos[sites[hand]]
-        error = target - tip
-        # Far away: move max_step; close: close `ik_gain` of the gap, an exponential landing.
-        norm = jnp.linalg.norm(error)
-        error = error * jnp.minimum(config.ik_gain, config.max_step / jnp.maximum(norm, 1e-9))
-        jacp, _ = mjx.jac(task.sys, posed, tip, bodies[hand])  # [nv, 3]
-        jac = jacp[arm_qvel[hand]].T  # [3, 7]
-        return reference + jac.T @ jnp.linalg.solve(jac @ jac.T + damping, error)
 
     def expert_action(state: State) -> Float[Array, "36"]:
         data = state.pipeline_state
         hand = state.info["hand"]
-        offset = gravity_offset(data)  # [2, 7]
-        # The reference is what the last action asked for, less its gravity offset (re-read
-        # now: it changes little in one step, and the IK corrects what it does change).
-        reference = state.info["last_action"][G1_UPPER_BODY][arm_slots[hand]] - offset[hand]
-        reference = reference_step(data, hand, reference, state.info["target_world"])
-        chosen = (sides == hand)[:, None]  # [2, 1]
-        desired = jnp.where(chosen, reference[None], default_arms)
-        desired = jnp.clip(desired, arm_range[..., 0], arm_range[..., 1]) + offset
-        hands = jnp.where(chosen, pointing, default_upper[hand_slots])
-        upper_target = default_upper.at[arm_slots].set(desired).at[hand_slots].set(hands)
+        offset = ik.gravity_offset(data)  # [2, 7]
+        reference = ik.last_reference(state, hand, offset)
+        posed, tip = ik.pose(data, hand, reference)
+        reference = ik.step(posed, tip, hand, reference, state.info["target_world"],
+                            config.ik_gain, config.max_step)
         yaw = state.obs["state"][G1_36.slice("target_yaw")][0]
-        action = jnp.zeros(G1_36.dim).at[G1_UPPER_BODY].set(upper_target)
-        action = action.at[G1_LOCOMOTION_COMMANDS].set(task.stand_still_commands(yaw, height))
-        return jnp.nan_to_num(action)
+        return g1_36_action(ik.upper_targets(hand, reference, offset, pointing),
+                            task.stand_still_commands(yaw, height))
 
     return expert_action
 
 
 # ------------------------------------------------------------------------------ recording
-def make_demo_rollout(task: ReachTask, expert: ExpertPolicy, num_episodes: int,
+def make_demo_rollout(task: LocoManipulationTask, expert: ExpertPolicy, num_episodes: int,
                       episode_steps: int) -> Callable[[Key[Array, ""]], dict[str, Array]]:
     """One jitted program: reset `num_episodes` worlds and roll the expert `episode_steps`
     control steps in each (vmap over episodes, `lax.scan` over time)."""
@@ -177,31 +128,43 @@ def make_demo_rollout(task: ReachTask, expert: ExpertPolicy, num_episodes: int,
     return rollout
 
 
+# Each task's scripted expert with its default config, most specific task type first.
+_DEFAULT_EXPERTS: tuple[tuple[type, Callable[[Any], ExpertPolicy]], ...] = (
+    (PushTask, make_push_expert),
+    (ReachTask, make_reach_expert),
+)
+
+
 @functools.lru_cache(maxsize=8)
-def _default_expert(task: ReachTask) -> ExpertPolicy:
+def _default_expert(task: LocoManipulationTask) -> ExpertPolicy:
     # One expert per task, so repeated recordings hit the compiled rollout's cache.
-    return make_reach_expert(task)
+    for task_type, make_expert in _DEFAULT_EXPERTS:
+        if isinstance(task, task_type):
+            return make_expert(task)
+    raise TypeError(f"no scripted expert for a {type(task).__name__}; pass `expert`")
 
 
 @functools.lru_cache(maxsize=8)
-def _cached_rollout(task: ReachTask, expert: ExpertPolicy, num_episodes: int,
+def _cached_rollout(task: LocoManipulationTask, expert: ExpertPolicy, num_episodes: int,
                     episode_steps: int) -> Callable[[Key[Array, ""]], dict[str, Array]]:
     return make_demo_rollout(task, expert, num_episodes, episode_steps)
 
 
-def record_demonstrations(task: ReachTask, num_episodes: int, episode_steps: int,
+def record_demonstrations(task: LocoManipulationTask, num_episodes: int, episode_steps: int,
                           key: Key[Array, ""], expert: ExpertPolicy | None = None
                           ) -> dict[str, Any]:
     """Expert episodes as host arrays, from one jitted rollout (compiled once per task, expert
-    and sizes):
+    and sizes); `expert` defaults to the task's scripted expert (reach or push):
 
     - states [E, T, 36], actions [E, T, 36]: g1_36 proprioception and action per 30 Hz frame;
-    - distance [E, T]: fingertip-to-target distance after each action;
+    - distance [E, T]: the task's distance to its goal after each action (reach: fingertip to
+      target; push: box to spot in the table plane);
     - success [E] (the task predicate held, no fall, no diverged physics), success_step [E]
       (frame whose action completed the predicate; T when it never held), fell [E],
       nonfinite_resets [E];
     - hand [E] (0 left, 1 right), instruction_id [E], instructions (list of E str),
-      target_robot [E, 3] (robot frame at reset), target_world [E, 3];
+      target_robot [E, 3] (robot frame at reset), target_world [E, 3] (reach: the target;
+      push: the spot);
     - fps, layout.
     """
     if num_episodes < 1 or episode_steps < 1:

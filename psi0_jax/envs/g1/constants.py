@@ -89,6 +89,20 @@ FLOOR_GEOM = "floor"
 FOOT_CORNERS = ("heel_inner", "heel_outer", "toe_inner", "toe_outer")
 
 
+PALM_COLLIDER_PART = "palm"  # `hand_collider_name`'s name for the palm capsule
+HAND_PARTS = _HAND  # the Dex3-1 joint parts; each drives one finger link
+
+
+def hand_collider_name(side: str, part: str) -> str:
+    """Geom name of one hand collider the model builder adds: the palm capsule
+    (part "palm") or the capsule along the finger link a hand joint part drives."""
+    if part == PALM_COLLIDER_PART:
+        return f"{side}_palm_collider"
+    if part not in _HAND:
+        raise KeyError(f"no hand collider part {part!r}; known: {(PALM_COLLIDER_PART,) + _HAND}")
+    return f"{side}_hand_{part}_link_collider"
+
+
 def foot_collider_names(side: str, kind: str) -> tuple[str, ...]:
     """Geom names of one foot's colliders for a `robot.foot_collider` kind."""
     if kind == "box":

@@ -148,14 +148,17 @@ def _add_hand_colliders(spec: mujoco.MjSpec, config: G1RobotConfig) -> None:
         else:
             # A fingertip link: its centre of mass sits about halfway along it.
             end = 2.0 * np.asarray(body.ipos, dtype=np.float64)
-        capsule(body, np.zeros(3), end, config.hand_collider_radius, f"{body_name}_collider")
+        side, part = body_name.split("_hand_")
+        capsule(body, np.zeros(3), end, config.hand_collider_radius,
+                c.hand_collider_name(side, part.removesuffix("_link")))
     for side, palm_body in zip(c.SIDES, c.PALM_BODIES, strict=True):
         body = spec.body(palm_body)
         finger_bases = [np.asarray(spec.body(f"{side}_hand_{f}_0_link").pos, dtype=np.float64)
                         for f in ("middle", "index")]
         thumb_base = np.asarray(spec.body(f"{side}_hand_thumb_0_link").pos, dtype=np.float64)
         far = np.mean(finger_bases, axis=0)
-        capsule(body, thumb_base, far, config.palm_collider_radius, f"{side}_palm_collider")
+        capsule(body, thumb_base, far, config.palm_collider_radius,
+                c.hand_collider_name(side, c.PALM_COLLIDER_PART))
 
 
 def _set_actuators(spec: mujoco.MjSpec, config: G1RobotConfig) -> None:
