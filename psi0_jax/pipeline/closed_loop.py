@@ -1,4 +1,5 @@
-"""The three tiers in one jitted closed loop on the reach task.
+"""The three tiers in one jitted closed loop on a loco-manipulation task (reach or push: any
+`envs.tasks.LocoManipulationTask`).
 
 Per 30 Hz control step, inside one compiled program:
 
@@ -24,6 +25,7 @@ No auto-reset: each world plays exactly one episode; success and falls are latch
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
 import jax
@@ -33,7 +35,7 @@ from jaxtyping import Array, Bool, Float, Int, Key
 
 from psi0_jax.data.normalize import normalize, unnormalize
 from psi0_jax.envs.base import State
-from psi0_jax.envs.tasks.reach import INSTRUCTIONS, LowerBodyPolicy, ReachTask
+from psi0_jax.envs.tasks.common import LocoManipulationTask, LowerBodyPolicy
 from psi0_jax.eval.system1 import LoadedExpert
 from psi0_jax.layouts import G1_36
 from psi0_jax.pipeline.executors import ChunkExecutor
@@ -45,7 +47,7 @@ class PipelineError(ValueError):
     """The tiers handed to `Pipeline` do not fit together."""
 
 
-def check_system1_fits(system1: LoadedExpert, task: ReachTask) -> None:
+def check_system1_fits(system1: LoadedExpert, task: LocoManipulationTask) -> None:
     """Refuse a System-1 whose action layout, statistics or feature widths are not the task's."""
     layout = system1.layout.name
     if layout != REQUIRED_LAYOUT:
@@ -68,9 +70,10 @@ def check_system1_fits(system1: LoadedExpert, task: ReachTask) -> None:
                             f"the model reads {model.context_dim}")
 
 
-def instruction_token_table(system1: LoadedExpert, instructions: tuple[str, ...] = INSTRUCTIONS
+def instruction_token_table(system1: LoadedExpert, instructions: Sequence[str]
                             ) -> tuple[Float[np.ndarray, "I N C"], Bool[np.ndarray, "I N"]]:
-    """System-2 features of every instruction the task can draw, indexed by instruction id."""
+    """System-2 features of every instruction the task can draw (`task.instructions`), indexed
+    by instruction id."""
     tokens, masks = zip(*(system1.features(text) for text in instructions), strict=True)
     return np.stack(tokens).astype(np.float32), np.stack(masks).astype(bool)
 
@@ -82,20 +85,20 @@ class Pipeline:
     a System-0); otherwise the task is rebuilt around the given policy, sharing its MuJoCo model.
     """
 
-    def __init__(self, task: ReachTask, system1: LoadedExpert, executor: ChunkExecutor,
+    def __init__(self, task: LocoManipulationTask, system1: LoadedExpert, executor: ChunkExecutor,
                  lower_body_policy: LowerBodyPolicy | None = None,
                  num_sample_steps: int | None = None):
         check_system1_fits(system1, task)
         executor.validate(system1.chunk_len)
         if lower_body_policy is not None:
-            task = ReachTask(task.config, lower_body_policy=lower_body_policy,
-                             mj_model=task.mj_model)
+            task = task.with_lower_body_policy(lower_body_policy)
         self.task = task
         self.system1 = system1
         self.executor = executor
         self.num_sample_steps = int(system1.config.flow.num_sample_steps
                                     if num_sample_steps is None else num_sample_steps)
-        self.context_tokens, self.context_mask = instruction_token_table(system1)
+        self.context_tokens, self.context_mask = instruction_token_table(system1,
+                                                                         task.instructions)
         self._normalization = system1.config.data.normalization
         self._jitted_rollout = jax.jit(self._rollout, static_argnames=("num_episodes",
                                                                         "num_steps"))
@@ -192,8 +195,10 @@ class Pipeline:
         - actions [E, T, 36]: physical g1_36 action sent (rad, then the 8 commands);
           actions_normalised [E, T, 36]: the executor's row before un-normalising;
         - success, fallen, nonfinite [E, T] (bool; success and fallen latched by the task),
-          distance [E, T]: fingertip-to-target distance after each step (m);
-        - instruction_id, hand [E] (int32); target_robot, target_world [E, 3];
+          distance [E, T]: the task's distance to its goal after each step (m; reach:
+          fingertip to target, push: box to spot in the table plane);
+        - instruction_id, hand [E] (int32); target_robot, target_world [E, 3] (the goal: the
+          reach target or the push spot);
         - episode0_qpos [T + 1, nq]: episode 0's joint positions from its reset on (for video).
         """
         if num_episodes < 1 or num_steps < 1:
