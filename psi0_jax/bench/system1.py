@@ -11,12 +11,16 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
+import time
 
 import jax
 import jax.numpy as jnp
 
 from psi0_jax.bench.common import device_name, device_peaks, print_table, time_calls, write_results
+from psi0_jax.bench.profile import print_profile, profile_calls
 from psi0_jax.configs.system1 import FlowConfig, OptimizerConfig
+from psi0_jax.models import flow
 from psi0_jax.models.action_expert import ActionExpert
 from psi0_jax.models.mmdit import count_params, forward_flops_per_sample, get_model_preset
 from psi0_jax.train.optimizer import make_optimizer
@@ -36,7 +40,16 @@ def synthetic_batch(key, model_config, batch_size, chunk_len, num_context_tokens
     }
 
 
-def bench_train_step(model_config, batch_size, chunk_len, num_context_tokens, repeats):
+def compile_ahead(fn, *args, **jit_kwargs):
+    """`jax.jit(fn)` lowered and compiled for `args`: the executable (which takes the same
+    arguments), its optimised HLO text (for the profile's source names) and the seconds spent."""
+    start = time.perf_counter()
+    compiled = jax.jit(fn, **jit_kwargs).lower(*args).compile()
+    return compiled, compiled.as_text(), time.perf_counter() - start
+
+
+def bench_train_step(model_config, batch_size, chunk_len, num_context_tokens, repeats,
+                     profile_dir: str | None = None):
     expert = ActionExpert(model_config, FlowConfig())
     optimizer = make_optimizer(OptimizerConfig(warmup_steps=10), 1000)
     init = jax.jit(lambda k: create_train_state(
@@ -44,8 +57,9 @@ def bench_train_step(model_config, batch_size, chunk_len, num_context_tokens, re
     state = init(jax.random.key(0))
     batch = synthetic_batch(jax.random.key(1), model_config, batch_size, chunk_len,
                             num_context_tokens)
-    step = jax.jit(make_train_step(expert, optimizer, 0.999), donate_argnums=0)
     key = jax.random.key(2)
+    step, hlo_text, compile_s = compile_ahead(make_train_step(expert, optimizer, 0.999), state,
+                                              batch, key, donate_argnums=0)
     holder = {"state": state}
 
     def one_step():
@@ -56,17 +70,23 @@ def bench_train_step(model_config, batch_size, chunk_len, num_context_tokens, re
     flops = 3.0 * forward_flops_per_sample(model_config, chunk_len, num_context_tokens) * batch_size
     tflops = flops / timing["median_s"] / 1e12
     peaks = device_peaks()
-    return {
+    row = {
         "bench": "train_step", "preset": model_config_name(model_config),
         "num_params": count_params(holder["state"].params), "batch_size": batch_size,
         "chunk_len": chunk_len, "context_tokens": num_context_tokens,
-        "compile_s": timing["first_call_s"], "step_s": timing["median_s"],
+        "compile_s": compile_s + timing["first_call_s"], "step_s": timing["median_s"],
         "samples_per_s": batch_size / timing["median_s"], "tflops": tflops,
         "mfu": tflops * 1e12 / peaks["bf16_flops"] if peaks else None,
     }
+    if profile_dir:
+        row["profile"] = profile_calls(one_step, os.path.join(profile_dir, "train_step"),
+                                       calls=min(repeats, 5), hlo_text=hlo_text)
+        print_profile(f"train step, batch {batch_size}", row["profile"])
+    return row
 
 
-def bench_step_breakdown(model_config, batch_size, chunk_len, num_context_tokens, repeats):
+def bench_step_breakdown(model_config, batch_size, chunk_len, num_context_tokens, repeats,
+                         profile_dir: str | None = None):
     """Where a train step's time goes: the loss alone (forward), loss and gradients (forward +
     backward), and the whole step (plus clipping, AdamW, EMA and the non-finite guard), each
     jitted on its own on the same batch; the differences are the backward and optimizer
@@ -89,32 +109,52 @@ def bench_step_breakdown(model_config, batch_size, chunk_len, num_context_tokens
                      "step_s": timing["median_s"],
                      "tflops": part_flops / timing["median_s"] / 1e12})
     params = None  # free the weights before the full step allocates its own train state
-    full = bench_train_step(model_config, batch_size, chunk_len, num_context_tokens, repeats)
+    full = bench_train_step(model_config, batch_size, chunk_len, num_context_tokens, repeats,
+                            profile_dir)
     backward_s = rows[1]["step_s"]
     rows.append({**full, "bench": "train_full_step",
                  "optimizer_share": (full["step_s"] - backward_s) / full["step_s"]})
     return rows
 
 
-def bench_sampling(model_config, chunk_len, num_context_tokens, num_steps, repeats):
+def bench_sampling(model_config, chunk_len, num_context_tokens, num_steps, repeats,
+                   hoisted: bool = True, profile_dir: str | None = None):
+    """10-step sampling latency at batch 1. `hoisted=False` is the baseline: every Euler step
+    computes the time conditioning itself (`velocity_fn`) instead of looking it up."""
     expert = ActionExpert(model_config, FlowConfig(num_sample_steps=num_steps))
     params = jax.jit(lambda k: expert.init(k, chunk_len, num_context_tokens))(jax.random.key(0))
     # Inference params in the compute dtype: batch-1 sampling is bound by reading weights.
     params = jax.tree.map(lambda p: p.astype(jnp.dtype(model_config.dtype)), params)
     batch = synthetic_batch(jax.random.key(1), model_config, 1, chunk_len, num_context_tokens)
-    sample = jax.jit(lambda p, obs, k: expert.sample(p, obs, k, chunk_len, num_steps))
+    observation = {k: batch[k] for k in ("context_tokens", "context_mask", "proprio")}
+    shape = (1, chunk_len, model_config.action_dim)
+
+    def sample(p, obs, k):
+        if hoisted:
+            return expert.sample(p, obs, k, chunk_len, num_steps)
+        return flow.sample_actions_from_key(expert.velocity_fn(p, obs), k, shape, num_steps,
+                                            expert.flow_config.max_sample_steps)
+
     key = jax.random.key(3)
-    timing = time_calls(lambda: sample(params, batch, key), warmup=5, repeats=repeats)
+    compiled, hlo_text, compile_s = compile_ahead(sample, params, observation, key)
+    timing = time_calls(lambda: compiled(params, observation, key), warmup=5, repeats=repeats)
     param_bytes = sum(p.size * p.dtype.itemsize for p in jax.tree.leaves(params))
     peaks = device_peaks()
     bound = param_bytes * num_steps / peaks["hbm_bytes_per_s"] if peaks else None
-    return {
-        "bench": "sample_b1", "preset": model_config_name(model_config),
+    row = {
+        "bench": "sample_b1" if hoisted else "sample_b1_per_step_time",
+        "preset": model_config_name(model_config),
         "num_params": count_params(params), "euler_steps": num_steps, "chunk_len": chunk_len,
-        "compile_s": timing["first_call_s"], "latency_s": timing["median_s"],
+        "compile_s": compile_s + timing["first_call_s"], "latency_s": timing["median_s"],
         "weights_read_bound_s": bound,
         "latency_over_bound": timing["median_s"] / bound if bound else None,
     }
+    if profile_dir:
+        row["profile"] = profile_calls(lambda: compiled(params, observation, key),
+                                       os.path.join(profile_dir, row["bench"]),
+                                       calls=min(repeats, 10), hlo_text=hlo_text)
+        print_profile(row["bench"], row["profile"])
+    return row
 
 
 def model_config_name(model_config) -> str:
@@ -132,14 +172,20 @@ def main(argv: list[str] | None = None) -> list[dict]:
     parser.add_argument("--repeats", type=int, default=20 if on_gpu else 3)
     parser.add_argument("--attention", default="cudnn" if on_gpu else "xla")
     parser.add_argument("--parts", default="train,sample",
-                        help="which of train,sample,breakdown to run (breakdown: forward, "
-                             "forward+backward and full step timed apart)")
+                        help="which of train,sample,sample_baseline,breakdown to run "
+                             "(breakdown: forward, forward+backward and full step timed apart; "
+                             "sample_baseline: sampling without the hoisted time conditioning)")
+    parser.add_argument("--profile", action="store_true",
+                        help="also trace the train step and the samplers and sum kernel time by "
+                             "kind (matmul, attention, fusion) and by HLO op")
     parser.add_argument("--out", default="bench/results")
     parser.add_argument("--name", default="system1", help="results file stem")
     args = parser.parse_args(argv)
     parts = {p.strip() for p in args.parts.split(",") if p.strip()}
-    if not parts or not parts <= {"train", "sample", "breakdown"}:
-        parser.error(f"--parts takes train, sample and/or breakdown, got {args.parts!r}")
+    known = {"train", "sample", "sample_baseline", "breakdown"}
+    if not parts or not parts <= known:
+        parser.error(f"--parts takes some of {sorted(known)}, got {args.parts!r}")
+    profile_dir = os.path.join(args.out, f"trace_{args.name}") if args.profile else None
 
     model_config = dataclasses.replace(
         get_model_preset(args.preset), attention_impl=args.attention,
@@ -149,13 +195,17 @@ def main(argv: list[str] | None = None) -> list[dict]:
     rows = []
     if "train" in parts:
         rows.append(bench_train_step(model_config, args.batch_size, args.chunk_len,
-                                     args.context_tokens, args.repeats))
+                                     args.context_tokens, args.repeats, profile_dir))
     if "breakdown" in parts:
         rows += bench_step_breakdown(model_config, args.batch_size, args.chunk_len,
-                                     args.context_tokens, args.repeats)
+                                     args.context_tokens, args.repeats, profile_dir)
     if "sample" in parts:
         rows.append(bench_sampling(model_config, args.chunk_len, args.context_tokens,
-                                   args.euler_steps, args.repeats))
+                                   args.euler_steps, args.repeats, profile_dir=profile_dir))
+    if "sample_baseline" in parts:
+        rows.append(bench_sampling(model_config, args.chunk_len, args.context_tokens,
+                                   args.euler_steps, args.repeats, hoisted=False,
+                                   profile_dir=profile_dir))
     print_table(rows, ["bench", "preset", "num_params", "batch_size", "compile_s", "step_s",
                        "samples_per_s", "tflops", "mfu", "optimizer_share", "latency_s",
                        "weights_read_bound_s", "latency_over_bound"])

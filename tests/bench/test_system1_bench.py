@@ -28,3 +28,16 @@ def test_train_row_reports_throughput(tmp_path):
 def test_unknown_part_is_refused(tmp_path):
     with pytest.raises(SystemExit):
         system1.main(["--parts", "training", "--out", str(tmp_path)])
+
+
+def test_profiled_samplers_attribute_kernel_time_to_model_ops(tmp_path):
+    rows = system1.main(["--parts", "sample,sample_baseline", "--repeats", "2", "--profile",
+                         "--out", str(tmp_path), "--name", "p"])
+    assert [r["bench"] for r in rows] == ["sample_b1", "sample_b1_per_step_time"]
+    for row in rows:
+        profile = row["profile"]
+        assert profile["device_s_per_call"] > 0 and profile["kernels_per_call"] > 0
+        assert abs(sum(profile["by_kind_share"].values()) - 1.0) < 1e-6
+        # The metadata ties the heaviest kernels back to the MM-DiT's modules.
+        assert any("MMDiT" in op["source"] for op in profile["top_ops"])
+    assert list(tmp_path.glob("trace_p/sample_b1/**/*.xplane.pb"))
