@@ -158,7 +158,8 @@ def bench_sampling(model_config, chunk_len, num_context_tokens, num_steps, repea
 
 
 def model_config_name(model_config) -> str:
-    return f"w{model_config.width}d{model_config.depth}h{model_config.num_heads}"
+    scanned = "-scan" if model_config.scan_layers else ""
+    return f"w{model_config.width}d{model_config.depth}h{model_config.num_heads}{scanned}"
 
 
 def main(argv: list[str] | None = None) -> list[dict]:
@@ -175,6 +176,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
                         help="which of train,sample,sample_baseline,breakdown to run "
                              "(breakdown: forward, forward+backward and full step timed apart; "
                              "sample_baseline: sampling without the hoisted time conditioning)")
+    parser.add_argument("--scan-layers", action="store_true",
+                        help="run the MM-DiT's blocks as one nn.scan over stacked weights")
     parser.add_argument("--profile", action="store_true",
                         help="also trace the train step and the samplers and sum kernel time by "
                              "kind (matmul, attention, fusion) and by HLO op")
@@ -189,7 +192,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
 
     model_config = dataclasses.replace(
         get_model_preset(args.preset), attention_impl=args.attention,
-        dtype="bfloat16" if on_gpu else "float32",
+        dtype="bfloat16" if on_gpu else "float32", scan_layers=args.scan_layers,
     )
     print(f"[bench] System-1 on {device_name()}, preset {args.preset}")
     rows = []

@@ -47,6 +47,9 @@ class MMDiTConfig:
     param_dtype: str = "float32"  # master-weight dtype (fp32 keeps AdamW updates exact)
     attention_impl: str = "xla"  # "xla" everywhere, or "cudnn" flash attention on GPU
     remat: bool = False  # rematerialise each block in the backward pass to save memory
+    # Run the depth-1 full blocks as one flax nn.scan over stacked weights (one compiled block,
+    # ~14x fewer parameter leaves); the last, context-pre-only block stays separate.
+    scan_layers: bool = False
 
     def validate(self, prefix: str = "model") -> None:
         for name in ("width", "depth", "num_heads", "context_dim", "proprio_dim", "action_dim",
@@ -61,6 +64,10 @@ class MMDiTConfig:
         check_choice(self.dtype, DTYPES, f"{prefix}.dtype")
         check_choice(self.param_dtype, DTYPES, f"{prefix}.param_dtype")
         check_choice(self.attention_impl, ATTENTION_IMPLS, f"{prefix}.attention_impl")
+        # The scan covers the depth - 1 full blocks; with one block there is nothing to scan.
+        check(not self.scan_layers or self.depth >= 2, f"{prefix}.scan_layers",
+              f"needs depth >= 2 (it scans the depth - 1 blocks before the last), got depth "
+              f"{self.depth}; set scan_layers=False")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -110,6 +117,11 @@ class DataConfig:
     min_confidence: float = 0.0  # EgoDex frames below this are dropped (joint data has none)
     prefetch: int = 2  # batches kept ready on device ahead of the train step
     max_samples: int = 0  # cap on chunks used (0 = all); 8 lets tests overfit a tiny set
+    # Windows start at every frame, and a chunk that runs past the episode's end repeats its
+    # last action (as LeRobot's padded delta timestamps do). Without it a window needs a whole
+    # chunk ahead: demonstrations that end at success (~37 frames for reach) give chunk-30
+    # windows only from their first frames, and the policy never sees the approach's end.
+    pad_episode_end: bool = True
 
     @property
     def joint_space(self) -> bool:
@@ -168,6 +180,10 @@ class OptimizerConfig:
     eps: float = 1e-8
     grad_clip_norm: float = 1.0  # global-norm clipping; 0 disables
     ema_decay: float = 0.999  # EMA of weights used for inference; 0 disables
+    # Ramp the EMA in: step t uses min(ema_decay, (1 + t) / (10 + t)). A fixed 0.999 from step 0
+    # still gives the initial weights 0.999**1500 = 22% of the average after 1,500 steps, and
+    # the inference weights of a short run from scratch are then mostly untrained.
+    ema_warmup: bool = True
 
     def validate(self, prefix: str = "optim") -> None:
         check(self.learning_rate > 0, f"{prefix}.learning_rate", "must be positive")

@@ -81,6 +81,9 @@ class ChunkDataset:
         scene_frames: Float[np.ndarray, "F S"] | None = None,
         scene_stats: NormStats | None = None,
         scene_projection: SceneProjection | None = None,
+        # Last row of each window's episode: chunk rows past it repeat it (padding at the
+        # episode's end). None: every window's chunk lies inside its episode.
+        window_last_rows: Int[np.ndarray, " W"] | None = None,
     ):
         if len(window_starts) == 0:
             raise ValueError("ChunkDataset needs at least one window")
@@ -91,6 +94,7 @@ class ChunkDataset:
         self.action_frames = action_frames
         self.window_starts = window_starts
         self.window_episode = window_episode
+        self.window_last_rows = window_last_rows
         self.context_tokens = context_tokens
         self.context_mask = context_mask
         self.state_stats = state_stats
@@ -154,22 +158,30 @@ class ChunkDataset:
 
         episodes = _read_episodes(config, root, layout, num_workers)
         window_frames = config.window_frames
-        starts, owners, offset = [], [], 0
+        action_offset = window_frames - config.chunk_len
+        # With padding a window may run this many frames past its episode's last one; they
+        # repeat the last frame (and its confidence). Its first action must still be real.
+        overhang = window_frames - 1 - action_offset if config.pad_episode_end else 0
+        min_frames = window_frames - overhang
+        starts, owners, last_rows, offset = [], [], [], 0
         too_short = []
         for index, episode in enumerate(episodes):
-            valid = _valid_window_starts(episode.confidences, window_frames,
-                                         config.min_confidence)
-            if episode.num_frames < window_frames:
+            confidences = np.concatenate(
+                [episode.confidences, np.repeat(episode.confidences[-1:], overhang)])
+            valid = _valid_window_starts(confidences, window_frames, config.min_confidence)
+            if episode.num_frames < min_frames:
                 too_short.append(episode)
             starts.append(valid + offset)
             owners.append(np.full(valid.size, index, np.int64))
+            last_rows.append(np.full(valid.size, offset + episode.num_frames - 1, np.int64))
             offset += episode.num_frames
         window_starts = np.concatenate(starts)
         window_episode = np.concatenate(owners)
+        window_last_rows = np.concatenate(last_rows) if overhang else None
         if window_starts.size == 0:
             longest = max(episodes, key=lambda e: e.num_frames)
             reason = (
-                f"chunk_len={config.chunk_len} needs episodes of at least {window_frames} "
+                f"chunk_len={config.chunk_len} needs episodes of at least {min_frames} "
                 f"frames; the longest, {longest.path}, has {longest.num_frames}"
                 if len(too_short) == len(episodes)
                 else f"every window of {window_frames} frames contains a frame with confidence "
@@ -178,13 +190,15 @@ class ChunkDataset:
             raise ConfigError(f"config field 'data.chunk_len': no action chunk fits: {reason}")
         if too_short:
             warnings.warn(
-                f"{len(too_short)} episode(s) shorter than a window of {window_frames} frames "
+                f"{len(too_short)} episode(s) shorter than {min_frames} frames "
                 f"give no windows, e.g. {too_short[0].path} ({too_short[0].num_frames})",
                 stacklevel=2,
             )
         if config.max_samples:
             window_starts = window_starts[: config.max_samples]
             window_episode = window_episode[: config.max_samples]
+            if window_last_rows is not None:
+                window_last_rows = window_last_rows[: config.max_samples]
 
         raw_states = np.concatenate([episode.states for episode in episodes])
         if stats is None:
@@ -217,11 +231,12 @@ class ChunkDataset:
             action_stats=action_stats,
             layout=layout,
             chunk_len=config.chunk_len,
-            action_offset=config.window_frames - config.chunk_len,
+            action_offset=action_offset,
             normalization=config.normalization,
             episode_paths=tuple(e.path for e in episodes),
             instructions=tuple(e.instruction for e in episodes),
             **scene,
+            window_last_rows=window_last_rows,
         )
 
     def __len__(self) -> int:
@@ -266,7 +281,10 @@ class ChunkDataset:
         proprio = np.zeros((batch_size, MAX_ACTION_DIM), np.float32)
         actions = np.zeros((batch_size, self.chunk_len, MAX_ACTION_DIM), np.float32)
         proprio[:, :dim] = self.frames[starts]
-        actions[:, :, :dim] = self.action_frames[starts[:, None] + self._chunk_offsets]
+        rows = starts[:, None] + self._chunk_offsets
+        if self.window_last_rows is not None:
+            rows = np.minimum(rows, self.window_last_rows[windows][:, None])
+        actions[:, :, :dim] = self.action_frames[rows]
         context_tokens = self.context_tokens[episode]
         context_mask = self.context_mask[episode]
         if self.scene_projection is not None:

@@ -18,6 +18,9 @@ the action output is invariant to the order of context tokens, and every action 
 whole context at relative offset equal to its own index in the chunk.
 
 Apply with `MMDiT(config).apply({"params": params}, ...)` where `params = init_params(...)`.
+With `config.scan_layers`, the depth - 1 full blocks run as one `nn.scan` over stacked weights
+(params["blocks"]["block"], leading axis depth - 1) and the last block stays `block_{depth-1}`;
+`stack_block_params` / `unstack_block_params` convert params between the two layouts.
 Flow time follows DESIGN.md section 2: tau = 0 is pure noise, tau = 1 the clean chunk.
 """
 
@@ -311,6 +314,63 @@ class JointBlock(nn.Module):
         return context_out, action_out
 
 
+class ScannedJointBlock(nn.Module):
+    """A full JointBlock in the step form `nn.scan` wants: (carry, inputs) -> (carry, output).
+
+    The carry is (context, action); `modulation` is this layer's slice of the stacked adaLN
+    vectors (None: computed from `cond`). With `modulation_only`, the carry passes through and
+    the output is the block's (context, action) modulation, stacked over layers by the scan.
+    """
+
+    config: MMDiTConfig
+    modulation_only: bool = False
+
+    @nn.compact
+    def __call__(
+        self,
+        carry: tuple[Array, Array] | None,
+        key_mask: Bool[Array, "b s"] | None,
+        cond: Float[Array, "b d"] | None,
+        rope_cos: Float[Array, "h d2"] | None,
+        rope_sin: Float[Array, "h d2"] | None,
+        modulation: tuple[Array, Array] | None,
+    ):
+        block = JointBlock(self.config, name="block")
+        if self.modulation_only:
+            return carry, block(None, None, None, cond, None, None, modulation_only=True)
+        context, action = carry
+        return block(context, action, key_mask, cond, rope_cos, rope_sin,
+                     modulation=modulation), None
+
+
+# The params entry of the scanned blocks (with `scan_layers`): params[SCANNED_BLOCKS][
+# SCANNED_BLOCK] is one JointBlock's tree with a leading layer axis of length depth - 1.
+SCANNED_BLOCKS = "blocks"
+SCANNED_BLOCK = "block"
+
+
+def _scanned_blocks(config: MMDiTConfig, *, remat: bool = False,
+                    modulation_only: bool = False) -> nn.Module:
+    """The depth - 1 full blocks as one scanned module over stacked weights."""
+    body = ScannedJointBlock
+    if remat:
+        # The scan already keeps XLA from merging the recomputation into the forward pass, so
+        # the remat's own CSE barrier would only cost speed (flax's advice for remat in scan).
+        body = nn.remat(body, prevent_cse=False)
+    # key_mask, cond and the RoPE tables are the same for every layer; the stacked modulations
+    # (when given) carry the layer on axis 1, behind the batch axis, as the table holds them,
+    # and the modulation-only outputs are stacked the same way.
+    scanned = nn.scan(
+        body,
+        variable_axes={"params": 0},
+        split_rngs={"params": True},
+        in_axes=(nn.broadcast, nn.broadcast, nn.broadcast, nn.broadcast, 1),
+        out_axes=1,
+        length=config.depth - 1,
+    )
+    return scanned(config, modulation_only=modulation_only, name=SCANNED_BLOCKS)
+
+
 class FinalLayer(nn.Module):
     """adaLN (shift, scale) and a zero-initialised projection, so the initial velocity is 0."""
 
@@ -353,15 +413,30 @@ class MMDiT(nn.Module):
         back as `modulations` skips their computation (`flow_time` is then unused). A sampler
         computes them for every Euler step before its loop, reading their weights, about a
         third of the model, once instead of once per step.
+
+        With `scan_layers`, the scanned blocks' entry is "blocks": (context [b, depth-1, m],
+        action [b, depth-1, m]), the layer axis behind the batch axis so that every leaf of
+        the table has the flow-time batch first; "block_{depth-1}" and "final" are as above.
         """
         cfg = self.config
+        last = cfg.depth - 1
+        if cfg.scan_layers:
+            check(cfg.depth >= 2, "model.scan_layers",
+                  f"needs depth >= 2, got depth {cfg.depth}; set scan_layers=False")
         if modulations_only:
             cond = FlowTimeEmbedding(cfg, name="flow_time_embed")(flow_time)
-            table: dict[str, Any] = {
-                f"block_{index}": JointBlock(cfg, context_pre_only=index == cfg.depth - 1,
-                                             name=f"block_{index}")(
+            if cfg.scan_layers:
+                _, stacked = _scanned_blocks(cfg, modulation_only=True)(
+                    None, None, cond, None, None, None)
+                table: dict[str, Any] = {SCANNED_BLOCKS: stacked}
+                unrolled = (last,)
+            else:
+                table = {}
+                unrolled = tuple(range(cfg.depth))
+            for index in unrolled:
+                table[f"block_{index}"] = JointBlock(
+                    cfg, context_pre_only=index == last, name=f"block_{index}")(
                     None, None, None, cond, None, None, modulation_only=True)
-                for index in range(cfg.depth)}
             table["final"] = FinalLayer(cfg, name="final_layer")(None, cond,
                                                                  modulation_only=True)
             return table
@@ -385,9 +460,16 @@ class MMDiT(nn.Module):
         rope_sin = jnp.asarray(rope_sin[:chunk_len])
 
         # Remat saves memory in the backward pass; inference (given modulations) needs none.
-        block_cls = nn.remat(JointBlock) if cfg.remat and modulations is None else JointBlock
-        for index in range(cfg.depth):
-            block = block_cls(cfg, context_pre_only=index == cfg.depth - 1, name=f"block_{index}")
+        remat = cfg.remat and modulations is None
+        block_cls = nn.remat(JointBlock) if remat else JointBlock
+        first_unrolled = 0
+        if cfg.scan_layers:
+            stacked = None if modulations is None else modulations[SCANNED_BLOCKS]
+            (context, action), _ = _scanned_blocks(cfg, remat=remat)(
+                (context, action), key_mask, cond, rope_cos, rope_sin, stacked)
+            first_unrolled = last
+        for index in range(first_unrolled, cfg.depth):
+            block = block_cls(cfg, context_pre_only=index == last, name=f"block_{index}")
             if modulations is None:
                 context, action = block(context, action, key_mask, cond, rope_cos, rope_sin)
             else:
@@ -458,6 +540,57 @@ def init_params(config: MMDiTConfig, key: jax.Array, chunk_len: int,
 def count_params(params: Any) -> int:
     """Number of scalars in a params pytree (arrays or `jax.ShapeDtypeStruct`s)."""
     return sum(math.prod(leaf.shape) for leaf in jax.tree_util.tree_leaves(params))
+
+
+def stack_block_params(params: dict[str, Any], depth: int) -> dict[str, Any]:
+    """Unrolled params (`scan_layers=False`: block_0 .. block_{depth-1}) -> the scanned layout
+    (`scan_layers=True`): block_0 .. block_{depth-2} stacked on a new leading axis under
+    params["blocks"]["block"]; the last block and every other entry are kept as they are.
+
+    With `unstack_block_params`, its inverse, a checkpoint of one layout can be converted to
+    the other; the two models compute the same function from converted params.
+    """
+    check(depth >= 2, "model.scan_layers", f"needs depth >= 2, got depth {depth}")
+    scanned = [f"block_{index}" for index in range(depth - 1)]
+    expected = {*scanned, f"block_{depth - 1}"}
+    # A depth that disagrees with the checkpoint must fail, not drop or keep stray blocks.
+    blocks = {name for name in params if name.startswith("block_") or name == SCANNED_BLOCKS}
+    if blocks != expected:
+        raise KeyError(f"stack_block_params: expected unrolled params with block_0 .. "
+                       f"block_{depth - 1} for depth {depth}, got block entries {sorted(blocks)}")
+    stacked = jax.tree.map(lambda *layers: jnp.stack(layers), *[params[n] for n in scanned])
+    # Keep the entries' order, with the stack where block_0 was.
+    out: dict[str, Any] = {}
+    for name, value in params.items():
+        if name == scanned[0]:
+            out[SCANNED_BLOCKS] = {SCANNED_BLOCK: stacked}
+        elif name not in scanned:
+            out[name] = value
+    return out
+
+
+def unstack_block_params(params: dict[str, Any], depth: int) -> dict[str, Any]:
+    """The scanned layout (`scan_layers=True`) -> unrolled params (`scan_layers=False`); the
+    inverse of `stack_block_params`, for converting a checkpoint between the two layouts."""
+    check(depth >= 2, "model.scan_layers", f"needs depth >= 2, got depth {depth}")
+    blocks = {name for name in params if name.startswith("block_") or name == SCANNED_BLOCKS}
+    if blocks != {SCANNED_BLOCKS, f"block_{depth - 1}"}:
+        raise KeyError(f"unstack_block_params: expected scanned params with "
+                       f"{SCANNED_BLOCKS!r} and block_{depth - 1} for depth {depth}, got block "
+                       f"entries {sorted(blocks)}")
+    stacked = params[SCANNED_BLOCKS][SCANNED_BLOCK]
+    lengths = {leaf.shape[0] for leaf in jax.tree_util.tree_leaves(stacked)}
+    if lengths != {depth - 1}:
+        raise ValueError(f"unstack_block_params: stacked blocks have leading axes {lengths}, "
+                         f"expected depth - 1 = {depth - 1}")
+    out: dict[str, Any] = {}
+    for name, value in params.items():
+        if name == SCANNED_BLOCKS:
+            for index in range(depth - 1):
+                out[f"block_{index}"] = jax.tree.map(lambda leaf, i=index: leaf[i], stacked)
+        else:
+            out[name] = value
+    return out
 
 
 MODEL_PRESETS: dict[str, MMDiTConfig] = {

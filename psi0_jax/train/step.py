@@ -17,8 +17,19 @@ Batch = dict[str, jax.Array]
 TrainStep = Callable[[TrainState, Batch, jax.Array], tuple[TrainState, dict[str, jax.Array]]]
 
 
+def ema_decay_at(step: jax.Array, ema_decay: float, warmup: bool) -> jax.Array:
+    """The EMA decay of optimizer step `step` (0-based): `ema_decay`, or with `warmup` the
+    ramp min(ema_decay, (1 + t) / (10 + t)), which lets the average follow the weights while
+    they move fast early on and settles at `ema_decay` after about 10 / (1 - ema_decay) steps."""
+    if not warmup:
+        return jnp.asarray(ema_decay, jnp.float32)
+    t = step.astype(jnp.float32)
+    return jnp.minimum(ema_decay, (1.0 + t) / (10.0 + t))
+
+
 def make_train_step(
-    expert: ActionExpert, optimizer: optax.GradientTransformation, ema_decay: float
+    expert: ActionExpert, optimizer: optax.GradientTransformation, ema_decay: float,
+    ema_warmup: bool = True,
 ) -> TrainStep:
     """`train_step(state, batch, key)`; the step's noise is `fold_in(key, state.step)`, so a
     resumed run draws exactly what an uninterrupted one would."""
@@ -32,9 +43,10 @@ def make_train_step(
         updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
         if ema_decay > 0:
+            decay = ema_decay_at(state.step, ema_decay, ema_warmup)
             ema_params = jax.tree.map(
-                lambda e, p: ema_decay * e + (1.0 - ema_decay) * p, state.ema_params, params
-            )
+                lambda e, p: (decay * e + (1.0 - decay) * p).astype(e.dtype), state.ema_params,
+                params)
         else:
             ema_params = params
 

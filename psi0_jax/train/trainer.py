@@ -161,7 +161,8 @@ def train(config: TrainConfig, devices: list[jax.Device] | None = None) -> Train
     assets = make_assets(config, dataset, num_params, init_record)
 
     step_fn = jit_train_step(
-        make_train_step(expert, optimizer, config.optim.ema_decay), mesh, abstract_state
+        make_train_step(expert, optimizer, config.optim.ema_decay, config.optim.ema_warmup),
+        mesh, abstract_state
     )
     schedule = make_schedule(config.optim, config.num_steps)
     start_step = int(state.step)

@@ -41,3 +41,9 @@ def test_profiled_samplers_attribute_kernel_time_to_model_ops(tmp_path):
         # The metadata ties the heaviest kernels back to the MM-DiT's modules.
         assert any("MMDiT" in op["source"] for op in profile["top_ops"])
     assert list(tmp_path.glob("trace_p/sample_b1/**/*.xplane.pb"))
+
+
+def test_scanned_layers_row_is_named_apart(tmp_path):
+    rows = system1.main(["--parts", "train", "--repeats", "1", "--batch-size", "2",
+                         "--scan-layers", "--out", str(tmp_path)])
+    assert rows[0]["preset"].endswith("-scan") and rows[0]["samples_per_s"] > 0

@@ -46,7 +46,8 @@ def _assert_batches_equal(a, b):
 
 
 def test_batch_keys_shapes_dtypes_and_masks(dataset):
-    assert len(dataset) == NUM_EPISODES * (EPISODE_LEN - CHUNK)
+    # Padded at the episode end: every state with at least one next state starts a window.
+    assert len(dataset) == NUM_EPISODES * (EPISODE_LEN - 1)
     batch = dataset.batch_at(0, batch_size=5, seed=0)
     assert tuple(batch) == BATCH_KEYS
     expected = {
@@ -64,6 +65,29 @@ def test_batch_keys_shapes_dtypes_and_masks(dataset):
     assert batch["context_mask"].any(axis=1).all()
 
 
+def test_unpadded_windows_keep_whole_chunks_inside_the_episode(dataset_root):
+    root, _ = dataset_root
+    unpadded = ChunkDataset.from_config(_config(root, pad_episode_end=False), root,
+                                        TextProjectionFeatures(TOKENS, FEATURES))
+    assert len(unpadded) == NUM_EPISODES * (EPISODE_LEN - CHUNK)
+    assert unpadded.window_last_rows is None
+
+
+def test_padded_windows_repeat_the_last_frame(dataset):
+    dim = EGODEX48.dim
+    last_episode_rows = dataset.frames.shape[0] - 1
+    # The very last window starts at the episode's second-to-last frame: its whole chunk is
+    # the last frame repeated.
+    window = int(np.argmax(dataset.window_starts))
+    assert dataset.window_starts[window] == last_episode_rows - 1
+    order = dataset.window_indices(0, len(dataset), seed=0)
+    step_row = int(np.flatnonzero(order == window)[0])
+    batch = dataset.batch_at(0, len(dataset), seed=0)
+    np.testing.assert_allclose(batch["actions"][step_row, :, :dim],
+                               np.broadcast_to(dataset.frames[last_episode_rows], (CHUNK, dim)),
+                               atol=1e-6)
+
+
 def test_windows_are_state_then_next_states(dataset):
     windows = dataset.window_indices(3, 4, seed=7)
     batch = dataset.batch_at(3, 4, seed=7)
@@ -75,8 +99,9 @@ def test_windows_are_state_then_next_states(dataset):
             read_episode(p).num_frames for p in dataset.episode_paths[:episode_index])
         states = normalize(episode.states, dataset.stats, "zscore")
         np.testing.assert_allclose(batch["proprio"][row, :dim], states[first], atol=1e-6)
-        np.testing.assert_allclose(batch["actions"][row, :, :dim],
-                                   states[first + 1:first + 1 + CHUNK], atol=1e-6)
+        # Rows past the episode's end repeat its last state.
+        rows = np.minimum(np.arange(first + 1, first + 1 + CHUNK), len(states) - 1)
+        np.testing.assert_allclose(batch["actions"][row, :, :dim], states[rows], atol=1e-6)
         features = TextProjectionFeatures(TOKENS, FEATURES)(episode.instruction)
         np.testing.assert_array_equal(batch["context_tokens"][row], features.tokens)
 
@@ -108,8 +133,8 @@ def test_given_stats_are_used_and_checked(dataset, dataset_root):
 def test_chunk_too_long_names_chunk_len_and_file(dataset_root):
     root, paths = dataset_root
     with pytest.raises(ConfigError, match="chunk_len") as info:
-        ChunkDataset.from_config(_config(root, chunk_len=EPISODE_LEN), root,
-                                 TextProjectionFeatures(TOKENS, FEATURES))
+        ChunkDataset.from_config(_config(root, chunk_len=EPISODE_LEN, pad_episode_end=False),
+                                 root, TextProjectionFeatures(TOKENS, FEATURES))
     assert any(path in str(info.value) for path in paths)
 
 
@@ -122,7 +147,8 @@ def test_token_count_mismatch_is_a_config_error(dataset_root):
 def test_min_confidence_and_max_samples(dataset_root):
     root, _ = dataset_root
     source = TextProjectionFeatures(TOKENS, FEATURES)
-    strict = ChunkDataset.from_config(_config(root, min_confidence=0.85), root, source)
+    strict = ChunkDataset.from_config(_config(root, min_confidence=0.85, pad_episode_end=False),
+                                      root, source)
     full = len(strict)
     confidences = np.concatenate([read_episode(p).confidences for p in strict.episode_paths])
     assert full < NUM_EPISODES * (EPISODE_LEN - CHUNK)  # the generator drops tracking sometimes

@@ -4,6 +4,8 @@ the free rows through attention."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -11,7 +13,7 @@ import pytest
 
 from psi0_jax.configs.system1 import FlowConfig
 from psi0_jax.models.action_expert import ActionExpert
-from psi0_jax.models.mmdit import get_model_preset
+from psi0_jax.models.mmdit import get_model_preset, stack_block_params
 
 CHUNK, NUM_CONTEXT, BATCH, STEPS = 8, 4, 2, 5
 
@@ -26,6 +28,21 @@ def expert_and_params():
     leaves = [leaf + 0.05 * jax.random.normal(k, leaf.shape, leaf.dtype)
               for leaf, k in zip(leaves, keys, strict=True)]
     return expert, jax.tree_util.tree_unflatten(treedef, leaves)
+
+
+@pytest.fixture(scope="module", params=[2, 3], ids=lambda depth: f"depth{depth}")
+def unrolled_and_scanned(request):
+    """An unrolled expert with perturbed params, and its scan_layers twin on the same weights."""
+    config = dataclasses.replace(get_model_preset("tiny"), depth=request.param)
+    expert = ActionExpert(config, FlowConfig())
+    params = expert.init(jax.random.key(0), CHUNK, NUM_CONTEXT)
+    leaves, treedef = jax.tree_util.tree_flatten(params)
+    keys = jax.random.split(jax.random.key(1), len(leaves))
+    params = jax.tree_util.tree_unflatten(treedef, [
+        leaf + 0.05 * jax.random.normal(k, leaf.shape, leaf.dtype)
+        for leaf, k in zip(leaves, keys, strict=True)])
+    scanned = ActionExpert(dataclasses.replace(config, scan_layers=True), FlowConfig())
+    return expert, params, scanned, stack_block_params(params, config.depth)
 
 
 @pytest.fixture(scope="module")
@@ -110,3 +127,31 @@ def test_modulation_table_matches_per_time_network_and_compiles_once(expert_and_
     for n in (2, 7):
         sample(params, observation, jax.random.key(0), n).block_until_ready()
     assert sample._cache_size() == 1
+
+
+def test_hoisted_sample_with_scanned_blocks_equals_the_plain_field(unrolled_and_scanned,
+                                                                  observation):
+    """With scan_layers, the table's stacked block entry keeps the flow-time axis first, and
+    sampling through it integrates the same field as the per-step network (and as the unrolled
+    model on the same weights)."""
+    from psi0_jax.models import flow
+
+    unrolled, params, scanned, stacked = unrolled_and_scanned
+    depth = scanned.model_config.depth
+    table = scanned.modulation_table(stacked, jnp.asarray([0.0, 0.3, 0.9]))
+    assert set(table) == {"blocks", f"block_{depth - 1}", "final"}
+    width = scanned.model_config.width
+    assert table["blocks"][0].shape == (3, depth - 1, 6 * width)
+    assert table["blocks"][1].shape == (3, depth - 1, 6 * width)
+    assert table[f"block_{depth - 1}"][0].shape == (3, 2 * width)
+
+    key, num_steps = jax.random.key(9), 3
+    hoisted = scanned.sample(stacked, observation, key, CHUNK, num_steps)
+    plain = flow.sample_actions_from_key(
+        scanned.velocity_fn(stacked, observation), key,
+        (BATCH, CHUNK, scanned.model_config.action_dim), num_steps,
+        scanned.flow_config.max_sample_steps)
+    np.testing.assert_allclose(np.asarray(hoisted), np.asarray(plain), rtol=1e-5, atol=1e-5)
+    assert float(jnp.abs(plain).max()) > 0.1
+    reference = unrolled.sample(params, observation, key, CHUNK, num_steps)
+    np.testing.assert_allclose(np.asarray(hoisted), np.asarray(reference), rtol=1e-5, atol=1e-5)

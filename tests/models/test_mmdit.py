@@ -11,12 +11,16 @@ import numpy as np
 import pytest
 
 from psi0_jax.configs.base import ConfigError
+from psi0_jax.configs.system1 import FlowConfig
+from psi0_jax.models.action_expert import ActionExpert
 from psi0_jax.models.mmdit import (
     MMDiT,
     count_params,
     forward_flops_per_sample,
     get_model_preset,
     init_params,
+    stack_block_params,
+    unstack_block_params,
 )
 
 TINY = get_model_preset("tiny")
@@ -216,3 +220,96 @@ def test_padded_joint_attention_equals_unpadded():
     padded = joint_attention(q, k, v, mask, "xla", pad_multiple=8)
     assert padded.shape == plain.shape == (2, 31, 4, 16)
     np.testing.assert_allclose(np.asarray(padded), np.asarray(plain), rtol=1e-5, atol=1e-6)
+
+
+# ------------------------------------------------------------------ scanned blocks (scan_layers)
+def perturb(params, seed=1):
+    leaves, treedef = jax.tree_util.tree_flatten(params)
+    keys = jax.random.split(jax.random.key(seed), len(leaves))
+    return jax.tree_util.tree_unflatten(treedef, [
+        leaf + 0.05 * jax.random.normal(k, leaf.shape, leaf.dtype)
+        for leaf, k in zip(leaves, keys, strict=True)])
+
+
+@functools.cache
+def unrolled_and_scanned(depth):
+    """(unrolled config, scanned config, perturbed unrolled params, the same stacked)."""
+    unrolled = dataclasses.replace(TINY, depth=depth)
+    scanned = dataclasses.replace(unrolled, scan_layers=True)
+    params = perturb(init_params(unrolled, jax.random.key(0), CHUNK, NUM_CONTEXT))
+    return unrolled, scanned, params, stack_block_params(params, depth)
+
+
+@pytest.mark.parametrize("depth", [2, 3])
+def test_scanned_blocks_compute_the_unrolled_velocity(depth, inputs):
+    unrolled, scanned, params, stacked = unrolled_and_scanned(depth)
+    assert not bool(inputs["context_mask"].all())  # some context tokens are padding
+    expected = np.asarray(jitted_apply(unrolled)(params, inputs))
+    got = np.asarray(jitted_apply(scanned)(stacked, inputs))
+    assert np.abs(expected).max() > 1e-3
+    np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("depth", [2, 3])
+def test_stack_and_unstack_block_params_are_inverse(depth):
+    _, scanned, params, stacked = unrolled_and_scanned(depth)
+    round_trip = unstack_block_params(stacked, depth)
+    assert jax.tree_util.tree_structure(round_trip) == jax.tree_util.tree_structure(params)
+    for a, b in zip(jax.tree_util.tree_leaves(round_trip), jax.tree_util.tree_leaves(params),
+                    strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+    # A fresh scanned init has the converted layout: one stacked block plus the last one.
+    fresh = init_params(scanned, jax.random.key(0), CHUNK, NUM_CONTEXT)
+    assert set(fresh) == {"blocks", f"block_{depth - 1}", "flow_time_embed", "context_in",
+                          "proprio_in", "action_in", "final_layer"}
+    assert jax.tree_util.tree_structure(fresh) == jax.tree_util.tree_structure(stacked)
+    stacked_leaves = jax.tree_util.tree_leaves(fresh["blocks"])
+    assert stacked_leaves and all(leaf.shape[0] == depth - 1 for leaf in stacked_leaves)
+    assert jax.tree.map(lambda x: x.shape[1:], fresh["blocks"]["block"]) == jax.tree.map(
+        lambda x: x.shape, params["block_0"])
+    # The stacked layers were drawn from split keys, not as copies of one layer.
+    if depth > 2:
+        kernel = np.asarray(fresh["blocks"]["block"]["action"]["query_key_value"]["kernel"])
+        assert not np.array_equal(kernel[0], kernel[1])
+
+    assert count_params(fresh) == count_params(params) == count_params(stacked)
+    # FLOPs depend on the config's shape only, not on how the weights are laid out.
+    assert forward_flops_per_sample(scanned, CHUNK, NUM_CONTEXT) == forward_flops_per_sample(
+        dataclasses.replace(scanned, scan_layers=False), CHUNK, NUM_CONTEXT)
+
+
+@pytest.mark.parametrize(("depth", "remat"), [(2, False), (3, False), (3, True)])
+def test_scanned_blocks_give_the_unrolled_gradients(depth, remat):
+    unrolled, scanned, params, stacked = unrolled_and_scanned(depth)
+    scanned = dataclasses.replace(scanned, remat=remat)
+    keys = jax.random.split(jax.random.key(7), 3)
+    inputs = make_inputs(TINY, seed=3)
+    batch = {"context_tokens": inputs["context_tokens"], "context_mask": inputs["context_mask"],
+             "proprio": inputs["proprio"],
+             "actions": jax.random.normal(keys[0], (BATCH, CHUNK, TINY.action_dim)),
+             # A narrow layout in one row, so padded action dims are in play too.
+             "action_mask": jnp.arange(TINY.action_dim)[None, :] < jnp.array(
+                 [[30], [TINY.action_dim]])}
+
+    def grads(config, p):
+        expert = ActionExpert(config, FlowConfig())
+        return jax.jit(jax.grad(lambda q: expert.loss(q, batch, keys[1])[0]))(p)
+
+    expected = stack_block_params(grads(unrolled, params), depth)
+    got = grads(scanned, stacked)
+    assert jax.tree_util.tree_structure(got) == jax.tree_util.tree_structure(expected)
+    for (path, a), b in zip(jax.tree_util.tree_leaves_with_path(got),
+                            jax.tree_util.tree_leaves(expected), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-5,
+                                   err_msg=jax.tree_util.keystr(path))
+    assert max(float(jnp.abs(g).max()) for g in jax.tree_util.tree_leaves(got["blocks"])) > 1e-4
+
+
+def test_scan_layers_needs_two_blocks():
+    config = dataclasses.replace(TINY, depth=1, scan_layers=True)
+    with pytest.raises(ConfigError, match="model.scan_layers"):
+        config.validate()
+    with pytest.raises(ConfigError, match="model.scan_layers"):
+        init_params(config, jax.random.key(0), CHUNK, NUM_CONTEXT)
+    dataclasses.replace(config, scan_layers=False).validate()  # one unrolled block is fine

@@ -71,7 +71,9 @@ def test_joint_space_windows_masks_and_two_stats(chain):
     dataset = ChunkDataset.from_config(config.data, root, feature_source_for(config))
     episodes = read_lerobot_dataset(root, expected_layout="g1_36")
     horizon, length = config.data.chunk_len, config.data.synthetic_episode_len
-    assert len(dataset) == len(episodes) * (length - horizon + 1)  # actions t .. t+H-1 fit
+    # Every frame starts a window (padded at the episode end): actions t .. t+H-1, the rows
+    # past the last frame repeating it.
+    assert len(dataset) == len(episodes) * length
     # Separate statistics: commanded targets are not measured states.
     states = np.concatenate([e.states for e in episodes])
     actions = np.concatenate([e.actions for e in episodes])
@@ -93,9 +95,10 @@ def test_joint_space_windows_masks_and_two_stats(chain):
         np.testing.assert_allclose(
             batch["proprio"][row, :dim], normalize(episode.states[t], dataset.state_stats,
                                                    "zscore"), atol=1e-5)
+        rows = np.minimum(np.arange(t, t + horizon), episode.num_frames - 1)
         np.testing.assert_allclose(  # the actions column, from the window's own frame on
             batch["actions"][row, :, :dim],
-            normalize(episode.actions[t:t + horizon], dataset.action_stats, "zscore"), atol=1e-5)
+            normalize(episode.actions[rows], dataset.action_stats, "zscore"), atol=1e-5)
 
 
 def test_synthetic_g1_data_is_reused_and_foreign_folders_refused(chain, tmp_path):
