@@ -15,7 +15,7 @@ from jaxtyping import Array, Bool, Float
 
 from psi0_jax.configs.system1 import FlowConfig, MMDiTConfig
 from psi0_jax.models import flow
-from psi0_jax.models.mmdit import MMDiT, init_params
+from psi0_jax.models.mmdit import MMDiT, init_params, unstack_block_params
 
 Params = Any
 # What System-1 sees: System-2 feature tokens plus proprioception (normalised, padded).
@@ -86,6 +86,19 @@ class ActionExpert:
 
         return velocity
 
+    def unrolled(self, params: Params) -> tuple[ActionExpert, Params]:
+        """This expert without `scan_layers`, and `params` in its layout: the same function.
+
+        Sampling runs the blocks unrolled: inside the Euler loop, a scan over stacked weights
+        would slice every layer's weights out of the stack at every step, and unstacking once
+        per chunk, before the loop, costs one copy of the weights instead.
+        """
+        if not self.model_config.scan_layers:
+            return self, params
+        config = dataclasses.replace(self.model_config, scan_layers=False)
+        return (dataclasses.replace(self, model_config=config),
+                unstack_block_params(params, config.depth))
+
     def loss(
         self, params: Params, batch: dict[str, Array], key: jax.Array
     ) -> tuple[Float[Array, ""], dict[str, Array]]:
@@ -114,8 +127,9 @@ class ActionExpert:
         """
         batch = observation["proprio"].shape[0]
         steps = self.flow_config.num_sample_steps if num_steps is None else num_steps
+        expert, params = self.unrolled(params)
         return flow.sample_actions_from_key(
-            self.hoisted_velocity_fn(params, observation, steps),
+            expert.hoisted_velocity_fn(params, observation, steps),
             key,
             (batch, chunk_len, self.model_config.action_dim),
             steps,

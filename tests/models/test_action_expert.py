@@ -155,3 +155,15 @@ def test_hoisted_sample_with_scanned_blocks_equals_the_plain_field(unrolled_and_
     assert float(jnp.abs(plain).max()) > 0.1
     reference = unrolled.sample(params, observation, key, CHUNK, num_steps)
     np.testing.assert_allclose(np.asarray(hoisted), np.asarray(reference), rtol=1e-5, atol=1e-5)
+
+
+def test_sampling_runs_scanned_weights_unrolled(unrolled_and_scanned):
+    """A scan_layers expert samples with the blocks unrolled (its weights unstacked once per
+    chunk), so no scan over layers runs inside the Euler loop."""
+    unrolled, params, scanned, stacked = unrolled_and_scanned
+    expert, unstacked = scanned.unrolled(stacked)
+    assert not expert.model_config.scan_layers
+    assert jax.tree_util.tree_structure(unstacked) == jax.tree_util.tree_structure(params)
+    for a, b in zip(jax.tree.leaves(unstacked), jax.tree.leaves(params), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert unrolled.unrolled(params)[1] is params
