@@ -18,9 +18,10 @@ def test_sample_only_writes_one_row_with_latency(tmp_path):
 
 def test_train_row_reports_throughput(tmp_path):
     rows = system1.main(["--parts", "train", "--repeats", "2", "--batch-size", "4",
-                         "--out", str(tmp_path)])
+                         "--scan-layers", "--out", str(tmp_path)])
     (row,) = rows
     assert row["bench"] == "train_step" and row["batch_size"] == 4
+    assert row["preset"].endswith("-scan")  # scanned blocks are named apart
     assert row["samples_per_s"] > 0 and row["tflops"] > 0
     assert "mfu" in row  # None on a CPU, whose peak is unknown
 
@@ -42,8 +43,3 @@ def test_profiled_samplers_attribute_kernel_time_to_model_ops(tmp_path):
         assert any("MMDiT" in op["source"] for op in profile["top_ops"])
     assert list(tmp_path.glob("trace_p/sample_b1/**/*.xplane.pb"))
 
-
-def test_scanned_layers_row_is_named_apart(tmp_path):
-    rows = system1.main(["--parts", "train", "--repeats", "1", "--batch-size", "2",
-                         "--scan-layers", "--out", str(tmp_path)])
-    assert rows[0]["preset"].endswith("-scan") and rows[0]["samples_per_s"] > 0

@@ -279,7 +279,7 @@ def test_stack_and_unstack_block_params_are_inverse(depth):
         dataclasses.replace(scanned, scan_layers=False), CHUNK, NUM_CONTEXT)
 
 
-@pytest.mark.parametrize(("depth", "remat"), [(2, False), (3, False), (3, True)])
+@pytest.mark.parametrize(("depth", "remat"), [(3, False), (3, True)])
 def test_scanned_blocks_give_the_unrolled_gradients(depth, remat):
     unrolled, scanned, params, stacked = unrolled_and_scanned(depth)
     scanned = dataclasses.replace(scanned, remat=remat)

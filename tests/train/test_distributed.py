@@ -76,6 +76,7 @@ def runs(tmp_path_factory):
     return tmp_path, results
 
 
+@pytest.mark.slow  # three training processes (make test-all)
 def test_two_processes_match_one_process_with_as_many_devices(runs):
     tmp_path, results = runs
     assert "mesh {'data': 1, 'fsdp': 4} over 2 process(es)" in results[0][1]
@@ -90,6 +91,7 @@ def test_two_processes_match_one_process_with_as_many_devices(runs):
         assert (tmp_path / "multi" / name).exists(), name
 
 
+@pytest.mark.slow  # three training processes (make test-all)
 def test_the_multi_process_checkpoint_restores(runs):
     tmp_path, _ = runs
     multi_dir = str(tmp_path / "multi" / "checkpoints")

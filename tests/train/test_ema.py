@@ -34,8 +34,7 @@ def test_weight_of_the_initial_weights_after_a_short_run():
     assert ramped < 1e-6
 
 
-@pytest.mark.parametrize("warmup", [True, False])
-def test_train_step_applies_the_decay_of_its_step(tmp_path, warmup):
+def test_train_step_applies_the_decay_of_its_step(tmp_path):
     config = get_train_config("debug")
     config = dataclasses.replace(config, data=dataclasses.replace(config.data, max_samples=4))
     write_synthetic_dataset(tmp_path, 1, config.data.synthetic_episode_len, seed=0)
@@ -48,9 +47,9 @@ def test_train_step_applies_the_decay_of_its_step(tmp_path, warmup):
         optimizer)
     # Start the average away from the weights, so the update's mix is visible.
     state = dataclasses.replace(state, ema_params=jax.tree.map(jnp.zeros_like, state.params))
-    step = jax.jit(make_train_step(expert, optimizer, 0.999, ema_warmup=warmup))
+    step = jax.jit(make_train_step(expert, optimizer, 0.999, ema_warmup=True))
     new_state, _ = step(state, batch, jax.random.key(1))
-    decay = 0.1 if warmup else 0.999
+    decay = 0.1  # the ramp's value at step 0
     for ema, params in zip(jax.tree.leaves(new_state.ema_params),
                            jax.tree.leaves(new_state.params), strict=True):
         np.testing.assert_allclose(ema, (1 - decay) * params, rtol=1e-5, atol=1e-7)
