@@ -322,9 +322,6 @@ def _assert_finite_rollout(recs):
     assert not recs["nonfinite"].any()
 
 
-# Slow: a third compiled closed loop. The row bookkeeping is pinned without MJX in
-# test_executors.py, and the RTC rollout below runs the same delay path in closed loop.
-@pytest.mark.slow
 def test_asynchronous_rollout_keeps_playing_the_first_chunk_through_the_delay(
         async_records, records):
     """Same key, same first chunk: the first REPLAN_EVERY actions are the synchronous ones.
