@@ -34,6 +34,7 @@ def written(tmp_path_factory):
     return rows, json.loads(path.read_text())
 
 
+@pytest.mark.slow  # two compiled MJX programs (make test-all)
 def test_both_programs_write_finite_positive_rows(written):
     rows, record = written
     assert [r["bench"] for r in record["rows"]] == ["system0_alone", "pipeline"]
@@ -51,6 +52,7 @@ def test_both_programs_write_finite_positive_rows(written):
         assert row["device_peak_bytes"] is None  # the CPU backend does not report it
 
 
+@pytest.mark.slow  # two compiled MJX programs (make test-all)
 def test_pipeline_row_describes_its_system1(written):
     _, record = written
     row = record["rows"][1]
@@ -62,6 +64,7 @@ def test_pipeline_row_describes_its_system1(written):
     assert math.isfinite(row["system1_chunks_per_s"]) and row["system1_chunks_per_s"] > 0
 
 
+@pytest.mark.slow  # two compiled MJX programs (make test-all)
 def test_summary_gives_the_ratio(written):
     _, record = written
     summary = record["summary"]
