@@ -1,6 +1,6 @@
 """Where a jitted program's device time goes: trace a few calls and sum kernel time by kind.
 
-    summary = profile_calls(fn, "bench/results/trace_train", calls=5, compiled=fn_lowered)
+    summary = profile_calls(fn, "bench/results/trace_train", calls=5, hlo_text=compiled.as_text())
 
 A benchmark row says how fast; this says why. It runs `fn` under `jax.profiler.trace`, reads
 the trace back with `jax.profiler.ProfileData`, keeps the events that carry an `hlo_op` (one

@@ -47,8 +47,9 @@ class MMDiTConfig:
     param_dtype: str = "float32"  # master-weight dtype (fp32 keeps AdamW updates exact)
     attention_impl: str = "xla"  # "xla" everywhere, or "cudnn" flash attention on GPU
     remat: bool = False  # rematerialise each block in the backward pass to save memory
-    # Run the depth-1 full blocks as one flax nn.scan over stacked weights (one compiled block,
-    # ~14x fewer parameter leaves); the last, context-pre-only block stays separate.
+    # Run the depth-1 full blocks as one flax nn.scan over stacked weights (two blocks to compile
+    # instead of depth, ~6x fewer parameter leaves at depth 14); the last, context-pre-only
+    # block stays separate.
     scan_layers: bool = False
 
     def validate(self, prefix: str = "model") -> None:

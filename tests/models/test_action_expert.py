@@ -45,6 +45,16 @@ def unrolled_and_scanned(request):
     return expert, params, scanned, stack_block_params(params, config.depth)
 
 
+def _per_step_sample(expert, params, observation, key, num_steps):
+    """The reference sampler: the network called with flow time at every Euler step."""
+    from psi0_jax.models import flow
+
+    return flow.sample_actions_from_key(
+        expert.velocity_fn(params, observation), key,
+        (BATCH, CHUNK, expert.model_config.action_dim), num_steps,
+        expert.flow_config.max_sample_steps)
+
+
 @pytest.fixture(scope="module")
 def observation(expert_and_params):
     config = expert_and_params[0].model_config
@@ -93,15 +103,10 @@ def test_hoisted_modulation_sample_equals_the_plain_field(expert_and_params, obs
                                                           num_steps):
     """Sampling with the adaLN vectors computed before the loop integrates the same field as
     calling the network with flow time at every step."""
-    from psi0_jax.models import flow
-
     expert, params = expert_and_params
     key = jax.random.key(9)
     hoisted = expert.sample(params, observation, key, CHUNK, num_steps)
-    plain = flow.sample_actions_from_key(
-        expert.velocity_fn(params, observation), key,
-        (BATCH, CHUNK, expert.model_config.action_dim), num_steps,
-        expert.flow_config.max_sample_steps)
+    plain = _per_step_sample(expert, params, observation, key, num_steps)
     np.testing.assert_allclose(np.asarray(hoisted), np.asarray(plain), rtol=1e-5, atol=1e-5)
     assert float(jnp.abs(plain).max()) > 0.1  # a field that actually moves the sample
 
@@ -134,8 +139,6 @@ def test_hoisted_sample_with_scanned_blocks_equals_the_plain_field(unrolled_and_
     """With scan_layers, the table's stacked block entry keeps the flow-time axis first, and
     sampling through it integrates the same field as the per-step network (and as the unrolled
     model on the same weights)."""
-    from psi0_jax.models import flow
-
     unrolled, params, scanned, stacked = unrolled_and_scanned
     depth = scanned.model_config.depth
     table = scanned.modulation_table(stacked, jnp.asarray([0.0, 0.3, 0.9]))
@@ -147,10 +150,7 @@ def test_hoisted_sample_with_scanned_blocks_equals_the_plain_field(unrolled_and_
 
     key, num_steps = jax.random.key(9), 3
     hoisted = scanned.sample(stacked, observation, key, CHUNK, num_steps)
-    plain = flow.sample_actions_from_key(
-        scanned.velocity_fn(stacked, observation), key,
-        (BATCH, CHUNK, scanned.model_config.action_dim), num_steps,
-        scanned.flow_config.max_sample_steps)
+    plain = _per_step_sample(scanned, stacked, observation, key, num_steps)
     np.testing.assert_allclose(np.asarray(hoisted), np.asarray(plain), rtol=1e-5, atol=1e-5)
     assert float(jnp.abs(plain).max()) > 0.1
     reference = unrolled.sample(params, observation, key, CHUNK, num_steps)
