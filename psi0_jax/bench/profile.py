@@ -9,7 +9,18 @@ per kernel on a GPU, one per thunk on the CPU) and sums their durations:
 - by kind: matmul (cuBLAS / CUTLASS GEMMs), attention (cuDNN fused attention), fusion
   (XLA's elementwise and reduction kernels) and other (copies, collectives, the rest);
 - by HLO instruction, the top ones with the JAX source op that produced them, taken from the
-  compiled module's metadata when its text is given.
+  compiled module's metadata when its text is given;
+- by scope: the first name-stack component of that source after the `jit(...)` wrappers, so a
+  train step splits into `jvp(flow_loss)` (forward), `transpose(jvp(flow_loss))` (backward) and
+  the `jax.named_scope`s of `psi0_jax.train.step` (`optimizer`, `ema`, `guard`, `metrics`).
+
+XLA's GPU command buffers replay many kernels as one thunk, so every kernel they hold carries the
+buffer's name (`command_buffer_7`) as its `hlo_op`. Those kernels are attributed by their own
+name instead, which XLA derives from the HLO instruction it emits (`loop_add_fusion_3` for
+`loop_add_fusion.3`); library GEMMs and attention kernels keep their library names, and so
+land in scope "(none)". For a full split by scope, GEMMs included, profile with command buffers
+off: `XLA_FLAGS=--xla_gpu_enable_command_buffer=` (timings then include the launch gaps the
+buffers hide).
 
 `busy_fraction` is summed kernel time over wall time: well below 1 means the device waits
 (launch gaps, host work), whatever the kernels do.
@@ -36,6 +47,7 @@ KERNEL_KINDS = (
 )
 
 CONTAINER_OPS = ("while", "conditional", "call")
+COMMAND_BUFFER_OP = "command_buffer"
 
 _METADATA = re.compile(r"^\s*%?([\w.\-]+) = .*?metadata=\{[^}]*op_name=\"([^\"]+)\"", re.M)
 
@@ -51,6 +63,20 @@ def kernel_kind(name: str) -> str:
 def op_names(hlo_text: str) -> dict[str, str]:
     """HLO instruction name -> the JAX op_name in its metadata (a compiled module's text)."""
     return {name: op for name, op in _METADATA.findall(hlo_text)}
+
+
+def kernel_symbol(hlo_name: str) -> str:
+    """The kernel name XLA gives the code it emits for HLO instruction `hlo_name`."""
+    return re.sub(r"[.\-]", "_", hlo_name)
+
+
+def scope_of(source: str) -> str:
+    """The first name-stack component of a JAX op_name after its `jit(...)` wrappers
+    ("jit(step)/optimizer/mul" -> "optimizer"); "(none)" for an op with no scope."""
+    parts = [p for p in source.split("/") if p]
+    while parts and parts[0].startswith(("jit(", "pjit(")):
+        parts.pop(0)
+    return parts[0] if len(parts) >= 2 else "(none)"
 
 
 def device_events(trace_dir: str) -> list[tuple[str, str, float]]:
@@ -78,17 +104,22 @@ def device_events(trace_dir: str) -> list[tuple[str, str, float]]:
 def summarize_events(events: list[tuple[str, str, float]], wall_s: float, calls: int,
                      hlo_text: str | None = None, top: int = 15) -> dict[str, Any]:
     """Per-call device seconds by kind and by HLO instruction (the `top` largest)."""
+    sources = op_names(hlo_text) if hlo_text else {}
+    instruction_of_kernel = {kernel_symbol(name): name for name in sources}
     by_kind: dict[str, float] = collections.defaultdict(float)
     by_op: dict[str, float] = collections.defaultdict(float)
+    by_scope: dict[str, float] = collections.defaultdict(float)
     kernel_of: dict[str, str] = {}
     count: dict[str, int] = collections.defaultdict(int)
     for name, hlo_op, seconds in events:
+        if hlo_op.startswith(COMMAND_BUFFER_OP):
+            hlo_op = instruction_of_kernel.get(name, name)
         by_kind[kernel_kind(name)] += seconds
         by_op[hlo_op] += seconds
+        by_scope[scope_of(sources.get(hlo_op, ""))] += seconds
         kernel_of.setdefault(hlo_op, name)
         count[hlo_op] += 1
     busy = sum(by_kind.values())
-    sources = op_names(hlo_text) if hlo_text else {}
     ops = sorted(by_op.items(), key=lambda item: -item[1])[:top]
     return {
         "calls": calls,
@@ -98,6 +129,9 @@ def summarize_events(events: list[tuple[str, str, float]], wall_s: float, calls:
         "kernels_per_call": len(events) / calls,
         "by_kind_s_per_call": {k: v / calls for k, v in sorted(by_kind.items())},
         "by_kind_share": {k: v / busy for k, v in sorted(by_kind.items())} if busy else {},
+        # Only meaningful with `hlo_text`: without it every kernel lands in "(none)".
+        "by_scope_s_per_call": {k: v / calls for k, v in
+                                sorted(by_scope.items(), key=lambda item: -item[1])},
         "top_ops": [{"hlo_op": op, "kernel": kernel_of[op][:80], "kind": kernel_kind(kernel_of[op]),
                      "s_per_call": seconds / calls, "launches_per_call": count[op] / calls,
                      "source": sources.get(op, "")[-120:]} for op, seconds in ops],
@@ -122,6 +156,10 @@ def print_profile(label: str, summary: dict[str, Any]) -> None:
           f"{summary['device_s_per_call'] * 1e3:.2f} ms in kernels "
           f"(busy {summary['busy_fraction']:.0%}, {summary['kernels_per_call']:.0f} kernels); "
           f"{shares}")
+    scopes = ", ".join(f"{k} {v * 1e3:.2f}" for k, v in
+                       list(summary.get("by_scope_s_per_call", {}).items())[:6])
+    if scopes:
+        print(f"    by scope (ms/call): {scopes}")
     for op in summary["top_ops"][:8]:
         print(f"    {op['s_per_call'] * 1e3:7.3f} ms  x{op['launches_per_call']:<5g} "
               f"{op['kind']:<9} {op['hlo_op']:<24} {op['source']}")

@@ -158,7 +158,7 @@ def bench_sampling(model_config, chunk_len, num_context_tokens, num_steps, repea
 
 
 def model_config_name(model_config) -> str:
-    scanned = "-scan" if model_config.scan_layers else ""
+    scanned = ("-stacked" if model_config.unroll_stacked else "-scan") if model_config.scan_layers else ""
     return f"w{model_config.width}d{model_config.depth}h{model_config.num_heads}{scanned}"
 
 
@@ -178,6 +178,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
                              "sample_baseline: sampling without the hoisted time conditioning)")
     parser.add_argument("--scan-layers", action="store_true",
                         help="run the MM-DiT's blocks as one nn.scan over stacked weights")
+    parser.add_argument("--unroll-stacked", action="store_true",
+                        help="with --scan-layers: keep the weights stacked but train unrolled")
     parser.add_argument("--profile", action="store_true",
                         help="also trace the train step and the samplers and sum kernel time by "
                              "kind (matmul, attention, fusion) and by HLO op")
@@ -193,7 +195,9 @@ def main(argv: list[str] | None = None) -> list[dict]:
     model_config = dataclasses.replace(
         get_model_preset(args.preset), attention_impl=args.attention,
         dtype="bfloat16" if on_gpu else "float32", scan_layers=args.scan_layers,
+        unroll_stacked=args.unroll_stacked,
     )
+    model_config.validate()
     print(f"[bench] System-1 on {device_name()}, preset {args.preset}")
     rows = []
     if "train" in parts:

@@ -51,6 +51,10 @@ class MMDiTConfig:
     # instead of depth, ~6x fewer parameter leaves at depth 14); the last, context-pre-only
     # block stays separate.
     scan_layers: bool = False
+    # With scan_layers: keep the blocks' weights stacked (few, large leaves for the optimizer and
+    # the checkpoint) but run the blocks unrolled in training as well, as sampling always does;
+    # the unrolled model's compile time, the stacked layout's optimizer pass.
+    unroll_stacked: bool = False
 
     def validate(self, prefix: str = "model") -> None:
         for name in ("width", "depth", "num_heads", "context_dim", "proprio_dim", "action_dim",
@@ -69,6 +73,8 @@ class MMDiTConfig:
         check(not self.scan_layers or self.depth >= 2, f"{prefix}.scan_layers",
               f"needs depth >= 2 (it scans the depth - 1 blocks before the last), got depth "
               f"{self.depth}; set scan_layers=False")
+        check(not self.unroll_stacked or self.scan_layers, f"{prefix}.unroll_stacked",
+              "runs stacked weights unrolled, so it needs scan_layers=True")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -95,17 +95,23 @@ class ActionExpert:
         """
         if not self.model_config.scan_layers:
             return self, params
-        config = dataclasses.replace(self.model_config, scan_layers=False)
+        config = dataclasses.replace(self.model_config, scan_layers=False, unroll_stacked=False)
         return (dataclasses.replace(self, model_config=config),
                 unstack_block_params(params, config.depth))
 
     def loss(
         self, params: Params, batch: dict[str, Array], key: jax.Array
     ) -> tuple[Float[Array, ""], dict[str, Array]]:
-        """Flow-matching loss of one batch (keys as produced by `psi0_jax.data.loader`)."""
+        """Flow-matching loss of one batch (keys as produced by `psi0_jax.data.loader`).
+
+        With `unroll_stacked` the stacked weights are sliced apart inside the loss, so the
+        gradient comes back stacked, in the layout the optimizer holds."""
+        expert = self
+        if self.model_config.unroll_stacked:
+            expert, params = self.unrolled(params)
         return flow.flow_matching_loss(
-            self.velocity_fn(params, batch), batch["actions"], batch["action_mask"], key,
-            self.flow_config,
+            expert.velocity_fn(params, batch), batch["actions"], batch["action_mask"], key,
+            expert.flow_config,
         )
 
     def sample(

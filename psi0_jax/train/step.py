@@ -34,19 +34,28 @@ def make_train_step(
     """`train_step(state, batch, key)`; the step's noise is `fold_in(key, state.step)`, so a
     resumed run draws exactly what an uninterrupted one would."""
 
+    # The named scopes label the step's parts in profiles (`psi0_jax.bench.profile` sums
+    # kernel time by scope); they change nothing in the computation.
+    def scoped_loss(params, batch: Batch, key: jax.Array):
+        with jax.named_scope("flow_loss"):
+            return expert.loss(params, batch, key)
+
     def train_step(state: TrainState, batch: Batch, key: jax.Array):
         step_key = jax.random.fold_in(key, state.step)
-        (loss, metrics), grads = jax.value_and_grad(expert.loss, has_aux=True)(
+        (loss, metrics), grads = jax.value_and_grad(scoped_loss, has_aux=True)(
             state.params, batch, step_key
         )
-        grad_norm = optax.tree.norm(grads)
-        updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
-        params = optax.apply_updates(state.params, updates)
+        with jax.named_scope("grad_norm"):
+            grad_norm = optax.tree.norm(grads)
+        with jax.named_scope("optimizer"):
+            updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
+            params = optax.apply_updates(state.params, updates)
         if ema_decay > 0:
-            decay = ema_decay_at(state.step, ema_decay, ema_warmup)
-            ema_params = jax.tree.map(
-                lambda e, p: (decay * e + (1.0 - decay) * p).astype(e.dtype), state.ema_params,
-                params)
+            with jax.named_scope("ema"):
+                decay = ema_decay_at(state.step, ema_decay, ema_warmup)
+                ema_params = jax.tree.map(
+                    lambda e, p: (decay * e + (1.0 - decay) * p).astype(e.dtype),
+                    state.ema_params, params)
         else:
             ema_params = params
 
@@ -57,17 +66,19 @@ def make_train_step(
         def keep_if_healthy(new, old):
             return jax.tree.map(lambda n, o: jnp.where(healthy, n, o), new, old)
 
-        new_state = TrainState(
-            step=jnp.where(healthy, state.step + 1, state.step),
-            params=keep_if_healthy(params, state.params),
-            ema_params=keep_if_healthy(ema_params, state.ema_params),
-            opt_state=keep_if_healthy(opt_state, state.opt_state),
-            nonfinite_step=jnp.where(
-                (state.nonfinite_step < 0) & ~healthy, state.step, state.nonfinite_step
-            ),
-        )
-        metrics = {**metrics, "loss": loss, "grad_norm": grad_norm,
-                   "param_norm": optax.tree.norm(state.params)}
+        with jax.named_scope("guard"):
+            new_state = TrainState(
+                step=jnp.where(healthy, state.step + 1, state.step),
+                params=keep_if_healthy(params, state.params),
+                ema_params=keep_if_healthy(ema_params, state.ema_params),
+                opt_state=keep_if_healthy(opt_state, state.opt_state),
+                nonfinite_step=jnp.where(
+                    (state.nonfinite_step < 0) & ~healthy, state.step, state.nonfinite_step
+                ),
+            )
+        with jax.named_scope("metrics"):
+            param_norm = optax.tree.norm(state.params)
+        metrics = {**metrics, "loss": loss, "grad_norm": grad_norm, "param_norm": param_norm}
         return new_state, metrics
 
     return train_step

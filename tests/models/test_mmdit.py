@@ -279,10 +279,13 @@ def test_stack_and_unstack_block_params_are_inverse(depth):
         dataclasses.replace(scanned, scan_layers=False), CHUNK, NUM_CONTEXT)
 
 
-@pytest.mark.parametrize(("depth", "remat"), [(3, False), (3, True)])
-def test_scanned_blocks_give_the_unrolled_gradients(depth, remat):
+@pytest.mark.parametrize(("depth", "remat", "unroll_stacked"),
+                         [(3, False, False), (3, True, False), (3, False, True)])
+def test_scanned_blocks_give_the_unrolled_gradients(depth, remat, unroll_stacked):
+    # unroll_stacked: the same stacked weights, run unrolled inside the loss; its gradient must
+    # come back stacked, as the optimizer holds them.
     unrolled, scanned, params, stacked = unrolled_and_scanned(depth)
-    scanned = dataclasses.replace(scanned, remat=remat)
+    scanned = dataclasses.replace(scanned, remat=remat, unroll_stacked=unroll_stacked)
     keys = jax.random.split(jax.random.key(7), 3)
     inputs = make_inputs(TINY, seed=3)
     batch = {"context_tokens": inputs["context_tokens"], "context_mask": inputs["context_mask"],
@@ -313,3 +316,9 @@ def test_scan_layers_needs_two_blocks():
     with pytest.raises(ConfigError, match="model.scan_layers"):
         init_params(config, jax.random.key(0), CHUNK, NUM_CONTEXT)
     dataclasses.replace(config, scan_layers=False).validate()  # one unrolled block is fine
+
+
+def test_unroll_stacked_needs_stacked_weights():
+    with pytest.raises(ConfigError, match="model.unroll_stacked"):
+        dataclasses.replace(TINY, unroll_stacked=True).validate()
+    dataclasses.replace(TINY, depth=2, scan_layers=True, unroll_stacked=True).validate()
