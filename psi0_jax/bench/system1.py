@@ -118,13 +118,20 @@ def bench_step_breakdown(model_config, batch_size, chunk_len, num_context_tokens
 
 
 def bench_sampling(model_config, chunk_len, num_context_tokens, num_steps, repeats,
-                   hoisted: bool = True, profile_dir: str | None = None):
+                   hoisted: bool = True, paired: bool = False,
+                   profile_dir: str | None = None):
     """10-step sampling latency at batch 1. `hoisted=False` is the baseline: every Euler step
-    computes the time conditioning itself (`velocity_fn`) instead of looking it up."""
+    computes the time conditioning itself (`velocity_fn`) instead of looking it up. `paired`
+    samples with paired streams, the weights converted once before timing, as a deployed
+    policy converts them at load."""
+    if paired:
+        model_config = dataclasses.replace(model_config, paired_stream_sampling=True)
     expert = ActionExpert(model_config, FlowConfig(num_sample_steps=num_steps))
     params = jax.jit(lambda k: expert.init(k, chunk_len, num_context_tokens))(jax.random.key(0))
     # Inference params in the compute dtype: batch-1 sampling is bound by reading weights.
     params = jax.tree.map(lambda p: p.astype(jnp.dtype(model_config.dtype)), params)
+    if paired:
+        expert, params = expert.sampling_layout(params)
     batch = synthetic_batch(jax.random.key(1), model_config, 1, chunk_len, num_context_tokens)
     observation = {k: batch[k] for k in ("context_tokens", "context_mask", "proprio")}
     shape = (1, chunk_len, model_config.action_dim)
@@ -142,7 +149,8 @@ def bench_sampling(model_config, chunk_len, num_context_tokens, num_steps, repea
     peaks = device_peaks()
     bound = param_bytes * num_steps / peaks["hbm_bytes_per_s"] if peaks else None
     row = {
-        "bench": "sample_b1" if hoisted else "sample_b1_per_step_time",
+        "bench": ("sample_b1_paired" if paired else "sample_b1") if hoisted
+        else "sample_b1_per_step_time",
         "preset": model_config_name(model_config),
         "num_params": count_params(params), "euler_steps": num_steps, "chunk_len": chunk_len,
         "compile_s": compile_s + timing["first_call_s"], "latency_s": timing["median_s"],
@@ -173,9 +181,10 @@ def main(argv: list[str] | None = None) -> list[dict]:
     parser.add_argument("--repeats", type=int, default=20 if on_gpu else 3)
     parser.add_argument("--attention", default="cudnn" if on_gpu else "xla")
     parser.add_argument("--parts", default="train,sample",
-                        help="which of train,sample,sample_baseline,breakdown to run "
-                             "(breakdown: forward, forward+backward and full step timed apart; "
-                             "sample_baseline: sampling without the hoisted time conditioning)")
+                        help="which of train,sample,sample_baseline,sample_paired,breakdown "
+                             "to run (breakdown: forward, forward+backward and full step timed "
+                             "apart; sample_baseline: sampling without the hoisted time "
+                             "conditioning; sample_paired: with paired streams)")
     parser.add_argument("--scan-layers", action="store_true",
                         help="run the MM-DiT's blocks as one nn.scan over stacked weights")
     parser.add_argument("--unroll-stacked", action="store_true",
@@ -187,7 +196,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     parser.add_argument("--name", default="system1", help="results file stem")
     args = parser.parse_args(argv)
     parts = {p.strip() for p in args.parts.split(",") if p.strip()}
-    known = {"train", "sample", "sample_baseline", "breakdown"}
+    known = {"train", "sample", "sample_baseline", "sample_paired", "breakdown"}
     if not parts or not parts <= known:
         parser.error(f"--parts takes some of {sorted(known)}, got {args.parts!r}")
     profile_dir = os.path.join(args.out, f"trace_{args.name}") if args.profile else None
@@ -212,6 +221,10 @@ def main(argv: list[str] | None = None) -> list[dict]:
     if "sample_baseline" in parts:
         rows.append(bench_sampling(model_config, args.chunk_len, args.context_tokens,
                                    args.euler_steps, args.repeats, hoisted=False,
+                                   profile_dir=profile_dir))
+    if "sample_paired" in parts:
+        rows.append(bench_sampling(model_config, args.chunk_len, args.context_tokens,
+                                   args.euler_steps, args.repeats, paired=True,
                                    profile_dir=profile_dir))
     print_table(rows, ["bench", "preset", "num_params", "batch_size", "compile_s", "step_s",
                        "samples_per_s", "tflops", "mfu", "optimizer_share", "latency_s",

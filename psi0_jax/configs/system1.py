@@ -55,6 +55,10 @@ class MMDiTConfig:
     # the checkpoint) but run the blocks unrolled in training as well, as sampling always does;
     # the unrolled model's compile time, the stacked layout's optimizer pass.
     unroll_stacked: bool = False
+    # Sample with each full block's two streams run as one batched computation over stacked
+    # weights (action tokens padded to the context's length): half the kernels, each twice as
+    # large, for small-batch latency; the same function. Training is unaffected.
+    paired_stream_sampling: bool = False
 
     def validate(self, prefix: str = "model") -> None:
         for name in ("width", "depth", "num_heads", "context_dim", "proprio_dim", "action_dim",

@@ -15,7 +15,7 @@ from jaxtyping import Array, Bool, Float
 
 from psi0_jax.configs.system1 import FlowConfig, MMDiTConfig
 from psi0_jax.models import flow
-from psi0_jax.models.mmdit import MMDiT, init_params, unstack_block_params
+from psi0_jax.models.mmdit import MMDiT, init_params, pair_stream_params, unstack_block_params
 
 Params = Any
 # What System-1 sees: System-2 feature tokens plus proprioception (normalised, padded).
@@ -26,6 +26,9 @@ Observation = dict[str, Array]  # context_tokens [b n c], context_mask [b n], pr
 class ActionExpert:
     model_config: MMDiTConfig
     flow_config: FlowConfig
+    # The params this expert is applied to are in the paired-streams layout
+    # (`sampling_layout` sets it; `pair_stream_params` converts).
+    paired_streams: bool = False
 
     @property
     def network(self) -> MMDiT:
@@ -45,6 +48,7 @@ class ActionExpert:
             noisy_actions,
             flow_time,
             modulations=modulations,
+            paired_streams=self.paired_streams,
         )
 
     def velocity_fn(self, params: Params, observation: Observation) -> flow.VelocityFn:
@@ -57,7 +61,7 @@ class ActionExpert:
         """Every adaLN vector the network computes from flow time, for each of `flow_times`
         (leading axis k): what `MMDiT` takes as `modulations`."""
         return self.network.apply({"params": params}, None, None, None, None, flow_times,
-                                  modulations_only=True)
+                                  modulations_only=True, paired_streams=self.paired_streams)
 
     def hoisted_velocity_fn(self, params: Params, observation: Observation,
                             num_steps: int | Array) -> flow.VelocityFn:
@@ -99,6 +103,19 @@ class ActionExpert:
         return (dataclasses.replace(self, model_config=config),
                 unstack_block_params(params, config.depth))
 
+    def sampling_layout(self, params: Params) -> tuple[ActionExpert, Params]:
+        """The expert and params `sample` runs: blocks unrolled (`unrolled`) and, with
+        `paired_stream_sampling`, the streams paired. Converting is one copy of the weights;
+        `sample` does it per chunk, so a caller that samples often converts once, up front,
+        and passes the result (already converted params are returned as they are)."""
+        if self.paired_streams:
+            return self, params
+        expert, params = self.unrolled(params)
+        if not self.model_config.paired_stream_sampling:
+            return expert, params
+        return (dataclasses.replace(expert, paired_streams=True),
+                pair_stream_params(params, self.model_config.depth))
+
     def loss(
         self, params: Params, batch: dict[str, Array], key: jax.Array
     ) -> tuple[Float[Array, ""], dict[str, Array]]:
@@ -133,7 +150,7 @@ class ActionExpert:
         """
         batch = observation["proprio"].shape[0]
         steps = self.flow_config.num_sample_steps if num_steps is None else num_steps
-        expert, params = self.unrolled(params)
+        expert, params = self.sampling_layout(params)
         return flow.sample_actions_from_key(
             expert.hoisted_velocity_fn(params, observation, steps),
             key,

@@ -314,6 +314,75 @@ class JointBlock(nn.Module):
         return context_out, action_out
 
 
+class PairedJointBlock(nn.Module):
+    """A full JointBlock with its two streams run as one computation over stacked weights.
+
+    The params are the JointBlock's, with the context and action StreamLayers stacked on a new
+    leading axis under "streams" (`pair_stream_params`); the block reads them as they are and
+    declares none, so it runs converted params but cannot initialise any. Action tokens are
+    padded to the context's length (or the context to theirs), both streams go through every
+    projection, norm and MLP together, and only the joint attention sees them unpadded. Each
+    GEMM is then one batched GEMM with twice the weights, and each elementwise kernel serves
+    both streams: at batch 1, where a block's time goes to launching many small kernels, that
+    halves their number. The output equals `JointBlock`'s.
+    """
+
+    config: MMDiTConfig
+
+    def _streams(self, method: str, *args, in_axes) -> Any:
+        # An unbound StreamLayers (parent=None) applied per stream: jax.vmap over the stacked
+        # params turns its dense layers into batched matmuls.
+        layers = StreamLayers(self.config, parent=None)
+        params = self.get_variable("params", PAIRED_STREAMS)
+        check(params is not None, "params", "PairedJointBlock needs params in the paired "
+              "layout (pair_stream_params); it cannot initialise its own")
+        return jax.vmap(
+            lambda p, *a: layers.apply({"params": p}, *a, method=getattr(StreamLayers, method)),
+            in_axes=(0, *in_axes))(params, *args)
+
+    def __call__(
+        self,
+        context: Float[Array, "b n d"] | None,
+        action: Float[Array, "b h d"] | None,
+        key_mask: Bool[Array, "b s"] | None,
+        cond: Float[Array, "b d"] | None,
+        rope_cos: Float[Array, "h d2"] | None,
+        rope_sin: Float[Array, "h d2"] | None,
+        modulation: tuple[Array, Array] | None = None,
+        modulation_only: bool = False,
+    ):
+        if modulation is None or modulation_only:
+            stacked_modulation = self._streams("modulation_of", cond, in_axes=(None,))
+            if modulation_only:
+                return stacked_modulation[0], stacked_modulation[1]
+        else:
+            stacked_modulation = jnp.stack(modulation)
+        num_context, chunk_len = context.shape[1], action.shape[1]
+        length = max(num_context, chunk_len)
+
+        def pad(x: Array) -> Array:
+            return jnp.pad(x, [(0, 0), (0, length - x.shape[1])] + [(0, 0)] * (x.ndim - 2))
+
+        tokens = jnp.stack([pad(context), pad(action)])
+        # The context stream is unrotated: cos 1, sin 0 is the identity rotation.
+        cos = jnp.stack([jnp.ones((length, rope_cos.shape[-1]), rope_cos.dtype),
+                         jnp.pad(rope_cos, ((0, length - chunk_len), (0, 0)))])
+        sin = jnp.stack([jnp.zeros((length, rope_sin.shape[-1]), rope_sin.dtype),
+                         jnp.pad(rope_sin, ((0, length - chunk_len), (0, 0)))])
+        query, key, value, chunks = self._streams(
+            "attention_inputs", tokens, None, (cos, sin), stacked_modulation,
+            in_axes=(0, None, 0, 0))
+
+        def unpadded(x: Array) -> Array:  # [2, b, L, ...] -> [b, n + h, ...]
+            return jnp.concatenate([x[0][:, :num_context], x[1][:, :chunk_len]], axis=1)
+
+        attended = joint_attention(unpadded(query), unpadded(key), unpadded(value), key_mask,
+                                   _attention_implementation(self.config))
+        attended = jnp.stack([pad(attended[:, :num_context]), pad(attended[:, num_context:])])
+        out = self._streams("residual_update", tokens, attended, chunks, in_axes=(0, 0, 0))
+        return out[0][:, :num_context], out[1][:, :chunk_len]
+
+
 class ScannedJointBlock(nn.Module):
     """A full JointBlock in the step form `nn.scan` wants: (carry, inputs) -> (carry, output).
 
@@ -347,6 +416,9 @@ class ScannedJointBlock(nn.Module):
 # SCANNED_BLOCK] is one JointBlock's tree with a leading layer axis of length depth - 1.
 SCANNED_BLOCKS = "blocks"
 SCANNED_BLOCK = "block"
+# With paired streams, params["block_i"][PAIRED_STREAMS] holds block i's context and action
+# StreamLayers stacked on a leading axis of 2 (context first), for every full block.
+PAIRED_STREAMS = "streams"
 
 
 def _scanned_blocks(config: MMDiTConfig, *, remat: bool = False,
@@ -404,6 +476,7 @@ class MMDiT(nn.Module):
         flow_time: Float[Array, " b"],
         modulations: dict[str, Any] | None = None,
         modulations_only: bool = False,
+        paired_streams: bool = False,
     ):
         """The velocity [b, h, a] (float32).
 
@@ -417,12 +490,25 @@ class MMDiT(nn.Module):
         With `scan_layers`, the scanned blocks' entry is "blocks": (context [b, depth-1, m],
         action [b, depth-1, m]), the layer axis behind the batch axis so that every leaf of
         the table has the flow-time batch first; "block_{depth-1}" and "final" are as above.
+
+        `paired_streams=True` runs the full blocks as `PairedJointBlock`s, on params converted
+        by `pair_stream_params` (the same function; fewer, larger kernels at small batch).
         """
         cfg = self.config
         last = cfg.depth - 1
         if cfg.scan_layers:
             check(cfg.depth >= 2, "model.scan_layers",
                   f"needs depth >= 2, got depth {cfg.depth}; set scan_layers=False")
+        check(not (paired_streams and cfg.scan_layers), "model.scan_layers",
+              "paired streams run unrolled blocks; unstack the params first "
+              "(ActionExpert.unrolled)")
+
+        def full_block(index: int, block_cls: type[nn.Module] = JointBlock) -> nn.Module:
+            if index == last:
+                return block_cls(cfg, context_pre_only=True, name=f"block_{index}")
+            if paired_streams:
+                return PairedJointBlock(cfg, name=f"block_{index}")
+            return block_cls(cfg, name=f"block_{index}")
         if modulations_only:
             cond = FlowTimeEmbedding(cfg, name="flow_time_embed")(flow_time)
             if cfg.scan_layers:
@@ -434,8 +520,7 @@ class MMDiT(nn.Module):
                 table = {}
                 unrolled = tuple(range(cfg.depth))
             for index in unrolled:
-                table[f"block_{index}"] = JointBlock(
-                    cfg, context_pre_only=index == last, name=f"block_{index}")(
+                table[f"block_{index}"] = full_block(index)(
                     None, None, None, cond, None, None, modulation_only=True)
             table["final"] = FinalLayer(cfg, name="final_layer")(None, cond,
                                                                  modulation_only=True)
@@ -469,7 +554,7 @@ class MMDiT(nn.Module):
                 (context, action), key_mask, cond, rope_cos, rope_sin, stacked)
             first_unrolled = last
         for index in range(first_unrolled, cfg.depth):
-            block = block_cls(cfg, context_pre_only=index == last, name=f"block_{index}")
+            block = full_block(index, block_cls)
             if modulations is None:
                 context, action = block(context, action, key_mask, cond, rope_cos, rope_sin)
             else:
@@ -590,6 +675,32 @@ def unstack_block_params(params: dict[str, Any], depth: int) -> dict[str, Any]:
                 out[f"block_{index}"] = jax.tree.map(lambda leaf, i=index: leaf[i], stacked)
         else:
             out[name] = value
+    return out
+
+
+def pair_stream_params(params: dict[str, Any], depth: int) -> dict[str, Any]:
+    """Unrolled params -> the paired-streams layout (`MMDiT(..., paired_streams=True)`): in
+    each full block, {"context": C, "action": A} becomes {"streams": C and A stacked}; the last
+    (context pre-only) block and everything else are kept. `unpair_stream_params` inverts it."""
+    blocks = {name for name in params if name.startswith("block_") or name == SCANNED_BLOCKS}
+    if blocks != {f"block_{index}" for index in range(depth)}:
+        raise KeyError(f"pair_stream_params: expected unrolled params with block_0 .. "
+                       f"block_{depth - 1} for depth {depth}, got block entries {sorted(blocks)}")
+    out = dict(params)
+    for index in range(depth - 1):
+        block = params[f"block_{index}"]
+        out[f"block_{index}"] = {PAIRED_STREAMS: jax.tree.map(
+            lambda c, a: jnp.stack([c, a]), block["context"], block["action"])}
+    return out
+
+
+def unpair_stream_params(params: dict[str, Any], depth: int) -> dict[str, Any]:
+    """The paired-streams layout -> unrolled params; the inverse of `pair_stream_params`."""
+    out = dict(params)
+    for index in range(depth - 1):
+        streams = params[f"block_{index}"][PAIRED_STREAMS]
+        out[f"block_{index}"] = {"context": jax.tree.map(lambda x: x[0], streams),
+                                 "action": jax.tree.map(lambda x: x[1], streams)}
     return out
 
 

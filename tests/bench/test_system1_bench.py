@@ -7,11 +7,11 @@ import pytest
 from psi0_jax.bench import system1
 
 
-def test_sample_only_writes_one_row_with_latency(tmp_path):
-    rows = system1.main(["--parts", "sample", "--repeats", "2", "--out", str(tmp_path),
-                         "--name", "s1"])
-    assert [r["bench"] for r in rows] == ["sample_b1"]
-    assert rows[0]["latency_s"] > 0 and rows[0]["euler_steps"] == 10
+def test_sample_rows_carry_latency(tmp_path):
+    rows = system1.main(["--parts", "sample,sample_paired", "--repeats", "2", "--out",
+                         str(tmp_path), "--name", "s1"])
+    assert [r["bench"] for r in rows] == ["sample_b1", "sample_b1_paired"]
+    assert all(r["latency_s"] > 0 and r["euler_steps"] == 10 for r in rows)
     written = json.loads(next(tmp_path.glob("s1_*.json")).read_text())
     assert written["rows"][0]["latency_s"] == rows[0]["latency_s"]
 

@@ -167,3 +167,30 @@ def test_sampling_runs_scanned_weights_unrolled(unrolled_and_scanned):
     for a, b in zip(jax.tree.leaves(unstacked), jax.tree.leaves(params), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     assert unrolled.unrolled(params)[1] is params
+
+
+@pytest.mark.parametrize("scanned", [False, True], ids=["unrolled", "scanned"])
+def test_paired_stream_sampling_equals_the_plain_sample(unrolled_and_scanned, observation,
+                                                         scanned):
+    """With paired_stream_sampling the sampler converts the weights (from either layout) and
+    runs both streams as one batched computation, inpainting included; the chunk is the same.
+    Converting up front (`sampling_layout`) and passing the result samples the same again."""
+    unrolled, params, scanned_expert, stacked = unrolled_and_scanned
+    source, weights = (scanned_expert, stacked) if scanned else (unrolled, params)
+    paired = dataclasses.replace(
+        source, model_config=dataclasses.replace(source.model_config,
+                                                 paired_stream_sampling=True))
+    key, num_steps = jax.random.key(9), 3
+    prefix = jax.random.normal(jax.random.key(5), (BATCH, CHUNK, unrolled.model_config.action_dim))
+    prefix_weights = (jnp.arange(CHUNK) < 3).astype(jnp.float32)
+    reference = unrolled.sample(params, observation, key, CHUNK, num_steps, prefix=prefix,
+                                prefix_weights=prefix_weights)
+    got = paired.sample(weights, observation, key, CHUNK, num_steps, prefix=prefix,
+                        prefix_weights=prefix_weights)
+    np.testing.assert_allclose(np.asarray(got), np.asarray(reference), rtol=1e-5, atol=1e-5)
+    expert, converted = paired.sampling_layout(weights)
+    assert expert.paired_streams and "streams" in converted["block_0"]
+    assert expert.sampling_layout(converted)[1] is converted
+    again = expert.sample(converted, observation, key, CHUNK, num_steps, prefix=prefix,
+                          prefix_weights=prefix_weights)
+    np.testing.assert_allclose(np.asarray(again), np.asarray(reference), rtol=1e-5, atol=1e-5)

@@ -19,7 +19,9 @@ from psi0_jax.models.mmdit import (
     forward_flops_per_sample,
     get_model_preset,
     init_params,
+    pair_stream_params,
     stack_block_params,
+    unpair_stream_params,
     unstack_block_params,
 )
 
@@ -322,3 +324,38 @@ def test_unroll_stacked_needs_stacked_weights():
     with pytest.raises(ConfigError, match="model.unroll_stacked"):
         dataclasses.replace(TINY, unroll_stacked=True).validate()
     dataclasses.replace(TINY, depth=2, scan_layers=True, unroll_stacked=True).validate()
+
+
+# ------------------------------------------------------------------ paired streams (sampling)
+@functools.cache
+def paired_apply(config):
+    model = MMDiT(config)
+    return jax.jit(lambda params, inputs: model.apply({"params": params}, **inputs,
+                                                      paired_streams=True))
+
+
+# Chunk 16 is longer than the 9 context tokens (context padded), chunk 4 shorter (actions padded).
+@pytest.mark.parametrize("chunk_len", [16, 4])
+def test_paired_streams_compute_the_unrolled_velocity(chunk_len):
+    config = dataclasses.replace(TINY, depth=3)
+    params = perturb(init_params(config, jax.random.key(0), CHUNK, NUM_CONTEXT))
+    paired = pair_stream_params(params, config.depth)
+    assert set(paired["block_0"]) == {"streams"} and set(paired["block_2"]) == {"context", "action"}
+    inputs = make_inputs(config, chunk_len=chunk_len, seed=4)
+    expected = np.asarray(jitted_apply(config)(params, inputs))
+    got = np.asarray(paired_apply(config)(paired, inputs))
+    assert np.abs(expected).max() > 1e-3
+    np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-5)
+
+    round_trip = unpair_stream_params(paired, config.depth)
+    assert jax.tree_util.tree_structure(round_trip) == jax.tree_util.tree_structure(params)
+    for a, b in zip(jax.tree_util.tree_leaves(round_trip), jax.tree_util.tree_leaves(params),
+                    strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_paired_streams_refuse_unconverted_params(tiny_params, inputs):
+    with pytest.raises(ConfigError, match="pair_stream_params"):
+        MMDiT(TINY).apply({"params": tiny_params}, **inputs, paired_streams=True)
+    with pytest.raises(KeyError, match="block_0 .. block_2"):
+        pair_stream_params(tiny_params, depth=3)
