@@ -20,6 +20,7 @@ from psi0_jax.data.lerobot import (
     read_lerobot_dataset,
     write_lerobot_dataset,
 )
+from psi0_jax.data.lerobot import write as lerobot_write
 from psi0_jax.layouts import EGODEX48, G1_36
 
 LENGTHS = (7, 12, 1, 20, 9)
@@ -365,7 +366,7 @@ def test_wrong_width_in_parquet(written, tmp_path, version):
     def narrow(table):
         values = column_to_numpy(table["action"])[:, :35]
         return table.set_column(table.column_names.index("action"), "action",
-                                lerobot._list_array(values))
+                                lerobot_write._list_array(values))
 
     rewrite_parquet(path, narrow)
     with pytest.raises(LeRobotFormatError, match="width 36 in every row, got 35") as err:
@@ -432,7 +433,7 @@ def test_nan_values(written, tmp_path, version, column):
         values = column_to_numpy(table[column]).copy()
         values[4, 17] = np.nan
         return table.set_column(table.column_names.index(column), column,
-                                lerobot._list_array(values))
+                                lerobot_write._list_array(values))
 
     rewrite_parquet(path, poison)
     with pytest.raises(LeRobotFormatError, match="NaN/inf.*frame 4, dim 17") as err:
@@ -548,7 +549,7 @@ def test_refuses_to_overwrite_without_flag(written, episodes):
 def test_interrupted_overwrite_keeps_the_old_dataset(tmp_path, monkeypatch, episodes, version):
     root = write_lerobot_dataset(tmp_path / "ds", episodes, version)
     calls = []
-    real = lerobot._write_parquet
+    real = lerobot_write._write_parquet
 
     def fail_on_third(path, table):
         calls.append(path)
@@ -556,14 +557,14 @@ def test_interrupted_overwrite_keeps_the_old_dataset(tmp_path, monkeypatch, epis
             raise KeyboardInterrupt("killed mid-write")
         real(path, table)
 
-    monkeypatch.setattr(lerobot, "_write_parquet", fail_on_third)
+    monkeypatch.setattr(lerobot_write, "_write_parquet", fail_on_third)
     new = make_episodes(seed=9, lengths=(4, 4, 4, 4))
     with pytest.raises(KeyboardInterrupt):
         write_lerobot_dataset(root, new, version, data_file_size_mb=0.001, overwrite=True)
     assert_same_episodes(read_lerobot_dataset(root), episodes)
     assert os.listdir(tmp_path) == ["ds"]  # no staging folder or temporary file left behind
 
-    monkeypatch.setattr(lerobot, "_write_parquet", real)
+    monkeypatch.setattr(lerobot_write, "_write_parquet", real)
     write_lerobot_dataset(root, new[:2], version, overwrite=True)
     assert_same_episodes(read_lerobot_dataset(root), new[:2])  # no stale episodes remain
     assert os.listdir(tmp_path) == ["ds"]
@@ -673,7 +674,7 @@ def test_column_to_numpy_accepts_lazy_columns(variant):
 
 def test_column_to_numpy_accepts_plain_and_arrow_columns():
     values = np.random.default_rng(1).normal(size=(7, 3)).astype(np.float32)
-    list_array = lerobot._list_array(values)
+    list_array = lerobot_write._list_array(values)
     sources = {
         "list of lists": values.tolist(),
         "numpy": values,
@@ -776,7 +777,7 @@ def test_nan_environment_state_names_file_and_column(tmp_path, episodes, version
         rows = column_to_numpy(table.column(lerobot.ENVIRONMENT_KEY)).copy()
         rows[0, 2] = np.nan
         return table.set_column(table.column_names.index(lerobot.ENVIRONMENT_KEY),
-                                lerobot.ENVIRONMENT_KEY, lerobot._list_array(rows))
+                                lerobot.ENVIRONMENT_KEY, lerobot_write._list_array(rows))
 
     rewrite_parquet(first_data_file(root), poison)
     with pytest.raises(LeRobotFormatError, match="observation.environment_state.*NaN"):

@@ -1,0 +1,43 @@
+"""The fixed names of the LeRobot format: the versions this package reads and writes, the
+feature keys, the file paths of both versions, the quantiles stored beside min/max/mean/std,
+`LeRobotFormatError` (what every malformed dataset raises) and `layout_feature_names` (the
+per-dim names the writer records and the reader checks). The other modules of the package import
+from here; this one imports none of them.
+"""
+
+from __future__ import annotations
+
+from psi0_jax.data.episodes import EpisodeFormatError
+from psi0_jax.layouts import ActionLayout, get_layout
+
+SUPPORTED_VERSIONS = ("v2.1", "v3.0")
+STATE_KEY = "observation.state"
+ACTION_KEY = "action"
+VECTOR_KEYS = (STATE_KEY, ACTION_KEY)
+ENVIRONMENT_KEY = "observation.environment_state"  # optional scene-state vectors
+INDEX_KEYS = ("frame_index", "episode_index", "index", "task_index")
+
+INFO_PATH = "meta/info.json"
+STATS_PATH = "meta/stats.json"
+V21_TASKS_PATH = "meta/tasks.jsonl"
+V21_EPISODES_PATH = "meta/episodes.jsonl"
+V21_EPISODES_STATS_PATH = "meta/episodes_stats.jsonl"
+V21_DATA_PATH = "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet"
+V3_TASKS_PATH = "meta/tasks.parquet"
+V3_DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+V3_EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+# Quantiles recent LeRobot versions store next to min/max/mean/std; q01/q99 feed NormStats.
+QUANTILES = {"q01": 0.01, "q10": 0.10, "q50": 0.50, "q90": 0.90, "q99": 0.99}
+
+
+class LeRobotFormatError(EpisodeFormatError):
+    """A LeRobot dataset file is unreadable or off-format; names the file, field, expectation."""
+
+
+def layout_feature_names(layout: ActionLayout | str) -> list[str]:
+    """One name per dim, `<field>_<i>` (or `<field>` for a 1-wide field), in layout order."""
+    layout = get_layout(layout) if isinstance(layout, str) else layout
+    names = []
+    for field, width in layout.fields:
+        names.extend([field] if width == 1 else [f"{field}_{i}" for i in range(width)])
+    return names
