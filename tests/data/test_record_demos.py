@@ -13,7 +13,11 @@ from psi0_jax.configs.tasks import get_task_config
 from psi0_jax.data import record_demos
 from psi0_jax.data.lerobot import read_lerobot_dataset
 
-NUM_EPISODES = 3
+# Eight worlds per rollout, the debug recording's own batch: the program the reach-task tests
+# compile for their shared demonstrations (tests/conftest.py), which the session's compilation
+# cache then serves. 10 episodes take two rollouts of it, the second cut to 2 episodes.
+BATCH_EPISODES = get_task_config("debug").recording.num_episodes
+NUM_EPISODES = BATCH_EPISODES + 2
 
 
 def _config(num_episodes: int = NUM_EPISODES):
@@ -25,8 +29,7 @@ def _config(num_episodes: int = NUM_EPISODES):
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory):
     out = str(tmp_path_factory.mktemp("demos") / "reach")
-    # Two worlds per rollout: 3 episodes take two rollouts of one compiled program.
-    return record_demos.record_dataset(_config(), out, seed=3, batch_episodes=2)
+    return record_demos.record_dataset(_config(), out, seed=3, batch_episodes=BATCH_EPISODES)
 
 
 def test_dataset_reads_back_the_kept_episodes(recorded):

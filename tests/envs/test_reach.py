@@ -1,9 +1,10 @@
 """The reach task, its success predicate, the scripted expert and the demo recorder.
 
-MJX compiles cost tens of seconds on a CPU, so the fast tests share one compiled program: a
-module-scoped fixture records one small batch of expert demonstrations (reset, expert and step
-jitted together), and the task's interface is checked with `jax.eval_shape`, which traces
-without compiling. The tests marked slow compile the task's own vmapped reset and step.
+MJX compiles cost tens of seconds on a CPU, so the fast tests share one compiled program: the
+session's batch of expert demonstrations on the debug task (`reach_demos` in tests/conftest.py:
+reset, expert and step jitted together; the closed-loop tests train on the same batch), and the
+task's interface is checked with `jax.eval_shape`, which traces without compiling. The tests
+marked slow compile the task's own vmapped reset and step.
 """
 
 from __future__ import annotations
@@ -25,13 +26,12 @@ from psi0_jax.configs.tasks import (
     get_task_config,
 )
 from psi0_jax.data.episodes import JointEpisode
-from psi0_jax.envs.expert import demonstrations_to_episodes, pointing_pose, record_demonstrations
+from psi0_jax.envs.expert import demonstrations_to_episodes, pointing_pose
 from psi0_jax.envs.g1 import constants as c
 from psi0_jax.envs.locomotion import ACTOR_FRAME
 from psi0_jax.envs.tasks import (
     INSTRUCTION_TEMPLATES,
     INSTRUCTIONS,
-    ReachTask,
     instruction_hand,
     make_system0_policy,
     reach_predicate,
@@ -39,8 +39,10 @@ from psi0_jax.envs.tasks import (
 from psi0_jax.layouts import G1_36, G1_LOCOMOTION_COMMANDS, G1_UPPER_BODY
 
 NUM_WORLDS = 2
-NUM_EPISODES = 8
-EPISODE_STEPS = 40  # the expert succeeds within ~30 steps (1 s) at the debug scale
+# The shared demonstrations are one batch of the debug recording; the expert succeeds within
+# ~30 of its steps (1 s).
+NUM_EPISODES = get_task_config("debug").recording.num_episodes
+EPISODE_STEPS = get_task_config("debug").recording.episode_steps
 
 
 @pytest.fixture(scope="module")
@@ -49,8 +51,8 @@ def config():
 
 
 @pytest.fixture(scope="module")
-def task(config):
-    return ReachTask(config.task)
+def task(reach_task):
+    return reach_task
 
 
 @pytest.fixture(scope="module")
@@ -62,8 +64,8 @@ def compiled(task):
 
 
 @pytest.fixture(scope="module")
-def demos(task):
-    return record_demonstrations(task, NUM_EPISODES, EPISODE_STEPS, jax.random.PRNGKey(7))
+def demos(reach_demos):
+    return reach_demos
 
 
 def _hold(state):

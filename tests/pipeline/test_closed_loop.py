@@ -2,9 +2,10 @@
 a tiny g1_36 System-1 post-trained from scratch -> `Pipeline.rollout` -> evaluation metrics;
 and the refusal of a System-1 checkpoint in another action layout.
 
-MJX compiles cost tens of seconds on a CPU, so the fast tests share two compiled programs (the
-demo recorder and one rollout of fixed size, reused by the evaluation test through the same
-`Pipeline`). Evaluating from run directories builds a new pipeline, hence a new compile: slow.
+MJX compiles cost tens of seconds on a CPU, so the fast tests share compiled programs: the demo
+recorder (the session's `reach_demos`, tests/conftest.py, which the reach-task tests check) and
+one rollout of fixed size per execution mode, reused by the evaluation tests through the same
+`Pipeline`. Evaluating from run directories builds a new pipeline, hence a new compile: slow.
 """
 
 from __future__ import annotations
@@ -21,8 +22,8 @@ import pytest
 from psi0_jax.configs.registry import get_train_config
 from psi0_jax.configs.tasks import get_task_config
 from psi0_jax.data.lerobot import write_lerobot_dataset
-from psi0_jax.envs.expert import demonstrations_to_episodes, record_demonstrations
-from psi0_jax.envs.tasks.reach import INSTRUCTIONS, ReachTask
+from psi0_jax.envs.expert import demonstrations_to_episodes
+from psi0_jax.envs.tasks.reach import INSTRUCTIONS
 from psi0_jax.eval import pipeline as eval_pipeline
 from psi0_jax.eval.system1 import load_action_expert
 from psi0_jax.layouts import G1_36, G1_UPPER_BODY
@@ -38,17 +39,16 @@ POSTTRAIN_STEPS = 30  # only to get a g1_36 checkpoint, not a good policy
 
 
 @pytest.fixture(scope="module")
-def task():
-    return ReachTask(get_task_config("debug").task)
+def task(reach_task):
+    return reach_task
 
 
 @pytest.fixture(scope="module")
-def system1_run(task, tmp_path_factory):
+def system1_run(reach_demos, tmp_path_factory):
     """A g1_36 System-1 post-trained from scratch on 8 recorded expert episodes, reading the
     recorded scene state (the target) as its scene token."""
     tmp = tmp_path_factory.mktemp("closed_loop")
-    demos = record_demonstrations(task, 8, 60, jax.random.PRNGKey(0))
-    episodes = demonstrations_to_episodes(demos)
+    episodes = demonstrations_to_episodes(reach_demos)
     assert episodes, "the scripted expert should succeed in some debug episodes"
     root = write_lerobot_dataset(tmp / "reach_demos", episodes)
     base = get_train_config("posttrain_debug")
