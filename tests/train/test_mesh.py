@@ -9,8 +9,11 @@ import numpy as np
 
 
 def test_eight_device_mesh_matches_one_device():
-    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=8",
-           "JAX_PLATFORMS": "cpu"}
+    # Optimisation level 0: three steps of a tiny model, and LLVM would take a third of the
+    # test's time; every mesh runs under the same flags, so the losses still compare.
+    env = {**os.environ, "JAX_PLATFORMS": "cpu",
+           "XLA_FLAGS": "--xla_force_host_platform_device_count=8 "
+                        "--xla_backend_optimization_level=0"}
     worker = os.path.join(os.path.dirname(__file__), "mesh_worker.py")
     out = subprocess.run([sys.executable, worker], env=env, capture_output=True, text=True,
                          timeout=600)
