@@ -40,6 +40,7 @@ import tyro
 from brax.envs.base import Env
 from jaxtyping import Array, Float
 
+from psi0_jax.configs.rl import RLConfig
 from psi0_jax.eval.render import RenderError
 from psi0_jax.rl.checkpoint import config_from_assets, load_policy, restore_policy
 from psi0_jax.train.checkpoints import CheckpointError
@@ -274,14 +275,30 @@ def write_eval(path: str, results: dict[str, Any]) -> str:
     return path
 
 
+def undisturbed(config: RLConfig) -> RLConfig:
+    """The G1 run's config without the per-step disturbances of training (pushes, observation
+    noise, action latency): the conditions of a robot standing in a quiet lab."""
+    if config.env_name != "g1_locomotion":
+        raise ValueError(f"only the G1 has disturbances to switch off, not {config.env_name!r}")
+    quiet = dataclasses.replace(config.g1.randomization, push_velocity=0.0, obs_noise_level=0.0,
+                                action_delay_steps=0)
+    return dataclasses.replace(config, g1=dataclasses.replace(config.g1, randomization=quiet))
+
+
 def evaluate_run(run_dir: str, env: Env | None = None, step: int | None = None,
                  num_episodes: int | None = None, seed: int | None = None,
-                 render: bool | None = None) -> tuple[str, str | None]:
+                 render: bool | None = None, nominal: bool = False) -> tuple[str, str | None]:
     """Evaluate a run's checkpoint (newest by default) and render one rollout; unset arguments
-    come from the run's saved `evaluation` config. Returns (eval.json path, video path|None)."""
+    come from the run's saved `evaluation` config. `nominal` switches the training disturbances
+    off (see `undisturbed`) and writes `eval_nominal.json` instead of `eval.json`.
+    Returns (eval json path, video path|None)."""
     policy_fn, assets = load_policy(run_dir, step)
     config = config_from_assets(assets, run_dir)
     settings = config.evaluation
+    if nominal:
+        if env is not None:
+            raise ValueError("pass either env or nominal=True: a given env keeps its disturbances")
+        config = undisturbed(config)
     if env is None:
         from psi0_jax.rl.train import make_env
 
@@ -303,13 +320,15 @@ def evaluate_run(run_dir: str, env: Env | None = None, step: int | None = None,
     results = summarize_episodes(records, episode_length, seed)
     results["checkpoint_update"] = assets["checkpoint_step"]
     results["env_name"] = assets["env_name"]
-    eval_path = write_eval(os.path.join(run_dir, "eval.json"), results)
+    results["disturbances"] = "none" if nominal else "training"
+    name = "eval_nominal" if nominal else "eval"
+    eval_path = write_eval(os.path.join(run_dir, f"{name}.json"), results)
     print(f"[psi0_jax.eval] update {assets['checkpoint_step']}: return "
           f"{results['episode/return_mean']:.3f}, fall rate {results['episode/fall_rate']:.2f}, "
           f"length {results['episode/length_mean']:.1f} -> {eval_path}", flush=True)
     video_path = None
     if view is not None:
-        path = os.path.join(run_dir, "rollout.mp4")
+        path = os.path.join(run_dir, "rollout_nominal.mp4" if nominal else "rollout.mp4")
         size = {"width": settings.video_width, "height": settings.video_height}
         if reuse:
             model, _, camera = view
@@ -333,6 +352,7 @@ class EvalArgs:
     num_episodes: int | None = None  # None = the run's evaluation.num_episodes
     seed: int | None = None  # None = the run's evaluation.seed
     render: bool | None = None  # None = the run's evaluation.render
+    nominal: bool = False  # no pushes, observation noise or action latency; writes eval_nominal.json
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -343,8 +363,8 @@ def main(argv: list[str] | None = None) -> None:
                          f"(make rl CONFIG={args.config}) or pass --run-dir")
     try:
         evaluate_run(run_dir, step=args.step, num_episodes=args.num_episodes, seed=args.seed,
-                     render=args.render)
-    except (CheckpointError, RenderError) as error:
+                     render=args.render, nominal=args.nominal)
+    except (CheckpointError, RenderError, ValueError) as error:
         raise SystemExit(f"error: {error}") from None
 
 

@@ -3,6 +3,7 @@ G1 command measurement on a posed model, frames and MP4 from a tiny model."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -165,3 +166,22 @@ def test_policy_video_is_an_mp4(tmp_path):
     with pytest.raises(render.RenderError, match="even"):
         render.write_mp4(str(tmp_path / "odd.mp4"), np.zeros((2, 7, 8, 3), np.uint8), fps=10)
 
+
+
+def test_undisturbed_switches_off_pushes_noise_and_latency_only():
+    from psi0_jax.configs.rl import get_rl_config
+    from psi0_jax.eval.system0 import undisturbed
+
+    base = get_rl_config("debug")
+    base = dataclasses.replace(base, g1=dataclasses.replace(
+        base.g1, randomization=dataclasses.replace(base.g1.randomization, action_delay_steps=1)))
+    quiet = undisturbed(base)
+    assert quiet.g1.randomization.push_velocity == 0.0
+    assert quiet.g1.randomization.obs_noise_level == 0.0
+    assert quiet.g1.randomization.action_delay_steps == 0
+    # Everything else (model randomisation ranges, commands, rewards, PPO) is the run's own.
+    assert quiet.g1.randomization.friction == base.g1.randomization.friction
+    assert quiet.g1.commands == base.g1.commands and quiet.ppo == base.ppo
+    quiet.validate()
+    with pytest.raises(ValueError, match="point_mass"):
+        undisturbed(get_rl_config("point_mass"))

@@ -17,6 +17,7 @@ from psi0_jax.cli import config_from_cli
 from psi0_jax.configs.base import ConfigError, from_dict, to_dict
 from psi0_jax.configs.ppo import PPO_CONFIGS
 from psi0_jax.configs.rl import RL_CONFIGS, EvalConfig, RLConfig, get_rl_config
+from psi0_jax.eval.system0 import evaluate_run
 from psi0_jax.rl import checkpoint as rl_checkpoint
 from psi0_jax.rl import export as rl_export
 from psi0_jax.rl import ppo
@@ -308,3 +309,11 @@ def test_g1_debug_run_trains_checkpoints_and_evaluates(tmp_path):
         assert evaluation[f"tracking_error/{dim}"] >= 0.0
     assert 0.0 <= evaluation["episode/fall_rate"] <= 1.0
     assert os.path.getsize(result.video_path) > 0
+    assert evaluation["disturbances"] == "training"
+    # The same checkpoint without pushes, noise and latency, into a file of its own.
+    nominal_path, _ = evaluate_run(result.run_dir, render=False, nominal=True)
+    assert nominal_path.endswith("eval_nominal.json")
+    with open(nominal_path) as f:
+        assert json.load(f)["disturbances"] == "none"
+    with open(result.eval_path) as f:
+        assert json.load(f) == evaluation  # the disturbed evaluation is kept
