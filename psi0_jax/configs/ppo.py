@@ -13,7 +13,7 @@ import math
 
 from psi0_jax.configs.base import Registry, check, check_choice
 
-LR_SCHEDULES = ("constant", "linear")
+LR_SCHEDULES = ("constant", "linear", "adaptive_kl")
 ACTIVATIONS = ("tanh", "relu", "elu", "silu", "gelu")
 
 
@@ -31,7 +31,14 @@ class PPOConfig:
     update_epochs: int = 4  # passes over each rollout batch
     num_minibatches: int = 4  # minibatches per pass; must divide num_envs * unroll_length
     learning_rate: float = 3e-4  # Adam step size at the start of training
-    lr_schedule: str = "constant"  # "constant", or "linear" decay to 0 over all optimizer steps
+    lr_schedule: str = "constant"  # "constant"; "linear" decay to 0 over all optimizer steps;
+    # "adaptive_kl": after every minibatch, divide the step size by lr_adapt_factor when the
+    # policy's KL from the behaviour policy exceeds 2 * desired_kl and multiply it when the KL is
+    # below desired_kl / 2 (rsl_rl's rule, which legged_gym's locomotion runs train with)
+    desired_kl: float = 0.01  # adaptive_kl: the KL per minibatch the step size steers toward
+    lr_adapt_factor: float = 1.5  # adaptive_kl: multiplicative change of the step size
+    min_learning_rate: float = 1e-5  # adaptive_kl: floor of the step size
+    max_learning_rate: float = 1e-2  # adaptive_kl: ceiling of the step size
     adam_eps: float = 1e-5  # Adam epsilon (1e-5, not 1e-8, is the PPO habit: calmer early steps)
     max_grad_norm: float = 0.5  # global-norm gradient clipping; 0 disables
     # --- returns -----------------------------------------------------------------------------
@@ -95,6 +102,14 @@ class PPOConfig:
         check(math.isfinite(self.learning_rate) and self.learning_rate > 0, "learning_rate",
               f"must be positive, got {self.learning_rate}")
         check_choice(self.lr_schedule, LR_SCHEDULES, "lr_schedule")
+        if self.lr_schedule == "adaptive_kl":
+            check(math.isfinite(self.desired_kl) and self.desired_kl > 0, "desired_kl",
+                  f"must be positive, got {self.desired_kl}")
+            check(self.lr_adapt_factor > 1, "lr_adapt_factor",
+                  f"must exceed 1, got {self.lr_adapt_factor}")
+            check(0 < self.min_learning_rate <= self.learning_rate <= self.max_learning_rate,
+                  "learning_rate", f"{self.learning_rate} must lie within [min_learning_rate, "
+                  f"max_learning_rate] = [{self.min_learning_rate}, {self.max_learning_rate}]")
         check(self.adam_eps > 0, "adam_eps", f"must be positive, got {self.adam_eps}")
         check(self.max_grad_norm >= 0, "max_grad_norm", f"must be >= 0, got {self.max_grad_norm}")
         check(0.0 < self.gamma <= 1.0, "gamma", f"must lie in (0, 1], got {self.gamma}")

@@ -172,7 +172,11 @@ def _point_mass() -> RLConfig:
 @RL_CONFIGS.register("g1_locomotion")
 def _g1_locomotion() -> RLConfig:
     """Full scale on one GPU: 8,192 worlds x 20-step unrolls (~164k transitions per update),
-    ~1,200 updates (~200M env steps), the batch shape public MJX G1 joystick runs use."""
+    ~1,200 updates (~200M env steps), the batch shape public MJX G1 joystick runs use.
+
+    The step size adapts to the policy's KL: with a constant 3e-4, two H100 runs stalled at
+    ~430-step episodes after ~40M steps while the KL per minibatch grew to 0.05 and 47% of
+    the samples were clipped (docs/benchmarks.md, System-0)."""
     env = get_env_config("g1_locomotion")
     return RLConfig(
         name="g1_locomotion",
@@ -180,7 +184,8 @@ def _g1_locomotion() -> RLConfig:
         g1=env,
         ppo=PPOConfig(num_envs=8192, unroll_length=20, episode_length=env.episode_length,
                       num_updates=1220, update_epochs=4, num_minibatches=32,
-                      learning_rate=3e-4, max_grad_norm=1.0, gamma=0.97, gae_lambda=0.95,
+                      learning_rate=3e-4, lr_schedule="adaptive_kl", desired_kl=0.01,
+                      max_grad_norm=1.0, gamma=0.97, gae_lambda=0.95,
                       entropy_coef=5e-3, actor_hidden_sizes=(512, 256, 128),
                       critic_hidden_sizes=(512, 256, 128), activation="silu",
                       init_log_std=-0.5),

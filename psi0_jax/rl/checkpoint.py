@@ -119,6 +119,12 @@ def check_resume_compatible(saved: Mapping[str, Any], wanted: Mapping[str, Any],
               f"{wanted_ppo.get(name)!r}"
               for name in _STRUCTURAL_PPO_FIELDS
               if _as_tuple(saved_ppo.get(name)) != _as_tuple(wanted_ppo.get(name))]
+    # The KL-adaptive schedule keeps its step size in the optimiser state; the others do not.
+    adaptive = [cfg.get("lr_schedule") == "adaptive_kl" for cfg in (saved_ppo, wanted_ppo)]
+    if adaptive[0] != adaptive[1]:
+        diffs.append(f"ppo.lr_schedule: checkpoint has {saved_ppo.get('lr_schedule')!r}, this "
+                     f"run has {wanted_ppo.get('lr_schedule')!r} (only one keeps its step size "
+                     "in the optimiser state)")
     if diffs:
         raise CheckpointError(f"{source}: cannot resume, the checkpoint was made for another "
                               "setup:\n  " + "\n  ".join(diffs))

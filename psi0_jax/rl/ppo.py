@@ -328,18 +328,30 @@ class PPOProgram:
         cfg = self.config
         total_steps = cfg.num_optimizer_steps
 
+        def clipped_adam(learning_rate: Any) -> optax.GradientTransformation:
+            adam = optax.adam(learning_rate, eps=cfg.adam_eps)
+            if cfg.max_grad_norm > 0:
+                return optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), adam)
+            return adam
+
+        if cfg.lr_schedule == "adaptive_kl":
+            # The step size is state, not a function of the step count: it lives in the
+            # optimiser state (`hyperparams["learning_rate"]`) and `adapt_learning_rate` moves it.
+            return optax.inject_hyperparams(clipped_adam)(learning_rate=hparams.learning_rate)
+
         def learning_rate(count: Array) -> Array:
             if cfg.lr_schedule == "linear":
                 return hparams.learning_rate * jnp.maximum(1.0 - count / total_steps, 0.0)
             return hparams.learning_rate * jnp.ones_like(count, jnp.float32)
 
-        adam = optax.adam(learning_rate, eps=cfg.adam_eps)
-        if cfg.max_grad_norm > 0:
-            return optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), adam)
-        return adam
+        return clipped_adam(learning_rate)
 
-    def learning_rate_at(self, hparams: PPOHParams, update_step: Array) -> Array:
+    def learning_rate_at(self, hparams: PPOHParams, update_step: Array,
+                         opt_state: optax.OptState | None = None) -> Array:
+        """The step size in force at `update_step` (for the adaptive schedule: in `opt_state`)."""
         cfg = self.config
+        if cfg.lr_schedule == "adaptive_kl":
+            return opt_state.hyperparams["learning_rate"]
         if cfg.lr_schedule == "linear":
             done = update_step * cfg.update_epochs * cfg.num_minibatches / cfg.num_optimizer_steps
             return hparams.learning_rate * jnp.maximum(1.0 - done, 0.0)
@@ -466,6 +478,10 @@ class PPOProgram:
                 varying = jax.lax.pcast(params, axis, to="varying")
                 (_, metrics), grads = grad_fn(varying, minibatch, key)
                 grads = jax.lax.pmean(grads, axis)
+            if cfg.lr_schedule == "adaptive_kl":
+                # The KL of the params about to step, from this minibatch's forward pass
+                # (already averaged over devices, so every replica adapts alike).
+                opt_state = adapt_learning_rate(opt_state, metrics["policy/approx_kl"], cfg)
             updates, opt_state = optimizer.update(grads, opt_state, params)
             params = optax.apply_updates(params, updates)
             metrics["optim/grad_norm"] = optax.tree.norm(grads)
@@ -509,7 +525,7 @@ class PPOProgram:
         metrics["rollout/reward"] = _mean(rollout["reward"], axis)
         for name, value in rollout["env_metrics"].items():
             metrics[name] = _mean(value, axis)
-        metrics["optim/learning_rate"] = self.learning_rate_at(hp, state.update_step)
+        metrics["optim/learning_rate"] = self.learning_rate_at(hp, state.update_step, opt_state)
         # float32: exact to 2**24 steps, then a relative error below 1e-7; for logging only.
         metrics["env_steps"] = ((state.update_step + 1).astype(jnp.float32)
                                 * cfg.env_steps_per_update)
@@ -532,6 +548,21 @@ class PPOProgram:
     def policy_params(self, state: TrainState):
         """Deployment parameters (actor + its input statistics) from a train state."""
         return self.networks.policy_params(state.params, state.obs_stats)
+
+
+def adapt_learning_rate(opt_state: optax.OptState, approx_kl: Float[Array, ""],
+                        config: PPOConfig) -> optax.OptState:
+    """One step of the KL-adaptive schedule: shrink the step size when the policy has moved too
+    far from the behaviour policy, grow it when it barely moved, within the configured bounds.
+    `opt_state` is an `optax.inject_hyperparams` state."""
+    lr = opt_state.hyperparams["learning_rate"]
+    factor = config.lr_adapt_factor
+    lr = jnp.where(approx_kl > 2.0 * config.desired_kl,
+                   jnp.maximum(lr / factor, config.min_learning_rate),
+                   jnp.where(approx_kl < 0.5 * config.desired_kl,
+                             jnp.minimum(lr * factor, config.max_learning_rate), lr))
+    return opt_state._replace(hyperparams={**opt_state.hyperparams,
+                                           "learning_rate": lr.astype(jnp.float32)})
 
 
 def _raw_key(key: Array) -> Array:

@@ -111,6 +111,9 @@ def test_ppo_loss_hand_computed():
     (dict(init_log_std=-10.0), "init_log_std"),
     (dict(clip_eps=0.0), "clip_eps"),
     (dict(value_clip_eps=-1.0), "value_clip_eps"),
+    (dict(lr_schedule="adaptive_kl", desired_kl=0.0), "desired_kl"),
+    (dict(lr_schedule="adaptive_kl", lr_adapt_factor=1.0), "lr_adapt_factor"),
+    (dict(lr_schedule="adaptive_kl", learning_rate=0.1), "learning_rate"),
 ])
 def test_config_validation_names_field(overrides, field):
     with pytest.raises(ConfigError, match=repr(field)):
@@ -205,6 +208,49 @@ def test_vmap_over_two_seeds_both_learn(toy_setup):
     # Two genuinely different runs, not one run twice.
     first_layer = jax.tree.leaves(state.params.actor)[0]
     assert not np.allclose(first_layer[0], first_layer[1])
+
+
+def test_adaptive_learning_rate_rule_hand_computed():
+    config = PPOConfig(lr_schedule="adaptive_kl", learning_rate=1e-3, desired_kl=0.01,
+                       lr_adapt_factor=1.5, min_learning_rate=5e-4, max_learning_rate=2e-3)
+    program = ppo.make_program(PointMassReach(), dataclasses.replace(config, num_envs=4,
+                               unroll_length=4, num_minibatches=2))
+    params = {"w": jnp.zeros(3)}
+    opt_state = program.optimizer(ppo.PPOHParams.from_config(config)).init(params)
+
+    def lr_after(kl, state=opt_state):
+        return float(ppo.adapt_learning_rate(state, jnp.float32(kl), config)
+                     .hyperparams["learning_rate"])
+
+    assert lr_after(0.03) == pytest.approx(1e-3 / 1.5)  # KL above 2x the target: shrink
+    assert lr_after(0.004) == pytest.approx(1.5e-3)  # below half the target: grow
+    assert lr_after(0.01) == pytest.approx(1e-3)  # within the band: keep
+    assert lr_after(0.019) == pytest.approx(1e-3) and lr_after(0.0051) == pytest.approx(1e-3)
+    low = ppo.adapt_learning_rate(opt_state, jnp.float32(1.0), config)
+    assert lr_after(1.0, low) == pytest.approx(5e-4)  # clamped at the floor
+    high = ppo.adapt_learning_rate(opt_state, jnp.float32(0.0), config)
+    assert lr_after(0.0, high) == pytest.approx(2e-3)  # and at the ceiling
+    # The adapted step size is the one Adam applies.
+    grads = {"w": jnp.ones(3)}
+    for state, lr in ((opt_state, 1e-3), (low, 1e-3 / 1.5)):
+        updates, _ = program.optimizer(ppo.PPOHParams.from_config(config)).update(
+            grads, state, params)
+        np.testing.assert_allclose(updates["w"], -lr, rtol=1e-3)  # Adam's first step: -lr*sign
+
+
+def test_adaptive_kl_schedule_learns_and_steers_the_kl(toy_setup):
+    env, config, _, threshold = toy_setup
+    config = dataclasses.replace(config, lr_schedule="adaptive_kl", desired_kl=0.01)
+    state, metrics = ppo.make_train(env, config)(jax.random.PRNGKey(0))
+    final = float(learned_return(metrics))
+    lr = np.asarray(metrics["optim/learning_rate"])
+    kl = np.asarray(metrics["policy/approx_kl"])
+    print(f"threshold {threshold:.2f}, learned {final:.2f}, lr {lr[0]:.2e}->{lr[-1]:.2e}, "
+          f"kl last 20 {kl[-20:].mean():.4f}")
+    assert final > threshold, (threshold, final)
+    assert not np.allclose(lr, config.learning_rate)  # the step size moved
+    assert np.all((lr >= config.min_learning_rate) & (lr <= config.max_learning_rate))
+    assert float(state.opt_state.hyperparams["learning_rate"]) == pytest.approx(lr[-1])
 
 
 # ----------------------------------------------------------------------------------------------

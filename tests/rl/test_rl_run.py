@@ -282,6 +282,20 @@ def test_resume_refuses_a_checkpoint_of_another_shape(full_run, tmp_path):
         rl_train.train(dataclasses.replace(config, ppo=wider, run_dir=run_dir, resume=True))
 
 
+def test_resume_refuses_switching_to_or_from_the_adaptive_schedule():
+    def assets(schedule):
+        config = dataclasses.replace(get_rl_config("point_mass"), ppo=dataclasses.replace(
+            get_rl_config("point_mass").ppo, lr_schedule=schedule))
+        return {"env_name": "point_mass", "obs_shapes": [6], "action_size": 2,
+                "config": to_dict(config)}
+
+    rl_checkpoint.check_resume_compatible(assets("constant"), assets("linear"), "ckpt")
+    rl_checkpoint.check_resume_compatible(assets("adaptive_kl"), assets("adaptive_kl"), "ckpt")
+    for saved, wanted in (("constant", "adaptive_kl"), ("adaptive_kl", "linear")):
+        with pytest.raises(rl_checkpoint.CheckpointError, match="lr_schedule"):
+            rl_checkpoint.check_resume_compatible(assets(saved), assets(wanted), "ckpt")
+
+
 # ----------------------------------------------------------------------------------------------
 # The G1 at tiny scale (two MJX compiles: ~2-3 minutes on a 2-core CPU)
 # ----------------------------------------------------------------------------------------------
