@@ -34,9 +34,10 @@ from psi0_jax.train.metrics import read_metrics  # noqa: E402
 
 SEED = 5
 # 16 worlds, 4 updates; episodes of 6 steps end inside every rollout, so fresh resets, time
-# limits and the per-episode metrics all take part.
+# limits and the per-episode metrics all take part. The KL-adaptive step size (state in the
+# optimiser, adapted from a KL averaged over devices) must stay identical on every device.
 CONFIG = PPOConfig(num_envs=16, unroll_length=8, episode_length=6, num_updates=4,
-                   update_epochs=2, num_minibatches=2, learning_rate=3e-3, lr_schedule="linear",
+                   update_epochs=2, num_minibatches=2, learning_rate=3e-3, lr_schedule="adaptive_kl",
                    value_clip_eps=0.2, actor_hidden_sizes=(16,), critic_hidden_sizes=(16,))
 
 
