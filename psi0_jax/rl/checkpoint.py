@@ -158,14 +158,34 @@ def _with_empty_arrays(stored: Any, abstract: Any) -> Any:
 
 
 def save_checkpoint(ckpt: Checkpointer, update: int, train_state: Any, policy_params: Any,
-                    assets: dict[str, Any]) -> None:
-    ckpt.save(update, _without_empty_arrays(train_state), policy_params, assets)
+                    assets: dict[str, Any], with_worlds: bool = True) -> None:
+    """Save one update. `with_worlds=False` leaves the worlds' env state out of `train_state`
+    (recorded as `assets["worlds_saved"]`), so the checkpoint holds the learner alone."""
+    if not with_worlds:
+        train_state = train_state.replace(env_state=None)
+    ckpt.save(update, _without_empty_arrays(train_state), policy_params,
+              {**assets, "worlds_saved": with_worlds})
 
 
-def restore_train_state(ckpt: Checkpointer, abstract_state: Any, step: int | None = None) -> Any:
-    """The full train state onto `abstract_state` (ShapeDtypeStructs with shardings)."""
+def worlds_saved(assets: Mapping[str, Any]) -> bool:
+    """Whether a checkpoint's train state holds the worlds (checkpoints from before the choice
+    existed always did)."""
+    return bool(assets.get("worlds_saved", True))
+
+
+def restore_train_state(ckpt: Checkpointer, abstract_state: Any, step: int | None = None,
+                        fresh_worlds: Callable[[], Any] | None = None) -> Any:
+    """The train state onto `abstract_state` (ShapeDtypeStructs with shardings). For a
+    checkpoint saved without its worlds, `fresh_worlds()` must supply their env state."""
+    with_worlds = worlds_saved(ckpt.restore_assets(step))
+    if not with_worlds:
+        if fresh_worlds is None:
+            raise CheckpointError(f"{ckpt.directory}: the checkpoint holds the learner without "
+                                  "its worlds; pass fresh_worlds to start new episodes")
+        abstract_state = abstract_state.replace(env_state=None)
     stored = ckpt.restore_train_state(_without_empty_arrays(abstract_state), step)
-    return _with_empty_arrays(stored, abstract_state)
+    state = _with_empty_arrays(stored, abstract_state)
+    return state if with_worlds else state.replace(env_state=fresh_worlds())
 
 
 # ----------------------------------------------------------------------------------------------

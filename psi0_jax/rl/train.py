@@ -200,7 +200,10 @@ def train(config: RLConfig, env: Env | None = None) -> RLRunResult:
         # split over the mesh, or one device) whatever the device count of the saving run.
         abstract = jax.eval_shape(init, init_key)
         abstract = _abstract_on_device(abstract, program.state_shardings(abstract))
-        state: ppo.TrainState = rl_checkpoint.restore_train_state(ckpt, abstract)
+        # A learner-only checkpoint resumes into new episodes, drawn from a key of their own.
+        fresh_worlds = lambda: init(jax.random.fold_in(init_key, saved["update"])).env_state
+        state: ppo.TrainState = rl_checkpoint.restore_train_state(ckpt, abstract,
+                                                                  fresh_worlds=fresh_worlds)
     else:
         state = init(init_key)
     with open(os.path.join(run_dir, "config.json"), "w") as f:
@@ -220,7 +223,8 @@ def train(config: RLConfig, env: Env | None = None) -> RLRunResult:
     def save(update: int, train_state: ppo.TrainState) -> None:
         rl_checkpoint.save_checkpoint(
             ckpt, update, train_state, program.policy_params(train_state),
-            {**assets, "update": update, "env_steps": update * cfg.env_steps_per_update})
+            {**assets, "update": update, "env_steps": update * cfg.env_steps_per_update},
+            with_worlds=config.checkpoint_worlds)
 
     devices = "" if num_devices == 1 else f" over {num_devices} devices"
     print(f"[psi0_jax.rl] {config.name}: env {config.env_name}, {cfg.num_envs} worlds{devices} "

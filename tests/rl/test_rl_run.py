@@ -188,6 +188,34 @@ def test_resume_continues_exactly_the_uninterrupted_run(full_run, tmp_path):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7)
 
 
+def test_learner_only_checkpoint_resumes_into_fresh_episodes(full_run, tmp_path):
+    _, result = full_run
+    run_dir = str(tmp_path / "learner_only")
+    rl_train.train(with_updates(small_config(run_dir, checkpoint_worlds=False), 2))
+    ckpt = Checkpointer(os.path.join(run_dir, "checkpoints"), read_only=True)
+    assets = ckpt.restore_assets()
+    program = ppo.make_program(PointMassReach(), small_config(run_dir).ppo)
+    abstract = rl_train._abstract_on_device(jax.eval_shape(program.init, jax.random.PRNGKey(0)))
+    with pytest.raises(rl_checkpoint.CheckpointError, match="without its worlds"):
+        rl_checkpoint.restore_train_state(ckpt, abstract)
+    ckpt.close()
+    assert assets["worlds_saved"] is False
+    assert not rl_checkpoint.worlds_saved(assets) and rl_checkpoint.worlds_saved({})
+    # The learner after update 2 is the uninterrupted run's: same seed, same first two updates.
+    _, params_two, _ = rl_checkpoint.restore_policy(run_dir)
+    _, params_full, _ = rl_checkpoint.restore_policy(result.run_dir, step=2)
+    for a, b in zip(jax.tree.leaves(params_two), jax.tree.leaves(params_full), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-7)
+
+    rl_train.train(small_config(run_dir, resume=True, checkpoint_worlds=False))
+    resumed, uninterrupted = _records(run_dir), _records(result.run_dir)
+    assert sorted(resumed) == [2, 4]
+    assert resumed[4]["env_steps"] == uninterrupted[4]["env_steps"]
+    assert np.isfinite(resumed[4]["loss/total"])
+    # New episodes, so updates 3-4 saw other transitions than the uninterrupted run's.
+    assert resumed[4]["loss/total"] != pytest.approx(uninterrupted[4]["loss/total"], rel=1e-4)
+
+
 def test_occupied_run_dir_is_refused_without_overwrite(full_run):
     config, result = full_run
     metrics_path = os.path.join(result.run_dir, "metrics.jsonl")
