@@ -31,10 +31,10 @@ class PPOConfig:
     update_epochs: int = 4  # passes over each rollout batch
     num_minibatches: int = 4  # minibatches per pass; must divide num_envs * unroll_length
     learning_rate: float = 3e-4  # Adam step size at the start of training
-    lr_schedule: str = "constant"  # "constant"; "linear" decay to 0 over all optimizer steps;
     # "adaptive_kl": after every minibatch, divide the step size by lr_adapt_factor when the
     # policy's KL from the behaviour policy exceeds 2 * desired_kl and multiply it when the KL is
-    # below desired_kl / 2 (rsl_rl's rule, which legged_gym's locomotion runs train with)
+    # below desired_kl / 2 (rsl_rl's rule, which legged_gym's locomotion runs train with).
+    lr_schedule: str = "constant"  # "constant", "linear" decay to 0, or "adaptive_kl"
     desired_kl: float = 0.01  # adaptive_kl: the KL per minibatch the step size steers toward
     lr_adapt_factor: float = 1.5  # adaptive_kl: multiplicative change of the step size
     min_learning_rate: float = 1e-5  # adaptive_kl: floor of the step size

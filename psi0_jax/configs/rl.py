@@ -92,10 +92,9 @@ class RLConfig:
     log_every: int = 10  # updates per metrics record (a multiple of updates_per_call)
     checkpoint_every: int = 50  # updates between checkpoints (the last update is always saved)
     keep_checkpoints: int = 3  # newest checkpoints kept on disk
-    checkpoint_worlds: bool = True  # save every world's physics state too (resume continues its
-    # episodes exactly); False saves the learner alone (params, optimiser, observation
-    # statistics: ~6 MB of arrays for g1_locomotion, where the 8,192 worlds' state is ~650 MB
-    # uncompressed), and a resume starts fresh episodes
+    # False saves the learner alone (params, optimiser, observation statistics: ~6 MB of arrays
+    # for g1_locomotion, where the 8,192 worlds' state is ~650 MB uncompressed).
+    checkpoint_worlds: bool = True  # save the worlds' state too; False: resume into new episodes
     tensorboard: bool = True  # also write TensorBoard event files
 
     @property
