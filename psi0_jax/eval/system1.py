@@ -95,10 +95,17 @@ def _sample(expert, params, observation, key, chunk_len, num_steps):
 
 
 def load_action_expert(
-    path: str, expected_layout: str | None = None, step: int | None = None
+    path: str, expected_layout: str | None = None, step: int | None = None,
+    paired_streams: bool | None = None,
 ) -> LoadedExpert:
     """`path` is a run directory or its checkpoints folder; with `expected_layout`, a checkpoint
-    trained on another action layout is refused (CheckpointError naming both)."""
+    trained on another action layout is refused (CheckpointError naming both).
+
+    The weights come back in the layout sampling runs (`ActionExpert.sampling_layout`: blocks
+    unrolled and, with paired-stream sampling, the streams stacked), converted once here rather
+    than per chunk. `paired_streams` overrides the checkpoint's `model.paired_stream_sampling`
+    (the same function either way: pairing halves the kernels of batch-1 sampling, and pads the
+    action tokens to the context's length, which costs FLOPs at large batch)."""
     ckpt = checkpoints.Checkpointer(checkpoints.checkpoint_dir_of(path), read_only=True)
     try:
         assets = ckpt.restore_assets(step)
@@ -111,6 +118,10 @@ def load_action_expert(
             jax.random.key(0),
         )
         params = ckpt.restore_params(abstract, step)
+        if paired_streams is not None:
+            expert = dataclasses.replace(expert, model_config=dataclasses.replace(
+                config.model, paired_stream_sampling=paired_streams))
+        expert, params = expert.sampling_layout(params)
         state_stats, action_stats = checkpoints.stats_from_assets(assets, ckpt.directory)
         scene_stats, scene = checkpoints.scene_from_assets(assets, ckpt.directory)
         feature_info = assets["feature_source"]

@@ -99,6 +99,11 @@ def test_eval_rebuilds_from_the_checkpoint_alone(full_run):
     assert np.all(np.isfinite(chunk))
     with pytest.raises(checkpoints.CheckpointError, match="g1_36"):
         load_action_expert(result.run_dir, expected_layout="g1_36")
+    # Paired streams at load time: the weights converted once, the same chunks.
+    paired = load_action_expert(result.run_dir, paired_streams=True)
+    assert paired.expert.paired_streams and not loaded.expert.paired_streams
+    np.testing.assert_allclose(paired.act(observation, jax.random.key(0)), chunk,
+                               rtol=1e-4, atol=1e-4)
 
 
 def test_nonfinite_loss_stops_and_keeps_the_last_good_checkpoint(full_run):
