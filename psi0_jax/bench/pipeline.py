@@ -116,11 +116,13 @@ def identity_stats(layout: str = G1_36.name) -> NormStats:
 
 
 def make_system1(preset: str, chunk_len: int, num_context_tokens: int, euler_steps: int,
-                 dtype: str, attention: str, seed: int = 0) -> LoadedExpert:
+                 dtype: str, attention: str, seed: int = 0,
+                 paired_streams: bool = False) -> LoadedExpert:
     """A randomly initialised g1_36 System-1 of MM-DiT `preset`, as `load_action_expert` would
     return it for a checkpoint of that shape (params cast to the compute `dtype`, as inference
-    reads them)."""
-    model = dataclasses.replace(get_model_preset(preset), dtype=dtype, attention_impl=attention)
+    reads them, and converted to the sampling layout, paired streams or not)."""
+    model = dataclasses.replace(get_model_preset(preset), dtype=dtype, attention_impl=attention,
+                                paired_stream_sampling=paired_streams)
     config = TrainConfig(
         name=f"bench_pipeline_{preset}", model=model,
         flow=FlowConfig(num_sample_steps=euler_steps,
@@ -133,6 +135,7 @@ def make_system1(preset: str, chunk_len: int, num_context_tokens: int, euler_ste
     params = jax.jit(lambda k: expert.init(k, chunk_len, config.data.model_context_tokens))(
         jax.random.PRNGKey(seed))
     params = jax.tree.map(lambda p: p.astype(jnp.dtype(dtype)), params)
+    expert, params = expert.sampling_layout(params)
     features = make_feature_source(config.data.feature_source, num_context_tokens,
                                    model.context_dim, seed=seed)
     stats = identity_stats()
@@ -288,6 +291,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
                         help="System-1 compute dtype (and its inference params')")
     parser.add_argument("--attention", default="xla", choices=("xla", "cudnn"),
                         help="System-1 attention (xla: what the presets and checkpoints use)")
+    parser.add_argument("--paired-streams", action="store_true",
+                        help="System-1 samples with paired streams (model.paired_stream_sampling)")
     parser.add_argument("--system0-config", default="g1_locomotion",
                         help="RL config whose PPO networks System-0 has (psi0_jax.configs.rl)")
     parser.add_argument("--warmup", type=int, default=1, help="calls after the first, untimed")
@@ -333,7 +338,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
                                    args.repeats, args.seed))
     if "pipeline" in parts:
         system1 = make_system1(args.preset, args.chunk_len, args.context_tokens,
-                               args.euler_steps, args.dtype, args.attention, args.seed)
+                               args.euler_steps, args.dtype, args.attention, args.seed,
+                               paired_streams=args.paired_streams)
         pipeline = Pipeline(task, system1, executor, lower_body_policy=system0)
         print(f"[bench] System-1 {args.preset}: {count_params(system1.params) / 1e6:.1f}M "
               f"params ({args.dtype}), chunk {args.chunk_len}, replan every {replan_every}, "
@@ -341,6 +347,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
         row = bench_pipeline(pipeline, args.task, args.episodes, num_steps, args.warmup,
                              args.repeats, args.seed)
         row["preset"] = args.preset
+        row["paired_streams"] = args.paired_streams
         record(row)
 
     print_table(rows, COLUMNS)

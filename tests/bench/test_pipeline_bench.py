@@ -18,7 +18,7 @@ EPISODES, STEPS, CHUNK = 2, 6, 4  # replan every 2: 3 samples per episode
 ROW_KEYS = {"bench", "task", "num_episodes", "num_steps", "control_steps_per_call", "substeps",
             "first_call_s", "compile_s", "call_s", "control_steps_per_s", "physics_steps_per_s",
             "compiled_variants", "device_peak_bytes", "repeats"}
-PIPELINE_KEYS = {"preset", "executor", "replan_every", "chunk_len", "euler_steps",
+PIPELINE_KEYS = {"preset", "paired_streams", "executor", "replan_every", "chunk_len", "euler_steps",
                  "replans_per_episode", "system1_chunks_per_s", "num_params", "param_dtype"}
 POSITIVE = ("first_call_s", "call_s", "control_steps_per_s", "physics_steps_per_s")
 
@@ -29,7 +29,7 @@ def written(tmp_path_factory):
     rows = pipeline_bench.main(["--task", "debug", "--preset", "tiny", "--episodes",
                                 str(EPISODES), "--steps", str(STEPS), "--chunk-len", str(CHUNK),
                                 "--warmup", "1", "--repeats", "2", "--out", str(out),
-                                "--name", "pl"])
+                                "--name", "pl", "--paired-streams"])
     (path,) = out.glob("pl_*.json")
     return rows, json.loads(path.read_text())
 
@@ -58,6 +58,7 @@ def test_pipeline_row_describes_its_system1(written):
     row = record["rows"][1]
     assert PIPELINE_KEYS <= set(row), PIPELINE_KEYS - set(row)
     assert row["preset"] == "tiny" and row["executor"] == "SynchronousExecutor"
+    assert row["paired_streams"] is True
     assert (row["chunk_len"], row["replan_every"], row["euler_steps"]) == (CHUNK, CHUNK // 2, 10)
     assert row["replans_per_episode"] == 3 and row["num_params"] > 0
     assert row["param_dtype"] == "float32"
