@@ -1,16 +1,25 @@
 """psi0_jax's PPO against brax's `ppo.train` on the same environment, hyperparameters matched.
 
     python experiments/compare_brax_ppo.py --env point_mass --out docs/
+    python experiments/compare_brax_ppo.py --env g1_cpu --out docs/ --seeds 0 --total-steps 640000 \
+        --num-evals 10 --eval-episodes 64 --final-eval-episodes 256 --no-brax-evaluator
     python experiments/compare_brax_ppo.py --env g1_debug --out docs/ --total-steps 2000000
 
 Both trainers see the same raw env, wrapped the same way (vmap, brax's `EpisodeWrapper` time
 limit, an auto-reset that draws a fresh initial state), and the same hyperparameters (below).
 Every `eval_every` updates, each trainer's current policy is evaluated by one evaluator,
-`psi0_jax.eval.system0.evaluate`: deterministic actions, `--eval-episodes` fresh episodes of
-`episode_length` steps (one per world, ending at the first `done` or the time limit), from the
-same `--eval-seed`, so the two curves are scored on identical episodes. This is brax's own
-protocol (`deterministic_eval=True`, one episode per eval world); brax's own evaluator still runs
-too, and its numbers are kept beside ours in the JSON as a cross-check.
+`psi0_jax.eval.system0.evaluate`'s rollout and scoring: deterministic actions, `--eval-episodes`
+fresh episodes of `episode_length` steps (one per world, ending at the first `done` or the time
+limit), from the same `--eval-seed`, so the two curves are scored on identical episodes. This is
+brax's own protocol (`deterministic_eval=True`, one episode per eval world); brax's own
+evaluator still runs too, and its numbers are kept beside ours in the JSON as a cross-check.
+`evaluate` builds a new jitted rollout on every call, which costs a fresh MJX compilation
+(about 40 s for the G1 on a 2-core CPU) per curve point; `CompiledEvaluator` below runs the same
+rollout with the policy parameters as an argument, so it compiles once per policy network.
+
+Envs: `point_mass` (the toy reach task), `g1_cpu` (the G1 debug env at a size a 2-core CPU trains
+in minutes: 32 worlds, 10-step unrolls, 200-step episodes) and `g1_debug` (the debug env with its
+50-step episodes and a GPU-sized rollout).
 
 Wall-clock: "train seconds" counts only the training programs (compilation included, evaluation
 excluded): our jitted update chunks, timed to completion, and brax's `training/walltime` (its
@@ -35,16 +44,35 @@ from collections.abc import Callable
 from typing import Any
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 from brax.envs.base import Env, State, Wrapper
+from jaxtyping import Array
 
 from psi0_jax.configs.ppo import PPO_CONFIGS, PPOConfig
 from psi0_jax.envs.wrappers import wrap_for_training
-from psi0_jax.eval.system0 import evaluate
+from psi0_jax.eval.system0 import summarize_episodes
 from psi0_jax.rl import ppo
 from psi0_jax.rl.brax_compat import ensure_brax_compat
 
-ENVS = ("point_mass", "g1_debug")
+ENVS = ("point_mass", "g1_cpu", "g1_debug")
+
+# brax's tanh-Gaussian policy outputs its std as softplus(network output) + 1e-3; freshly
+# initialised, that output is spread around 0, so its std starts around softplus(0) = log 2
+# (varying with the state). The G1 CPU run starts our state-independent std there too (the
+# point-mass config keeps its own).
+BRAX_INITIAL_LOG_STD = math.log(math.log(2.0))
+
+G1_CPU_EPISODE = 200  # control steps (4 s at 50 Hz) per episode of the g1_cpu setting
+
+# Threads of XLA's CPU intra-op pool (read from PJRT_NPROC when jax creates its CPU client; by
+# default one per core). MJX factors mass matrices and Newton Hessians with jaxlib's batched
+# LAPACK Cholesky, which can split the batch of worlds into tasks on that same pool and block
+# its thread until they finish. On a 2-core machine both pool threads ended up blocked that way
+# (seen in gdb), and the rollout hung for good: 6 of 6 tries with 32 G1 worlds, 0 of 5 with 16.
+# With 8 threads a blocked thread leaves others to run the tasks. An explicit PJRT_NPROC in the
+# environment wins.
+CPU_POOL_THREADS = 8
 
 
 # ----------------------------------------------------------------------------------------------
@@ -62,6 +90,28 @@ def make_env_and_config(name: str) -> tuple[Env, PPOConfig]:
         # Twice the registry run's 60 updates, so both curves show their plateau.
         env = PointMassReach()
         config = dataclasses.replace(PPO_CONFIGS.get("point_mass"), num_updates=120)
+    elif name == "g1_cpu":
+        from psi0_jax.configs.envs import get_env_config
+        from psi0_jax.envs.locomotion import G1LocomotionEnv
+
+        # The debug env (2 substeps, 2 solver iterations, 1 sinusoid per arm joint) with 4 s
+        # episodes instead of 1 s: untrained, the robot falls after about 1 s, so 50-step
+        # episodes end just as the fall starts and staying up would be worth only a few steps.
+        env_config = dataclasses.replace(get_env_config("debug"), episode_length=G1_CPU_EPISODE)
+        env_config.validate()
+        env = G1LocomotionEnv(env_config)
+        # Sized for a 2-core CPU: 32 worlds x 10-step unrolls = 320 env steps per update,
+        # minibatches of 80 transitions (brax: batch_size 8 trajectories of 10 steps), and
+        # (64, 64) networks, cheap beside the MJX physics. The optimiser settings are the usual
+        # MJX-locomotion ones (discount 0.97, silu, gradient clip 1), with a larger step size
+        # (1e-3) because the budget allows only a few hundred updates. Set the run's length
+        # with --total-steps (default 120 updates, 38,400 steps).
+        config = PPOConfig(
+            num_envs=32, unroll_length=10, episode_length=env_config.episode_length,
+            num_updates=120, update_epochs=4, num_minibatches=4, learning_rate=1e-3,
+            max_grad_norm=1.0, gamma=0.97, gae_lambda=0.95, entropy_coef=1e-3,
+            actor_hidden_sizes=(64, 64), critic_hidden_sizes=(64, 64), activation="silu",
+            init_log_std=BRAX_INITIAL_LOG_STD)
     elif name == "g1_debug":
         from psi0_jax.configs.envs import get_env_config
         from psi0_jax.envs.locomotion import G1LocomotionEnv
@@ -176,31 +226,109 @@ REMAINING_DIFFERENCES = (
 # ----------------------------------------------------------------------------------------------
 
 
-def _eval_return(env: Env, policy_fn: Callable, config: PPOConfig, args) -> tuple[float, float]:
-    results = evaluate(env, policy_fn, num_episodes=args.eval_episodes, seed=args.eval_seed,
-                       episode_length=config.episode_length)
+EVALUATOR_NAME = ("compare_brax_ppo.CompiledEvaluator (psi0_jax.eval.system0.evaluate's rollout, "
+                  "scored by system0.summarize_episodes)")
+
+
+class CompiledEvaluator:
+    """`psi0_jax.eval.system0.evaluate` for one policy network, compiled once.
+
+    `evaluate` jits a new rollout closure on every call, with the policy's parameters baked in,
+    so every curve point pays a full MJX compilation. This runs the same rollout (the body of
+    `system0.rollout_episodes`: `env.reset` of `split(PRNGKey(seed), num_episodes)`, then
+    `episode_length` deterministic steps, each world alive until its first `done`) with the
+    parameters as an argument, and scores it with `system0.summarize_episodes`, so its returns
+    are those `evaluate` gives. Episodes run `chunk` worlds at a time, so larger evaluations (the
+    final one) reuse the compiled program; worlds are independent, so chunking changes nothing.
+    It leaves out `evaluate`'s G1 command-tracking records, which the comparison does not use.
+    """
+
+    def __init__(self, env: Env, apply_fn: Callable[[Any, Any], Array], episode_length: int,
+                 chunk: int):
+        self.episode_length = episode_length
+        self.chunk = chunk
+        reset = jax.vmap(env.reset)
+        step = jax.vmap(env.step)
+
+        def run(params: Any, reset_keys: Array) -> dict[str, Any]:
+            state = reset(reset_keys)
+
+            def body(carry, _):
+                state, alive = carry
+                next_state = step(state, apply_fn(params, state.obs))
+                record = {
+                    "alive": alive,  # before this step: it counts toward the episode
+                    "reward": next_state.reward,
+                    "done": next_state.done,
+                    "metrics": next_state.metrics,
+                }
+                return (next_state, alive & (next_state.done == 0)), record
+
+            alive = jnp.ones(reset_keys.shape[0], dtype=bool)
+            _, records = jax.lax.scan(body, (state, alive), None, length=episode_length)
+            return records
+
+        self._run = jax.jit(run)
+
+    def __call__(self, params: Any, num_episodes: int, seed: int) -> dict[str, float]:
+        if num_episodes % self.chunk:
+            raise ValueError(f"num_episodes={num_episodes} must be a multiple of the "
+                             f"evaluation chunk {self.chunk} (--eval-episodes)")
+        keys = jax.random.split(jax.random.PRNGKey(seed), num_episodes)
+        # Host copies, so every call has the same signature: brax's parameters after training
+        # lose the weak types and device placement of its initial ones, which would otherwise
+        # compile the rollout a second time.
+        params = jax.device_get(params)
+        chunks = [jax.device_get(self._run(params, keys[i:i + self.chunk]))
+                  for i in range(0, num_episodes, self.chunk)]
+        records = jax.tree.map(lambda *parts: np.concatenate(parts, axis=1), *chunks)  # [T, N]
+        return summarize_episodes(records, self.episode_length, seed)
+
+
+def _eval_return(evaluator: CompiledEvaluator, params: Any, args) -> tuple[float, float]:
+    results = evaluator(params, args.eval_episodes, args.eval_seed)
     return results["episode/return_mean"], results["episode/return_std"]
 
 
-def _final_eval(env: Env, policy_fn: Callable, config: PPOConfig, args) -> dict[str, Any]:
+def _final_eval(evaluator: CompiledEvaluator, params: Any, args) -> dict[str, Any]:
     """The final policy on more episodes, drawn apart from the curve's (seed eval_seed + 1)."""
-    results = evaluate(env, policy_fn, num_episodes=args.final_eval_episodes,
-                       seed=args.eval_seed + 1, episode_length=config.episode_length)
+    results = evaluator(params, args.final_eval_episodes, args.eval_seed + 1)
     return {"return_mean": results["episode/return_mean"],
             "return_std": results["episode/return_std"],
             "num_episodes": args.final_eval_episodes, "seed": args.eval_seed + 1}
 
 
-def train_ours(env: Env, config: PPOConfig, seed: int, eval_every: int, args) -> dict[str, Any]:
+def ours_evaluator(env: Env, config: PPOConfig, args) -> CompiledEvaluator:
+    """One evaluator for every seed of our trainer: the networks depend only on the config."""
+    networks = ppo.make_program(KeepMetricKeys(env), config).networks
+    return CompiledEvaluator(
+        env, lambda params, obs: networks.policy(params, obs, deterministic=True),
+        config.episode_length, args.eval_episodes)
+
+
+def brax_evaluator(env: Env, make_policy: Callable, config: PPOConfig,
+                   args) -> CompiledEvaluator:
+    """An evaluator of brax's deterministic policy. `make_policy(params, deterministic)` is a
+    pure function of its arguments and the network config, so the one from the first seed's
+    `ppo.train` serves every seed (and the evaluator compiles once)."""
+    dummy_key = jax.random.PRNGKey(0)  # a deterministic policy draws nothing
+
+    def apply(params, obs):
+        return make_policy(params, deterministic=True)(obs, dummy_key)[0]
+
+    return CompiledEvaluator(env, apply, config.episode_length, args.eval_episodes)
+
+
+def train_ours(env: Env, config: PPOConfig, seed: int, eval_every: int, args,
+               evaluators: dict[str, CompiledEvaluator]) -> dict[str, Any]:
     start = time.perf_counter()
     train_env = KeepMetricKeys(env)  # evaluation below uses the raw env
     program = ppo.make_program(train_env, config)
     init = ppo.make_init(train_env, config)
     step = ppo.make_update_step(train_env, config, updates_per_call=eval_every)
-
-    def policy_fn_of(state):
-        params = program.policy_params(state)
-        return lambda obs: program.networks.policy(params, obs, deterministic=True)
+    if "ours" not in evaluators:
+        evaluators["ours"] = ours_evaluator(env, config, args)
+    evaluator = evaluators["ours"]
 
     t = time.perf_counter()
     state = jax.block_until_ready(init(jax.random.PRNGKey(seed)))
@@ -212,7 +340,7 @@ def train_ours(env: Env, config: PPOConfig, seed: int, eval_every: int, args) ->
     train_seconds = 0.0
 
     def record(env_steps: int):
-        mean, std = _eval_return(env, policy_fn_of(state), config, args)
+        mean, std = _eval_return(evaluator, program.policy_params(state), args)
         curve["env_steps"].append(env_steps)
         curve["eval_return"].append(mean)
         curve["eval_return_std"].append(std)
@@ -232,34 +360,42 @@ def train_ours(env: Env, config: PPOConfig, seed: int, eval_every: int, args) ->
     elapsed = time.perf_counter() - start
     return {"eval": curve, "train": train_curve, "init_seconds": init_seconds,
             "train_seconds": train_seconds, "elapsed_seconds": elapsed,
-            "final_eval": _final_eval(env, policy_fn_of(state), config, args)}
+            "final_eval": _final_eval(evaluator, program.policy_params(state), args)}
 
 
-def train_brax(env: Env, config: PPOConfig, seed: int, eval_every: int, args) -> dict[str, Any]:
+def train_brax(env: Env, config: PPOConfig, seed: int, eval_every: int, args,
+               evaluators: dict[str, CompiledEvaluator]) -> dict[str, Any]:
     from brax.training.agents.ppo import train as brax_ppo
 
     ensure_brax_compat()
     num_chunks = config.num_updates // eval_every
     curve = {"env_steps": [], "eval_return": [], "eval_return_std": [], "train_seconds": [],
              "elapsed_seconds": [], "brax_eval_return": [], "brax_eval_return_std": []}
+    if not args.brax_evaluator:
+        # brax calls progress_fn at step 0 only to report its own evaluation; without it the
+        # curve's first point is the untrained policy, after no training time.
+        curve["train_seconds"].append(0.0)
     start = time.perf_counter()
 
     def policy_params_fn(current_step, make_policy, params):
         # Called at step 0 and after every training epoch, before brax's own evaluation.
-        policy = make_policy(params, deterministic=True)
-        dummy_key = jax.random.PRNGKey(0)  # a deterministic policy draws nothing
-        mean, std = _eval_return(env, lambda obs: policy(obs, dummy_key)[0], config, args)
+        if "brax" not in evaluators:
+            evaluators["brax"] = brax_evaluator(env, make_policy, config, args)
+        mean, std = _eval_return(evaluators["brax"], params, args)
         curve["env_steps"].append(int(current_step))
         curve["eval_return"].append(mean)
         curve["eval_return_std"].append(std)
+        if not args.brax_evaluator:
+            curve["elapsed_seconds"].append(time.perf_counter() - start)
 
     def progress_fn(current_step, metrics):
         curve["train_seconds"].append(float(metrics.get("training/walltime", 0.0)))
-        curve["elapsed_seconds"].append(time.perf_counter() - start)
-        curve["brax_eval_return"].append(float(metrics["eval/episode_reward"]))
-        curve["brax_eval_return_std"].append(float(metrics["eval/episode_reward_std"]))
+        if args.brax_evaluator:
+            curve["elapsed_seconds"].append(time.perf_counter() - start)
+            curve["brax_eval_return"].append(float(metrics["eval/episode_reward"]))
+            curve["brax_eval_return_std"].append(float(metrics["eval/episode_reward_std"]))
 
-    make_policy, params, final_metrics = brax_ppo.train(
+    _, params, final_metrics = brax_ppo.train(
         environment=KeepMetricKeys(env),  # our evaluation (policy_params_fn) uses the raw env
         **brax_kwargs(config),
         wrap_env_fn=wrap_for_training,
@@ -268,6 +404,7 @@ def train_brax(env: Env, config: PPOConfig, seed: int, eval_every: int, args) ->
         num_evals=num_chunks + 1,  # one before training, then one per chunk of updates
         num_eval_envs=args.eval_episodes,
         deterministic_eval=True,
+        run_evals=args.brax_evaluator,
         progress_fn=progress_fn,
         policy_params_fn=policy_params_fn,
     )
@@ -275,11 +412,9 @@ def train_brax(env: Env, config: PPOConfig, seed: int, eval_every: int, args) ->
     if curve["env_steps"][-1] != config.total_env_steps:
         raise RuntimeError(f"brax ran {curve['env_steps'][-1]} env steps, expected "
                            f"{config.total_env_steps}")
-    policy = make_policy(params, deterministic=True)
-    dummy_key = jax.random.PRNGKey(0)
     return {"eval": curve, "train_seconds": float(final_metrics["training/walltime"]),
             "elapsed_seconds": elapsed,
-            "final_eval": _final_eval(env, lambda obs: policy(obs, dummy_key)[0], config, args)}
+            "final_eval": _final_eval(evaluators["brax"], params, args)}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -295,8 +430,10 @@ def device_description() -> dict[str, Any]:
         "num_devices": jax.device_count(),
         "cpu_count": os.cpu_count(),
         "processor": platform.processor() or platform.machine(),
+        "cpu_pool_threads": os.environ.get("PJRT_NPROC"),  # see CPU_POOL_THREADS
         "jax": jax.__version__,
         "brax": _version("brax"),
+        "mujoco": _version("mujoco"),
     }
 
 
@@ -352,37 +489,54 @@ def summarize(runs: list[dict]) -> dict[str, Any]:
             "train_seconds_mean": float(np.mean([r[trainer]["train_seconds"] for r in runs])),
             "elapsed_seconds_mean": float(np.mean([r[trainer]["elapsed_seconds"] for r in runs])),
         }
-    # Sample efficiency: the first evaluation at which the seed-mean curve reaches 90% of the
-    # lower of the two final returns.
-    threshold = 0.9 * min(summary[t]["final_return_mean"] for t in ("ours", "brax"))
+    # Sample efficiency, two ways. (1) The first evaluation at which the seed-mean curve reaches
+    # 90% of the lower of the two final returns: right where an untrained policy scores near 0
+    # (the point mass). (2) The first at which it has covered 90% of the way from the higher of
+    # the two untrained returns to the lower final one: for the G1, whose untrained policy
+    # already collects most of that return by standing for a while, (1) is met at step 0.
+    finals = [summary[t]["final_return_mean"] for t in ("ours", "brax")]
+    initials = [summary[t]["initial_return_mean"] for t in ("ours", "brax")]
+    thresholds = {"": 0.9 * min(finals)}
+    if min(finals) > max(initials):  # both rose above both untrained policies
+        thresholds["_gain"] = max(initials) + 0.9 * (min(finals) - max(initials))
     for trainer in ("ours", "brax"):
         steps, returns = _stack(runs, trainer, "eval_return", "env_steps")
         seconds, _ = _stack(runs, trainer, "eval_return", "train_seconds")
-        reached = np.flatnonzero(returns.mean(0) >= threshold)
-        summary[trainer]["threshold_return"] = threshold
-        summary[trainer]["env_steps_to_threshold"] = int(steps[reached[0]]) if reached.size \
-            else None
-        summary[trainer]["train_seconds_to_threshold"] = float(seconds[reached[0]]) \
-            if reached.size else None
-    brax_own = [r["brax"]["eval"]["brax_eval_return"][-1] for r in runs]
-    summary["brax"]["final_return_brax_evaluator_mean"] = float(np.mean(brax_own))
+        for suffix in ("", "_gain"):
+            threshold = thresholds.get(suffix)
+            reached = np.flatnonzero(returns.mean(0) >= threshold) if threshold is not None \
+                else np.array([], dtype=int)
+            summary[trainer][f"threshold{suffix}_return"] = threshold
+            summary[trainer][f"env_steps_to_threshold{suffix}"] = int(steps[reached[0]]) \
+                if reached.size else None
+            summary[trainer][f"train_seconds_to_threshold{suffix}"] = \
+                float(seconds[reached[0]]) if reached.size else None
+    brax_own = [r["brax"]["eval"]["brax_eval_return"][-1] for r in runs
+                if r["brax"]["eval"]["brax_eval_return"]]
+    summary["brax"]["final_return_brax_evaluator_mean"] = float(np.mean(brax_own)) \
+        if brax_own else None
     return summary
 
 
 def markdown_table(summary: dict[str, Any], config: PPOConfig, num_seeds: int) -> str:
     rows = ["| trainer | initial return | final return (per seed) | final, large eval | "
-            "steps to 90% | env steps | train s | elapsed s |",
-            "|---|---|---|---|---|---|---|---|"]
+            "steps to 90% | steps to 90% of gain | env steps | train s | elapsed s |",
+            "|---|---|---|---|---|---|---|---|---|"]
     for trainer, label in (("ours", "psi0_jax PPO"), ("brax", "brax `ppo.train`")):
         s = summary[trainer]
         per_seed = ", ".join(f"{v:.2f}" for v in s["final_return_per_seed"])
         rows.append(f"| {label} | {s['initial_return_mean']:.2f} | "
                     f"{s['final_return_mean']:.2f} ({per_seed}) | "
                     f"{s['final_eval_return_mean']:.2f} | {s['env_steps_to_threshold']} | "
-                    f"{config.total_env_steps} | "
+                    f"{s['env_steps_to_threshold_gain']} | {config.total_env_steps} | "
                     f"{s['train_seconds_mean']:.1f} | {s['elapsed_seconds_mean']:.1f} |")
-    rows.append(f"\nMeans over {num_seeds} seeds; brax's own evaluator gives "
-                f"{summary['brax']['final_return_brax_evaluator_mean']:.2f} for its final policy.")
+    gain = summary["ours"]["threshold_gain_return"]
+    rows.append(f"\nMeans over {num_seeds} seeds. Thresholds: 90% = "
+                f"{summary['ours']['threshold_return']:.2f}; 90% of gain = "
+                + (f"{gain:.2f}" if gain is not None else "n/a (a curve did not rise)") + ".")
+    brax_own = summary["brax"]["final_return_brax_evaluator_mean"]
+    if brax_own is not None:
+        rows.append(f"brax's own evaluator gives {brax_own:.2f} for its final policy.")
     return "\n".join(rows)
 
 
@@ -405,12 +559,18 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--eval-episodes", type=int, default=128)
     parser.add_argument("--eval-seed", type=int, default=1)
     parser.add_argument("--final-eval-episodes", type=int, default=1024,
-                        help="episodes for the final policies' evaluation (seed eval_seed + 1)")
+                        help="episodes for the final policies' evaluation (seed eval_seed + 1); "
+                             "a multiple of --eval-episodes")
+    parser.add_argument("--brax-evaluator", action=argparse.BooleanOptionalAction, default=True,
+                        help="also run brax's own evaluator at every point, as a cross-check "
+                             "(for the G1 on CPU, one more MJX compilation per seed)")
     return parser.parse_args(argv)
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     args = parse_args(argv)
+    # Before the first jax computation (building the env creates the CPU client).
+    os.environ.setdefault("PJRT_NPROC", str(CPU_POOL_THREADS))
     env, config = make_env_and_config(args.env)
     if args.num_envs is not None:
         config = dataclasses.replace(config, num_envs=args.num_envs)
@@ -424,6 +584,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
           f"{eval_every} updates ({eval_every * config.env_steps_per_update} steps), "
           f"seeds {args.seeds}, on {device['platform']} ({device['cpu_count']} cores)")
     runs = []
+    evaluators: dict[str, CompiledEvaluator] = {}  # one per trainer, shared by its seeds
     for seed in args.seeds:
         # Alternate which trainer goes first, so slow drift in a shared machine's load does
         # not always favour the same one.
@@ -431,7 +592,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         run: dict[str, Any] = {"seed": seed}
         for trainer in order:
             fn = train_ours if trainer == "ours" else train_brax
-            run[trainer] = fn(env, config, seed, eval_every, args)
+            run[trainer] = fn(env, config, seed, eval_every, args, evaluators)
             print(f"  seed {seed} {trainer:4s}: return {run[trainer]['eval']['eval_return'][0]:.2f}"
                   f" -> {run[trainer]['eval']['eval_return'][-1]:.2f}, train "
                   f"{run[trainer]['train_seconds']:.1f} s, elapsed "
@@ -442,12 +603,13 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     result = {
         "env": args.env,
         "device": device,
-        "eval_protocol": {"evaluator": "psi0_jax.eval.system0.evaluate", "deterministic": True,
+        "eval_protocol": {"evaluator": EVALUATOR_NAME, "deterministic": True,
                           "num_episodes": args.eval_episodes, "seed": args.eval_seed,
                           "episode_length": config.episode_length,
                           "every_env_steps": eval_every * config.env_steps_per_update,
                           "final_num_episodes": args.final_eval_episodes,
-                          "final_seed": args.eval_seed + 1},
+                          "final_seed": args.eval_seed + 1,
+                          "brax_evaluator": args.brax_evaluator},
         "ppo_config": dataclasses.asdict(config),
         "brax_kwargs": brax_kwargs(config),
         "brax_network_kwargs": brax_network_kwargs(config),
