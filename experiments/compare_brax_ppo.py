@@ -13,9 +13,9 @@ fresh episodes of `episode_length` steps (one per world, ending at the first `do
 limit), from the same `--eval-seed`, so the two curves are scored on identical episodes. This is
 brax's own protocol (`deterministic_eval=True`, one episode per eval world); brax's own
 evaluator still runs too, and its numbers are kept beside ours in the JSON as a cross-check.
-`evaluate` builds a new jitted rollout on every call, which costs a fresh MJX compilation
-(about 40 s for the G1 on a 2-core CPU) per curve point; `CompiledEvaluator` below runs the same
-rollout with the policy parameters as an argument, so it compiles once per policy network.
+`evaluate` closes over the policy's parameters, so each call costs a fresh MJX compilation
+(about 40 s for the G1 on a 2-core CPU); `CompiledEvaluator` below runs the same rollout
+(`system0.make_rollout`) with the parameters as an argument, so it compiles once per network.
 
 Envs: `point_mass` (the toy reach task), `g1_cpu` (the G1 debug env at a size a 2-core CPU trains
 in minutes: 32 worlds, 10-step unrolls, 200-step episodes) and `g1_debug` (the debug env with its
@@ -44,14 +44,13 @@ from collections.abc import Callable
 from typing import Any
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 from brax.envs.base import Env, State, Wrapper
 from jaxtyping import Array
 
 from psi0_jax.configs.ppo import PPO_CONFIGS, PPOConfig
 from psi0_jax.envs.wrappers import wrap_for_training
-from psi0_jax.eval.system0 import summarize_episodes
+from psi0_jax.eval.system0 import make_rollout, summarize_episodes
 from psi0_jax.rl import ppo
 from psi0_jax.rl.brax_compat import ensure_brax_compat
 
@@ -233,42 +232,19 @@ EVALUATOR_NAME = ("compare_brax_ppo.CompiledEvaluator (psi0_jax.eval.system0.eva
 class CompiledEvaluator:
     """`psi0_jax.eval.system0.evaluate` for one policy network, compiled once.
 
-    `evaluate` jits a new rollout closure on every call, with the policy's parameters baked in,
-    so every curve point pays a full MJX compilation. This runs the same rollout (the body of
-    `system0.rollout_episodes`: `env.reset` of `split(PRNGKey(seed), num_episodes)`, then
-    `episode_length` deterministic steps, each world alive until its first `done`) with the
-    parameters as an argument, and scores it with `system0.summarize_episodes`, so its returns
-    are those `evaluate` gives. Episodes run `chunk` worlds at a time, so larger evaluations (the
-    final one) reuse the compiled program; worlds are independent, so chunking changes nothing.
-    It leaves out `evaluate`'s G1 command-tracking records, which the comparison does not use.
+    `evaluate` closes over the policy's parameters, so every curve point would pay a full MJX
+    compilation. This runs the same rollout (`system0.make_rollout`, the one `evaluate` runs)
+    with the parameters as an argument, and scores it with `system0.summarize_episodes`, so its
+    returns are those `evaluate` gives. Episodes run `chunk` worlds at a time, so larger
+    evaluations (the final one) reuse the compiled program; worlds are independent, so chunking
+    changes nothing.
     """
 
     def __init__(self, env: Env, apply_fn: Callable[[Any, Any], Array], episode_length: int,
                  chunk: int):
         self.episode_length = episode_length
         self.chunk = chunk
-        reset = jax.vmap(env.reset)
-        step = jax.vmap(env.step)
-
-        def run(params: Any, reset_keys: Array) -> dict[str, Any]:
-            state = reset(reset_keys)
-
-            def body(carry, _):
-                state, alive = carry
-                next_state = step(state, apply_fn(params, state.obs))
-                record = {
-                    "alive": alive,  # before this step: it counts toward the episode
-                    "reward": next_state.reward,
-                    "done": next_state.done,
-                    "metrics": next_state.metrics,
-                }
-                return (next_state, alive & (next_state.done == 0)), record
-
-            alive = jnp.ones(reset_keys.shape[0], dtype=bool)
-            _, records = jax.lax.scan(body, (state, alive), None, length=episode_length)
-            return records
-
-        self._run = jax.jit(run)
+        self._run = make_rollout(env, apply_fn, episode_length)
 
     def __call__(self, params: Any, num_episodes: int, seed: int) -> dict[str, float]:
         if num_episodes % self.chunk:

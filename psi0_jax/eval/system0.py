@@ -168,22 +168,25 @@ def default_episode_length(env: Env) -> int:
     raise ValueError(f"{type(env).__name__} has no config.episode_length; pass episode_length")
 
 
-def rollout_episodes(env: Env, policy_fn: PolicyFn, num_episodes: int, episode_length: int,
-                     seed: int, to_qpos: Callable[[Any], Array] | None = None) -> dict[str, Any]:
-    """Per-step records [T, N] of `num_episodes` seeded episodes (host arrays). With `to_qpos`
-    (pipeline state -> joint positions), `records["qpos"]` [T + 1, nq] also holds the first
-    world's trajectory, reset state included: the video then reuses this compiled rollout."""
+def make_rollout(env: Env, apply_fn: Callable[[Any, Any], Array], episode_length: int,
+                 to_qpos: Callable[[Any], Array] | None = None
+                 ) -> Callable[[Any, Array], dict[str, Array]]:
+    """A jitted `run(params, reset_keys [N, 2]) -> records [T, N]`: one episode per key, each
+    world alive until its first `done`, actions `apply_fn(params, batched obs)`. The policy's
+    parameters are an argument, so evaluating a policy as it trains compiles once. With
+    `to_qpos` (pipeline state -> joint positions), `records["qpos"]` [T + 1, nq] also holds the
+    first world's trajectory, reset state included."""
     tracker = G1CommandTracker.for_env(env) if _is_g1_locomotion(env) else None
     reset = jax.vmap(env.reset)
     step = jax.vmap(env.step)
 
     @jax.jit
-    def run(key):
-        state = reset(jax.random.split(key, num_episodes))
+    def run(params: Any, reset_keys: Array) -> dict[str, Array]:
+        state = reset(reset_keys)
 
         def body(carry, _):
             state, alive = carry
-            next_state = step(state, policy_fn(state.obs))
+            next_state = step(state, apply_fn(params, state.obs))
             record = {
                 "alive": alive,  # before this step: it counts toward the episode
                 "reward": next_state.reward,
@@ -199,14 +202,23 @@ def rollout_episodes(env: Env, policy_fn: PolicyFn, num_episodes: int, episode_l
                 record["qpos"] = to_qpos(jax.tree.map(lambda x: x[0], next_state.pipeline_state))
             return (next_state, alive & (next_state.done == 0)), record
 
-        alive = jnp.ones(num_episodes, dtype=bool)
+        alive = jnp.ones(reset_keys.shape[0], dtype=bool)
         _, records = jax.lax.scan(body, (state, alive), None, length=episode_length)
         if to_qpos is not None:
             first = to_qpos(jax.tree.map(lambda x: x[0], state.pipeline_state))
             records["qpos"] = jnp.concatenate([first[None], records["qpos"]])
         return records
 
-    return jax.tree.map(np.asarray, jax.device_get(run(jax.random.PRNGKey(seed))))
+    return run
+
+
+def rollout_episodes(env: Env, policy_fn: PolicyFn, num_episodes: int, episode_length: int,
+                     seed: int, to_qpos: Callable[[Any], Array] | None = None) -> dict[str, Any]:
+    """Per-step records [T, N] of `num_episodes` seeded episodes (host arrays; see
+    `make_rollout`, whose `qpos` record lets the video reuse this compiled rollout)."""
+    run = make_rollout(env, lambda _, obs: policy_fn(obs), episode_length, to_qpos)
+    records = run(None, jax.random.split(jax.random.PRNGKey(seed), num_episodes))
+    return jax.tree.map(np.asarray, jax.device_get(records))
 
 
 def _masked_mean(values: np.ndarray, mask: np.ndarray) -> float:
