@@ -120,18 +120,23 @@ def _model_facts(mj_model: mujoco.MjModel, mjx_model: mjx.Model, substeps: int,
 
 
 def make_our_env(config_name: str = "g1_locomotion", n_substeps: int | None = None,
-                 ctrl_dt: float | None = None) -> EnvUnderTest:
-    """Our task from a registered env config, optionally at other control/physics timesteps."""
+                 ctrl_dt: float | None = None, iterations: int | None = None,
+                 ls_iterations: int | None = None) -> EnvUnderTest:
+    """Our task from a registered env config, optionally at other control/physics timesteps and
+    another solver budget (Newton iterations, line-search iterations per iteration)."""
     config = get_env_config(config_name)
-    robot = config.robot
-    if n_substeps is not None:
-        robot = dataclasses.replace(robot, n_substeps=n_substeps)
-    if ctrl_dt is not None:
-        robot = dataclasses.replace(robot, ctrl_dt=ctrl_dt)
-    changed = robot != config.robot
+    base = config.robot
+    overrides = {"n_substeps": n_substeps, "ctrl_dt": ctrl_dt, "iterations": iterations,
+                 "ls_iterations": ls_iterations}
+    robot = dataclasses.replace(base, **{k: v for k, v in overrides.items() if v is not None})
     config = dataclasses.replace(config, robot=robot)
     env = G1LocomotionEnv(config)
-    impl = f"{OURS}@{robot.n_substeps}sub" if changed else OURS
+    # The name says what differs from the registered config, e.g. psi0_jax@10sub+solver3x5.
+    impl = OURS
+    if (robot.n_substeps, robot.ctrl_dt) != (base.n_substeps, base.ctrl_dt):
+        impl += f"@{robot.n_substeps}sub"
+    if (robot.iterations, robot.ls_iterations) != (base.iterations, base.ls_iterations):
+        impl += f"{'+' if '@' in impl else '@'}solver{robot.iterations}x{robot.ls_iterations}"
     facts = _model_facts(env.mj_model, env.sys, robot.n_substeps, env.dt)
     facts.update(env=f"G1LocomotionEnv({config_name})", meshes="n/a")
     return EnvUnderTest(impl, env, env.action_size, facts)
@@ -424,12 +429,16 @@ def speedup(rows: list[dict], bench: str, ours: str, theirs: str = PLAYGROUND
             "at_largest": by_worlds[str(common[-1])]}
 
 
-def summarize(rows: list[dict], equal_impl: str | None) -> dict[str, Any]:
+def summarize(rows: list[dict], equal_impl: str | None,
+              equal_solver_impl: str | None = None) -> dict[str, Any]:
+    """Speedups of ours over Playground: as configured, at their substeps (`equal_impl`) and at
+    their substeps and solver budget (`equal_solver_impl`), where those rows were run."""
     summary = {"env_speedup_vs_playground": speedup(rows, "env_step", OURS),
                "ppo_speedup_vs_playground": speedup(rows, "ppo", OURS)}
-    if equal_impl is not None:
-        summary["env_speedup_vs_playground_equal_substeps"] = speedup(rows, "env_step", equal_impl)
-        summary["ppo_speedup_vs_playground_equal_substeps"] = speedup(rows, "ppo", equal_impl)
+    for suffix, impl in (("equal_substeps", equal_impl), ("equal_solver", equal_solver_impl)):
+        if impl is not None:
+            summary[f"env_speedup_vs_playground_{suffix}"] = speedup(rows, "env_step", impl)
+            summary[f"ppo_speedup_vs_playground_{suffix}"] = speedup(rows, "ppo", impl)
     return summary
 
 
@@ -458,6 +467,10 @@ def main(argv: list[str] | None = None) -> list[dict]:
                         help="auto: run Playground's rows if the package is installed")
     parser.add_argument("--equal-substeps", choices=("auto", "off"), default="auto",
                         help="auto: also run ours at Playground's timesteps if substeps differ")
+    parser.add_argument("--equal-solver", choices=("on", "off"), default="off",
+                        help="on: also run ours at Playground's timesteps and solver budget "
+                             "(Newton and line-search iterations), to split the per-substep "
+                             "cost into model size and solver work")
     parser.add_argument("--parts", default="env,ppo", help="which of env,ppo to run")
     parser.add_argument("--ppo-worlds", type=_ints, default=[8192] if on_gpu else [8])
     parser.add_argument("--ppo-unroll", type=int, default=20)
@@ -481,7 +494,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     print(f"[bench] System-0 on {device_name()}; playground: "
           f"{'yes' if use_playground else 'no (not installed or --playground off)'}", flush=True)
     targets = [make_our_env(args.env_config)]
-    equal_impl = None
+    equal_impl = equal_solver_impl = None
     if use_playground:
         # Ours, theirs, then ours at their timesteps: a run cut short by a time limit keeps the
         # main pair (rows are written as they come).
@@ -492,6 +505,14 @@ def main(argv: list[str] | None = None) -> list[dict]:
             targets.append(make_our_env(args.env_config, n_substeps=theirs.facts["substeps"],
                                         ctrl_dt=theirs.facts["ctrl_dt"]))
             equal_impl = targets[-1].impl
+        their_solver = (theirs.facts["solver_iterations"], theirs.facts["ls_iterations"])
+        our_solver = (ours.facts["solver_iterations"], ours.facts["ls_iterations"])
+        if args.equal_solver == "on" and their_solver != our_solver:
+            targets.append(make_our_env(args.env_config, n_substeps=theirs.facts["substeps"],
+                                        ctrl_dt=theirs.facts["ctrl_dt"],
+                                        iterations=their_solver[0],
+                                        ls_iterations=their_solver[1]))
+            equal_solver_impl = targets[-1].impl
     for t in targets:
         print(f"[bench] {t.impl}: {t.facts['env']}, {t.facts['substeps']} substeps of "
               f"{t.facts['sim_dt'] * 1e3:g} ms, {t.facts['solver']} x{t.facts['solver_iterations']}"
@@ -507,7 +528,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
               f"{row['env_steps_per_s']:.4g} env steps/s "
               f"(first call {row['first_call_s']:.1f} s)", flush=True)
         # Written after every row, so a run cut short still leaves what it measured.
-        write_results(args.name, rows, args.out, summary=summarize(rows, equal_impl))
+        write_results(args.name, rows, args.out, summary=summarize(rows, equal_impl, equal_solver_impl))
 
     if "env" in parts:
         for num_worlds in args.worlds:
@@ -524,7 +545,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
                 bench = bench_playground_ppo if t.impl == PLAYGROUND else bench_our_ppo
                 record(bench(t, shape, args.ppo_repeats))
 
-    summary = summarize(rows, equal_impl)
+    summary = summarize(rows, equal_impl, equal_solver_impl)
     for bench, columns in (("env_step", ENV_COLUMNS), ("ppo", PPO_COLUMNS)):
         table = [r for r in rows if r["bench"] == bench]
         if table:

@@ -56,6 +56,32 @@ def test_speedup_summary_compares_equal_world_counts():
     assert summary["ppo_speedup_vs_playground"] is None
 
 
+def test_our_env_at_another_solver_budget_is_named_and_built_with_it():
+    base = system0.make_our_env("debug")
+    other = system0.make_our_env("debug", iterations=3, ls_iterations=5)
+    both = system0.make_our_env("debug", n_substeps=4, ctrl_dt=base.facts["ctrl_dt"],
+                                iterations=3, ls_iterations=5)
+    assert (other.facts["solver_iterations"], other.facts["ls_iterations"]) == (3, 5)
+    assert (base.facts["solver_iterations"], base.facts["ls_iterations"]) != (3, 5)
+    assert other.impl == f"{system0.OURS}@solver3x5"
+    assert both.impl == f"{system0.OURS}@4sub+solver3x5" and both.facts["substeps"] == 4
+    # Asking for the registered values changes nothing, so the row keeps the plain name.
+    same = system0.make_our_env("debug", iterations=base.facts["solver_iterations"])
+    assert same.impl == system0.OURS
+
+
+def test_summary_reports_the_equal_solver_ratio_apart():
+    rows = [{"bench": "env_step", "impl": impl, "num_worlds": 8, "substeps": sub,
+             "env_steps_per_s": rate}
+            for impl, sub, rate in ((system0.OURS, 4, 4.0), (system0.PLAYGROUND, 10, 2.0),
+                                    ("ours@10sub", 10, 1.0), ("ours@10sub+solver3x5", 10, 3.0))]
+    summary = system0.summarize(rows, "ours@10sub", "ours@10sub+solver3x5")
+    assert summary["env_speedup_vs_playground"]["at_largest"] == 2.0
+    assert summary["env_speedup_vs_playground_equal_substeps"]["at_largest"] == 0.5
+    assert summary["env_speedup_vs_playground_equal_solver"]["at_largest"] == 1.5
+    assert summary["ppo_speedup_vs_playground_equal_solver"] is None  # no PPO rows
+
+
 # ----------------------------------------------------------------------------------------------
 # PPO end to end
 # ----------------------------------------------------------------------------------------------
