@@ -48,6 +48,19 @@ def side_instructions(templates: Sequence[str]) -> tuple[str, ...]:
     return tuple(template.format(side=side) for side in c.SIDES for template in templates)
 
 
+def checked_config(config: G1TaskConfig | None, config_class: type[G1TaskConfig],
+                   task_name: str) -> G1TaskConfig:
+    """The task's config (its defaults when None), refused with a TypeError when it is another
+    task's and validated."""
+    config = config_class() if config is None else config
+    if not isinstance(config, config_class):
+        raise TypeError(f"{task_name} needs a {config_class.__name__}, got "
+                        f"{type(config).__name__} (psi0_jax.envs.tasks.make_task builds the task "
+                        "a config names)")
+    config.validate()
+    return config
+
+
 def side_sign(hand: Array) -> Array:
     """+1 for the left hand, -1 for the right: the outward direction of the hand along the
     heading frame's y axis (left is +y)."""

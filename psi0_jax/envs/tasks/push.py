@@ -56,6 +56,7 @@ from psi0_jax.envs.locomotion import _rotation_z
 from psi0_jax.envs.tasks.common import (
     G1ManipulationTask,
     LowerBodyPolicy,
+    checked_config,
     side_instructions,
     side_sign,
     yaw_quat,
@@ -170,11 +171,7 @@ class PushTask(G1ManipulationTask):
     def __init__(self, config: PushTaskConfig | None = None,
                  lower_body_policy: LowerBodyPolicy | None = None,
                  mj_model: mujoco.MjModel | None = None):
-        config = PushTaskConfig() if config is None else config
-        if not isinstance(config, PushTaskConfig):
-            raise TypeError(f"PushTask needs a PushTaskConfig, got {type(config).__name__} "
-                            "(psi0_jax.envs.tasks.make_task builds the task a config names)")
-        config.validate()
+        config = checked_config(config, PushTaskConfig, "PushTask")
         if mj_model is None:
             mj_model = build_push_model(config)
         super().__init__(config, mj_model, lower_body_policy)

@@ -67,6 +67,7 @@ from psi0_jax.envs.tasks.common import (  # noqa: F401  (re-exported: the reach 
     HAND_JOINTS_BY_SIDE,
     G1ManipulationTask,
     LowerBodyPolicy,
+    checked_config,
     make_stance_policy,
     make_system0_policy,
     side_instructions,
@@ -141,11 +142,7 @@ class ReachTask(G1ManipulationTask):
     def __init__(self, config: ReachTaskConfig | None = None,
                  lower_body_policy: LowerBodyPolicy | None = None,
                  mj_model: mujoco.MjModel | None = None):
-        config = ReachTaskConfig() if config is None else config
-        if not isinstance(config, ReachTaskConfig):
-            raise TypeError(f"ReachTask needs a ReachTaskConfig, got {type(config).__name__} "
-                            "(psi0_jax.envs.tasks.make_task builds the task a config names)")
-        config.validate()
+        config = checked_config(config, ReachTaskConfig, "ReachTask")
         if mj_model is None:
             mj_model = build_reach_model(config)
         super().__init__(config, mj_model, lower_body_policy)
