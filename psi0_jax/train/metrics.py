@@ -26,8 +26,11 @@ class MetricsWriter:
             return
         if resume_step is not None and os.path.exists(self.path):
             kept = [r for r in read_metrics(self.path) if r["step"] <= resume_step]
-            with open(self.path, "w") as f:
+            # Written beside and renamed over: a kill during the rewrite leaves the old file.
+            tmp = self.path + ".tmp"
+            with open(tmp, "w") as f:
                 f.writelines(json.dumps(r) + "\n" for r in kept)
+            os.replace(tmp, self.path)
         self._file = open(self.path, "a")
         if tensorboard:
             from tensorboardX import SummaryWriter
@@ -52,9 +55,31 @@ class MetricsWriter:
             self._tb.close()
 
 
+class MetricsFileError(ValueError):
+    """A metrics file that cannot be read back as one JSON record per line."""
+
+
 def read_metrics(path: str) -> list[dict[str, float]]:
+    """The records of a JSONL metrics file. A last line without its newline is a write that a
+    kill cut off, and is dropped; a broken line anywhere else is refused with its number."""
     with open(path) as f:
-        return [json.loads(line) for line in f if line.strip()]
+        lines = f.readlines()
+    records = []
+    for number, line in enumerate(lines, start=1):
+        if not line.strip():
+            continue
+        try:
+            record = json.loads(line)
+        except json.JSONDecodeError as err:
+            if number == len(lines) and not line.endswith("\n"):
+                break  # cut off mid-write: every complete record before it stands
+            raise MetricsFileError(f"{path}: line {number} is not a JSON record ({err.msg}); "
+                                   "expected one JSON object per line") from None
+        if not isinstance(record, dict) or "step" not in record:
+            raise MetricsFileError(f"{path}: line {number} is not a metrics record; expected "
+                                   'a JSON object with a "step" field')
+        records.append(record)
+    return records
 
 
 def plot_loss(metrics_path: str, out_path: str, key: str = "loss") -> str:
