@@ -64,15 +64,6 @@ BRAX_INITIAL_LOG_STD = math.log(math.log(2.0))
 
 G1_CPU_EPISODE = 200  # control steps (4 s at 50 Hz) per episode of the g1_cpu setting
 
-# Threads of XLA's CPU intra-op pool (read from PJRT_NPROC when jax creates its CPU client; by
-# default one per core). MJX factors mass matrices and Newton Hessians with jaxlib's batched
-# LAPACK Cholesky, which can split the batch of worlds into tasks on that same pool and block
-# its thread until they finish. On a 2-core machine both pool threads ended up blocked that way
-# (seen in gdb), and the rollout hung for good: 6 of 6 tries with 32 G1 worlds, 0 of 5 with 16.
-# With 8 threads a blocked thread leaves others to run the tasks. An explicit PJRT_NPROC in the
-# environment wins.
-CPU_POOL_THREADS = 8
-
 
 # ----------------------------------------------------------------------------------------------
 # Environment and the matched configuration
@@ -406,7 +397,7 @@ def device_description() -> dict[str, Any]:
         "num_devices": jax.device_count(),
         "cpu_count": os.cpu_count(),
         "processor": platform.processor() or platform.machine(),
-        "cpu_pool_threads": os.environ.get("PJRT_NPROC"),  # see CPU_POOL_THREADS
+        "cpu_pool_threads": os.environ.get("PJRT_NPROC"),  # set by psi0_jax on import
         "jax": jax.__version__,
         "brax": _version("brax"),
         "mujoco": _version("mujoco"),
@@ -545,8 +536,6 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     args = parse_args(argv)
-    # Before the first jax computation (building the env creates the CPU client).
-    os.environ.setdefault("PJRT_NPROC", str(CPU_POOL_THREADS))
     env, config = make_env_and_config(args.env)
     if args.num_envs is not None:
         config = dataclasses.replace(config, num_envs=args.num_envs)
