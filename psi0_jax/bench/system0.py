@@ -132,11 +132,12 @@ def make_our_env(config_name: str = "g1_locomotion", n_substeps: int | None = No
     config = dataclasses.replace(config, robot=robot)
     env = G1LocomotionEnv(config)
     # The name says what differs from the registered config, e.g. psi0_jax@10sub+solver3x5.
-    impl = OURS
+    tags = []
     if (robot.n_substeps, robot.ctrl_dt) != (base.n_substeps, base.ctrl_dt):
-        impl += f"@{robot.n_substeps}sub"
+        tags.append(f"{robot.n_substeps}sub")
     if (robot.iterations, robot.ls_iterations) != (base.iterations, base.ls_iterations):
-        impl += f"{'+' if '@' in impl else '@'}solver{robot.iterations}x{robot.ls_iterations}"
+        tags.append(f"solver{robot.iterations}x{robot.ls_iterations}")
+    impl = f"{OURS}@{'+'.join(tags)}" if tags else OURS
     facts = _model_facts(env.mj_model, env.sys, robot.n_substeps, env.dt)
     facts.update(env=f"G1LocomotionEnv({config_name})", meshes="n/a")
     return EnvUnderTest(impl, env, env.action_size, facts)
