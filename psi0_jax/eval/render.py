@@ -87,6 +87,27 @@ def make_renderer(mj_model: Any, width: int, height: int) -> Any:
             "machine set MUJOCO_GL=egl (or osmesa) before starting Python") from error
 
 
+# Mesa's software rasterisers. They draw the G1's 630k visual-mesh triangles once per pass;
+# shadows add a depth pass per light and the floor's reflection a mirrored pass. A 320x240 G1
+# frame took 1.34 s with both and 0.53 s without on a 2-core Xeon (llvmpipe through EGL), and
+# the closed-loop stage of `make demo` draws two 61-frame videos. On these the video keeps its
+# geometry and drops the two effects; a hardware context keeps both.
+_SOFTWARE_RASTERISERS = ("llvmpipe", "softpipe", "swrast")
+
+
+def current_context_is_software() -> bool:
+    """Whether the GL context current on this thread is a CPU rasteriser (False if unknown).
+    `mujoco.Renderer` makes its context current when it is built, so ask right after."""
+    try:
+        from OpenGL import GL
+
+        name = GL.glGetString(GL.GL_RENDERER) or b""
+    except Exception:  # no PyOpenGL or no current context: keep every effect
+        return False
+    name = name.decode(errors="replace").lower()
+    return any(rasteriser in name for rasteriser in _SOFTWARE_RASTERISERS)
+
+
 @contextlib.contextmanager
 def _swap_attribute(owner: Any, name: str, value: Any):
     saved = getattr(owner, name, None)
@@ -171,13 +192,18 @@ def rollout_qpos(env: Env, policy_fn: PolicyFn, seed: int, num_steps: int,
 
 
 def render_frames(mj_model: Any, qpos: Float[np.ndarray, "T nq"], width: int, height: int,
-                  camera: dict[str, Any] | None = None) -> UInt8[np.ndarray, "T H W 3"]:
-    """Draw each row of `qpos` (positions only; velocities are zero, which the picture ignores)."""
+                  camera: dict[str, Any] | None = None,
+                  shadows_and_reflections: bool | None = None) -> UInt8[np.ndarray, "T H W 3"]:
+    """Draw each row of `qpos` (positions only; velocities are zero, which the picture ignores).
+    `shadows_and_reflections=None` keeps them on a hardware context and drops them on a
+    software one (see `_SOFTWARE_RASTERISERS`)."""
     import mujoco
 
     if qpos.ndim != 2 or qpos.shape[1] != mj_model.nq:
         raise RenderError(f"qpos has shape {qpos.shape}, expected [T, nq={mj_model.nq}]")
     renderer, model = make_renderer(mj_model, width, height)
+    if shadows_and_reflections is None:
+        shadows_and_reflections = not current_context_is_software()
     data = mujoco.MjData(model)
     view = mujoco.MjvCamera()
     camera = dict(camera or {})
@@ -197,6 +223,9 @@ def render_frames(mj_model: Any, qpos: Float[np.ndarray, "T nq"], width: int, he
             if track_body is not None:
                 view.lookat[:] = data.xpos[int(track_body)]
             renderer.update_scene(data, camera=view)
+            if not shadows_and_reflections:
+                renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
+                renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
             frames[i] = renderer.render()
     finally:
         renderer.close()

@@ -155,6 +155,22 @@ def test_frames_from_a_tiny_model_show_the_motion():
         render.render_frames(model, qpos[:, :3], width=64, height=48)
 
 
+def test_shadows_and_reflections_can_be_dropped_and_default_to_the_context():
+    # A side view of the point mass: its shadow falls on the floor and the floor mirrors it.
+    model = render.point_mass_model()
+    qpos = np.array([[0.0, 0.0, 1.0, 1.0]])
+    camera = {"lookat": (0, 0, 0), "distance": 3.0, "elevation": -25.0, "azimuth": 90.0}
+    with_effects, without, default = (
+        render.render_frames(model, qpos, 64, 48, camera, shadows_and_reflections=flag)
+        for flag in (True, False, None))
+    assert np.any(with_effects != without)
+    # The default follows the rasteriser: effects off on Mesa's CPU rasterisers only.
+    renderer, _ = render.make_renderer(model, 64, 48)
+    software = render.current_context_is_software()
+    renderer.close()
+    np.testing.assert_array_equal(default, without if software else with_effects)
+
+
 def test_policy_video_is_an_mp4(tmp_path):
     pytest.importorskip("imageio_ffmpeg")
     path = render.render_policy_video(PointMassReach(), toward_goal, str(tmp_path / "v.mp4"),
