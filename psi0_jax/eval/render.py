@@ -89,7 +89,7 @@ def make_renderer(mj_model: Any, width: int, height: int) -> Any:
 
 # Mesa's software rasterisers. They draw the G1's 630k visual-mesh triangles once per pass;
 # shadows add a depth pass per light and the floor's reflection a mirrored pass. A 320x240 G1
-# frame took 1.34 s with both and 0.53 s without on a 2-core Xeon (llvmpipe through EGL), and
+# frame took 1.29 s with both and 0.56 s without on a 2-core Xeon (llvmpipe through EGL), and
 # the closed-loop stage of `make demo` draws two 61-frame videos. On these the video keeps its
 # geometry and drops the two effects; a hardware context keeps both.
 _SOFTWARE_RASTERISERS = ("llvmpipe", "softpipe", "swrast")
@@ -204,6 +204,9 @@ def render_frames(mj_model: Any, qpos: Float[np.ndarray, "T nq"], width: int, he
     renderer, model = make_renderer(mj_model, width, height)
     if shadows_and_reflections is None:
         shadows_and_reflections = not current_context_is_software()
+    if not shadows_and_reflections:  # scene flags persist: mjv_updateScene leaves them alone
+        renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
+        renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
     data = mujoco.MjData(model)
     view = mujoco.MjvCamera()
     camera = dict(camera or {})
@@ -223,9 +226,6 @@ def render_frames(mj_model: Any, qpos: Float[np.ndarray, "T nq"], width: int, he
             if track_body is not None:
                 view.lookat[:] = data.xpos[int(track_body)]
             renderer.update_scene(data, camera=view)
-            if not shadows_and_reflections:
-                renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
-                renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
             frames[i] = renderer.render()
     finally:
         renderer.close()
