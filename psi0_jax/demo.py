@@ -38,6 +38,7 @@ from typing import Any
 import jax
 import numpy as np
 
+from psi0_jax.cli import use_compilation_cache
 from psi0_jax.configs.registry import TRAIN_CONFIGS
 from psi0_jax.configs.system1 import TrainConfig
 from psi0_jax.eval.system1 import LoadedExpert, load_action_expert
@@ -367,6 +368,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         plan.validate()
     except ValueError as error:
         raise SystemExit(f"error: {error}") from None
+    use_compilation_cache()
     return run(plan)
 
 

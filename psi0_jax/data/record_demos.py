@@ -29,6 +29,7 @@ from typing import Any
 import jax
 import numpy as np
 
+from psi0_jax.cli import use_compilation_cache
 from psi0_jax.configs.tasks import TASK_CONFIGS, PushDemoConfig, ReachDemoConfig
 from psi0_jax.data.lerobot import SUPPORTED_VERSIONS, write_lerobot_dataset
 
@@ -132,6 +133,7 @@ def main(argv: list[str] | None = None) -> RecordingResult:
                if v is not None}
     config = dataclasses.replace(config, recording=dataclasses.replace(config.recording, **changes))
     out = args.out or os.path.join("runs", "demo_data", config.name)
+    use_compilation_cache()
     try:
         result = record_dataset(config, out, args.seed, args.version, args.overwrite,
                                 args.batch_episodes, args.system0)

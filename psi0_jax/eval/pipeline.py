@@ -43,6 +43,7 @@ from typing import Any
 import jax
 import numpy as np
 
+from psi0_jax.cli import use_compilation_cache
 from psi0_jax.configs.tasks import get_task_config
 from psi0_jax.envs.g1 import constants as c
 from psi0_jax.envs.tasks import make_system0_policy, make_task
@@ -344,6 +345,7 @@ def main(argv: list[str] | None = None) -> None:
                         help="default: <system1>/eval_pipeline/<task>")
     parser.add_argument("--no-render", action="store_true", help="skip rollout.mp4")
     args = parser.parse_args(argv)
+    use_compilation_cache()
     try:
         evaluate_pipeline(args.system1, args.system0, args.task, args.episodes, args.seed,
                           args.out_dir, args.replan_every, args.steps, render=not args.no_render,

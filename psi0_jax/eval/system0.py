@@ -40,6 +40,7 @@ import tyro
 from brax.envs.base import Env
 from jaxtyping import Array, Float
 
+from psi0_jax.cli import use_compilation_cache
 from psi0_jax.configs.rl import RLConfig
 from psi0_jax.eval.render import RenderError
 from psi0_jax.rl.checkpoint import config_from_assets, load_policy, restore_policy
@@ -373,6 +374,7 @@ def main(argv: list[str] | None = None) -> None:
     if not os.path.isdir(run_dir):
         raise SystemExit(f"error: no run directory {run_dir}; train it first "
                          f"(make rl CONFIG={args.config}) or pass --run-dir")
+    use_compilation_cache()
     try:
         evaluate_run(run_dir, step=args.step, num_episodes=args.num_episodes, seed=args.seed,
                      render=args.render, nominal=args.nominal)

@@ -33,7 +33,7 @@ import numpy as np
 from brax.envs.base import Env
 
 from psi0_jax import distributed
-from psi0_jax.cli import config_from_cli
+from psi0_jax.cli import config_from_cli, use_compilation_cache
 from psi0_jax.configs.base import ConfigError
 from psi0_jax.configs.rl import RL_CONFIGS, RLConfig
 from psi0_jax.rl import checkpoint as rl_checkpoint
@@ -300,6 +300,7 @@ def train(config: RLConfig, env: Env | None = None) -> RLRunResult:
 def main(argv: list[str] | None = None) -> None:
     distributed.initialize_from_env()  # before any other JAX call; a no-op on one process
     config = config_from_cli(RL_CONFIGS, "debug", argv, prog="python -m psi0_jax.rl.train")
+    use_compilation_cache()
     if jax.process_count() > 1:
         # The PPO program splits its worlds over this process's devices only (--ppo.num-devices);
         # several processes would each run the whole job into the same run directory.

@@ -18,7 +18,7 @@ import numpy as np
 from tqdm import tqdm
 
 from psi0_jax import distributed
-from psi0_jax.cli import config_from_cli
+from psi0_jax.cli import config_from_cli, use_compilation_cache
 from psi0_jax.configs.base import to_dict, to_json
 from psi0_jax.configs.registry import TRAIN_CONFIGS
 from psi0_jax.configs.system1 import TrainConfig
@@ -229,6 +229,7 @@ def train_from_cli(default_config: str, prog: str, argv: list[str] | None = None
     """What every System-1 entry point does: pick a registry config, override fields, train."""
     distributed.initialize_from_env()  # before any other JAX call; a no-op on one process
     config = config_from_cli(TRAIN_CONFIGS, default_config, argv, prog=prog)
+    use_compilation_cache()
     result = train(config)
     if not distributed.is_primary():
         return result
