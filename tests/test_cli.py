@@ -7,7 +7,6 @@ import subprocess
 import sys
 
 import jax
-import pytest
 
 from psi0_jax import cli
 
@@ -55,7 +54,6 @@ def test_a_cache_already_set_is_left_alone(tmp_path):
                                  **{cli.CACHE_ENV: str(tmp_path / "ours")})) == str(jax_dir)
     # In this process the test suite's own cache is set (tests/conftest.py).
     current = jax.config.jax_compilation_cache_dir
-    if not current:
-        pytest.fail("tests/conftest.py should have set a compilation cache for the suite")
+    assert current, "tests/conftest.py should have set a compilation cache for the suite"
     assert cli.use_compilation_cache() == current
     assert jax.config.jax_compilation_cache_dir == current
