@@ -25,9 +25,9 @@ from psi0_jax.configs.base import Registry
 
 C = TypeVar("C")
 
-# Where the commands keep compiled XLA programs between runs. Most of a CPU run's time is
-# compilation (a `make demo` on 2 cores spends over half of it compiling), and the programs
-# are the same from one run to the next. A path in PSI0_JAX_COMPILATION_CACHE moves the cache,
+# Where the commands keep compiled XLA programs between runs. About half of a CPU run's time
+# is compilation (275 of 578 s in one `make demo` on 2 cores, docs/benchmarks.md), and the
+# programs are the same from one run to the next. A path in PSI0_JAX_COMPILATION_CACHE moves the cache,
 # "off" disables it; JAX's own JAX_COMPILATION_CACHE_DIR (or a cache a caller already set, as
 # the test suite does) takes precedence. Entries are keyed on the program and the XLA version
 # and flags, so a hit is the executable XLA would have built again.
