@@ -229,29 +229,32 @@ def run_joint_space(plan: DemoPlan, stage: str, init_from: str) -> dict[str, Any
 
 
 def run_closed_loop(plan: DemoPlan) -> dict[str, Any]:
-    from psi0_jax.eval.pipeline import evaluate_pipeline
+    from psi0_jax.eval.pipeline import evaluate_lower_bodies
 
     system1 = plan.run_dir("finetune")
-    evaluations: dict[str, Any] = {}
+    # The three tiers and the scripted stance on the same episodes, in one compiled program.
     modes = [("three_tiers", plan.run_dir("system0")), ("stance", None)]
     if not os.path.isdir(plan.run_dir("system0")):
         print(f"[demo] closed loop: no System-0 run at {plan.run_dir('system0')}; evaluating "
               "with the scripted stance only", flush=True)
         modes = modes[1:]
-    modes = [(label, system0, plan.executor) for label, system0 in modes]
+    runs = [(modes, plan.executor)]
     if plan.compare_sync:
-        modes.append(("stance_sync", None, "sync"))
-    for label, system0, executor in modes:
-        out_dir = os.path.join(system1, "eval_pipeline", f"{plan.task}_{label}")
-        metrics = evaluate_pipeline(system1, system0, plan.task, plan.eval_episodes, seed=0,
-                                    out_dir=out_dir, replan_every=plan.replan_every,
-                                    executor=executor,
-                                    delay=None if executor == "sync" else plan.delay)
-        evaluations[label] = {"out_dir": out_dir, "success_rate": metrics["success_rate"],
-                              "success_ci95": metrics["success_ci95"],
-                              "fall_rate": metrics["fall_rate"],
-                              "min_distance_m": metrics["min_distance_m"],
-                              "executor": executor}
+        runs.append(([("stance_sync", None)], "sync"))
+    evaluations: dict[str, Any] = {}
+    for run_modes, executor in runs:
+        out_dirs = [os.path.join(system1, "eval_pipeline", f"{plan.task}_{label}")
+                    for label, _ in run_modes]
+        results = evaluate_lower_bodies(
+            system1, [system0 for _, system0 in run_modes], out_dirs, plan.task,
+            plan.eval_episodes, seed=0, replan_every=plan.replan_every, executor=executor,
+            delay=None if executor == "sync" else plan.delay)
+        for (label, _), out_dir, metrics in zip(run_modes, out_dirs, results, strict=True):
+            evaluations[label] = {"out_dir": out_dir, "success_rate": metrics["success_rate"],
+                                  "success_ci95": metrics["success_ci95"],
+                                  "fall_rate": metrics["fall_rate"],
+                                  "min_distance_m": metrics["min_distance_m"],
+                                  "executor": executor}
     return {"evaluations": evaluations}
 
 

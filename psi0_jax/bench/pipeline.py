@@ -12,8 +12,8 @@ episode 0's qpos), so that their difference is System-1 and its executor:
 - system0_alone: `lax.scan` over steps of `vmap(task.step)`, with System-0 driving legs and
   waist at 50 Hz inside every step and a fixed g1_36 action (each episode's start pose of the
   upper body with stand-still commands: its reset `last_action`). This is the env + System-0.
-- pipeline: `Pipeline(task, system1, SynchronousExecutor(replan_every=k),
-  lower_body_policy=system0).rollout(key, E, T)`, the closed loop `eval.pipeline` runs: every k
+- pipeline: `Pipeline(task_with_system0, system1, SynchronousExecutor(replan_every=k))
+  .rollout(key, E, T)`, the closed loop `eval.pipeline` runs: every k
   steps (default chunk_len // 2) a chunk per episode from `ActionExpert.sample` (10 Euler steps
   by default) on the normalised proprioception and the instruction's System-2 tokens.
 
@@ -340,7 +340,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
         system1 = make_system1(args.preset, args.chunk_len, args.context_tokens,
                                args.euler_steps, args.dtype, args.attention, args.seed,
                                paired_streams=args.paired_streams)
-        pipeline = Pipeline(task, system1, executor, lower_body_policy=system0)
+        pipeline = Pipeline(task, system1, executor)  # the task already holds System-0
         print(f"[bench] System-1 {args.preset}: {count_params(system1.params) / 1e6:.1f}M "
               f"params ({args.dtype}), chunk {args.chunk_len}, replan every {replan_every}, "
               f"{pipeline.num_sample_steps} Euler steps (random init)", flush=True)

@@ -2,7 +2,7 @@
 
     python -m psi0_jax.eval.pipeline --system1 runs/posttrain_debug [--system0 runs/rl/debug]
         [--task debug] [--episodes 64] [--seed 0] [--replan-every K] [--out-dir DIR]
-        [--executor sync|async|rtc] [--delay D]
+        [--executor sync|async|rtc] [--delay D] [--with-stance]
     make eval CKPT=runs/posttrain_debug ARGS="--episodes 16"
 
 System-1 is rebuilt from its run directory (`load_action_expert`, which refuses a checkpoint of
@@ -10,7 +10,9 @@ another action layout, e.g. the egodex48 pretraining one, naming both layouts) a
 its own (`restore_policy` + `make_system0_policy`, which refuses a controller whose joints,
 rates, history, action scale or standing pose differ from the task's, naming the field). Without
 a System-0 the task's scripted stance holds the legs and ignores the 8 commands; the summary
-says so. Both refusals happen before any physics is compiled.
+says so. Both refusals happen before any physics is compiled. `--with-stance` also runs the
+scripted stance on the same seeded episodes, in the same compiled program, into
+`<out-dir>_stance`: what System-0 adds to or takes from System-1's success, for one compile.
 
 `num_episodes` seeded episodes run in parallel in one jitted program (`Pipeline.rollout`), each
 for the task's `episode_length` control steps. `out_dir` receives:
@@ -38,6 +40,7 @@ import json
 import math
 import os
 import time
+from collections.abc import Sequence
 from typing import Any
 
 import jax
@@ -225,7 +228,9 @@ def format_summary(metrics: dict[str, Any], info: RunInfo, success_radius: float
         f"  command error    {tracking}",
     ]
     if "wall_seconds" in m:
-        lines.append(f"  wall             {m['wall_seconds']:.1f} s (compile included)")
+        shared = m.get("lower_bodies_in_program", 1)
+        lines.append(f"  wall             {m['wall_seconds']:.1f} s (compile included"
+                     + (f"; one program for {shared} lower bodies)" if shared > 1 else ")"))
     return "\n".join(lines)
 
 
@@ -243,19 +248,13 @@ def write_rollout_video(pipeline: Pipeline, qpos: np.ndarray, path: str) -> str 
         return None
 
 
-def evaluate(pipeline: Pipeline, info: RunInfo, num_episodes: int, seed: int, out_dir: str,
-             num_steps: int | None = None, quiet: bool = False, render: bool = True
-             ) -> dict[str, Any]:
-    """Roll `pipeline` out, write metrics.json, pipeline.png, summary.txt and (with `render`)
-    rollout.mp4 of episode 0 into `out_dir`."""
+def _write_outputs(pipeline: Pipeline, info: RunInfo, records: dict[str, Any], wall: float,
+                   seed: int, out_dir: str, quiet: bool, render: bool) -> dict[str, Any]:
+    """metrics.json, pipeline.png, summary.txt and (with `render`) rollout.mp4 of episode 0."""
     task_config = pipeline.task.config
-    num_steps = task_config.episode_length if num_steps is None else int(num_steps)
-    start = time.perf_counter()
-    records = jax.device_get(pipeline.rollout(jax.random.PRNGKey(seed), num_episodes,
-                                              num_steps))
-    wall = time.perf_counter() - start
     metrics = summarize_rollout(records, pipeline.control_dt)
     metrics.update(seed=int(seed), wall_seconds=wall, run=dataclasses.asdict(info),
+                   lower_bodies_in_program=pipeline.num_lower_bodies,
                    success_radius_m=float(task_config.success_radius),
                    success_hold_steps=int(task_config.success_hold_steps))
     os.makedirs(out_dir, exist_ok=True)
@@ -276,6 +275,40 @@ def evaluate(pipeline: Pipeline, info: RunInfo, num_episodes: int, seed: int, ou
     return metrics
 
 
+def evaluate_each(pipeline: Pipeline, infos: Sequence[RunInfo], num_episodes: int, seed: int,
+                  out_dirs: Sequence[str], num_steps: int | None = None, quiet: bool = False,
+                  render: bool = True) -> list[dict[str, Any]]:
+    """Roll `pipeline` out once (`Pipeline.rollout_each`) and write each lower body's outputs
+    (`evaluate`'s files) into its own `out_dirs` entry; `infos` describe them in order."""
+    if not len(infos) == len(out_dirs) == pipeline.num_lower_bodies:
+        raise ValueError(f"{len(infos)} run infos and {len(out_dirs)} output folders for a "
+                         f"pipeline of {pipeline.num_lower_bodies} lower bodies")
+    num_steps = pipeline.task.config.episode_length if num_steps is None else int(num_steps)
+    start = time.perf_counter()
+    blocks = jax.device_get(pipeline.rollout_each(jax.random.PRNGKey(seed), num_episodes,
+                                                  num_steps))
+    wall = time.perf_counter() - start
+    return [_write_outputs(pipeline, info, records, wall, seed, out_dir, quiet, render)
+            for info, records, out_dir in zip(infos, blocks, out_dirs, strict=True)]
+
+
+def evaluate(pipeline: Pipeline, info: RunInfo, num_episodes: int, seed: int, out_dir: str,
+             num_steps: int | None = None, quiet: bool = False, render: bool = True
+             ) -> dict[str, Any]:
+    """Roll `pipeline` out, write metrics.json, pipeline.png, summary.txt and (with `render`)
+    rollout.mp4 of episode 0 into `out_dir`."""
+    return evaluate_each(pipeline, [info], num_episodes, seed, [out_dir], num_steps, quiet,
+                         render)[0]
+
+
+def default_out_dir(system1_path: str, task_config_name: str) -> str:
+    """<System-1 run dir>/eval_pipeline/<task>."""
+    run_dir = os.path.normpath(system1_path)
+    if os.path.basename(run_dir) == "checkpoints":  # given the checkpoints folder itself
+        run_dir = os.path.dirname(run_dir)
+    return os.path.join(run_dir, "eval_pipeline", task_config_name)
+
+
 def evaluate_pipeline(system1_path: str, system0_path: str | None, task_config_name: str = "debug",
                       num_episodes: int = 64, seed: int = 0, out_dir: str | None = None,
                       replan_every: int | None = None, num_steps: int | None = None,
@@ -287,6 +320,25 @@ def evaluate_pipeline(system1_path: str, system0_path: str | None, task_config_n
     `executor` picks the chunk execution mode (`pipeline.executors`: "sync", "async", "rtc"),
     whose modelled inference latency `delay` (control steps) defaults to 0 for "sync" and to
     half the replan period for the others."""
+    if out_dir is None:
+        out_dir = default_out_dir(system1_path, task_config_name)
+    return evaluate_lower_bodies(system1_path, [system0_path], [out_dir], task_config_name,
+                                 num_episodes, seed, replan_every, num_steps, quiet, render,
+                                 executor, delay)[0]
+
+
+def evaluate_lower_bodies(system1_path: str, system0_paths: Sequence[str | None],
+                          out_dirs: Sequence[str], task_config_name: str = "debug",
+                          num_episodes: int = 64, seed: int = 0, replan_every: int | None = None,
+                          num_steps: int | None = None, quiet: bool = False, render: bool = True,
+                          executor: str = "sync", delay: int | None = None
+                          ) -> list[dict[str, Any]]:
+    """`evaluate_pipeline` for several lower bodies at once (System-0 run directories, None for
+    the scripted stance), each writing into its `out_dirs` entry: one compiled program runs the
+    same seeded episodes under each (`Pipeline.rollout_each`)."""
+    if len(system0_paths) != len(out_dirs) or not out_dirs:
+        raise ValueError(f"{len(system0_paths)} lower bodies and {len(out_dirs)} output "
+                         "folders: give one folder per lower body")
     # Checkpoints first: a mismatch is refused before any MJX model is built or compiled.
     system1 = load_action_expert(system1_path, expected_layout=REQUIRED_LAYOUT)
     # Half a chunk: each replan sees a fresh state while the chunk still overlaps the last one.
@@ -295,30 +347,22 @@ def evaluate_pipeline(system1_path: str, system0_path: str | None, task_config_n
         delay = 0 if executor == "sync" else replan // 2
     chunk_executor = make_executor(executor, replan, int(delay))
     chunk_executor.validate(system1.chunk_len)  # before any physics is compiled
-    system0 = None
-    if system0_path is not None:
-        from psi0_jax.rl.checkpoint import restore_policy
+    from psi0_jax.rl.checkpoint import restore_policy
 
-        system0 = restore_policy(system0_path)
+    system0s = [None if path is None else restore_policy(path) for path in system0_paths]
     task_config = get_task_config(task_config_name).task
     task = make_task(task_config)
-    lower_body = None
-    if system0 is not None:
-        policy, params, assets = system0
-        lower_body = make_system0_policy(task, policy, params, assets)
-    pipeline = Pipeline(task, system1, chunk_executor, lower_body)
-    info = RunInfo(
+    lower_bodies = [None if system0 is None else make_system0_policy(task, *system0)
+                    for system0 in system0s]
+    pipeline = Pipeline(task, system1, chunk_executor, lower_bodies)
+    infos = [RunInfo(
         task=task_config_name, system1=system1_path, system1_step=system1.step,
-        system0=STANCE_NOTE if system0 is None else system0_path,
+        system0=STANCE_NOTE if system0 is None else path,
         system0_step=None if system0 is None else int(system0[2]["checkpoint_step"]),
         replan_every=replan, chunk_len=system1.chunk_len,
         num_sample_steps=pipeline.num_sample_steps, executor=executor, delay=int(delay))
-    if out_dir is None:
-        run_dir = os.path.normpath(system1_path)
-        if os.path.basename(run_dir) == "checkpoints":  # given the checkpoints folder itself
-            run_dir = os.path.dirname(run_dir)
-        out_dir = os.path.join(run_dir, "eval_pipeline", task_config_name)
-    return evaluate(pipeline, info, num_episodes, seed, out_dir, num_steps, quiet, render)
+        for path, system0 in zip(system0_paths, system0s, strict=True)]
+    return evaluate_each(pipeline, infos, num_episodes, seed, out_dirs, num_steps, quiet, render)
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -343,13 +387,23 @@ def main(argv: list[str] | None = None) -> None:
                              "replan_every // 2); must be < replan_every")
     parser.add_argument("--out-dir", default=None,
                         help="default: <system1>/eval_pipeline/<task>")
+    parser.add_argument("--with-stance", action="store_true",
+                        help="also run the scripted stance on the same episodes, in the same "
+                             "program, into <out-dir>_stance (needs --system0)")
     parser.add_argument("--no-render", action="store_true", help="skip rollout.mp4")
     args = parser.parse_args(argv)
+    if args.with_stance and args.system0 is None:
+        parser.error("--with-stance compares the scripted stance with a --system0 run; give one")
     use_compilation_cache()
+    out_dir = args.out_dir or default_out_dir(args.system1, args.task)
+    system0s, out_dirs = [args.system0], [out_dir]
+    if args.with_stance:
+        system0s, out_dirs = [args.system0, None], [out_dir, out_dir.rstrip("/") + "_stance"]
     try:
-        evaluate_pipeline(args.system1, args.system0, args.task, args.episodes, args.seed,
-                          args.out_dir, args.replan_every, args.steps, render=not args.no_render,
-                          executor=args.executor, delay=args.delay)
+        evaluate_lower_bodies(args.system1, system0s, out_dirs, args.task, args.episodes,
+                              args.seed, args.replan_every, args.steps,
+                              render=not args.no_render, executor=args.executor,
+                              delay=args.delay)
     except (CheckpointError, ValueError, KeyError) as error:
         raise SystemExit(f"error: {error}") from None
 

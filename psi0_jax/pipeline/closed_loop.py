@@ -24,6 +24,12 @@ that the step counter is visibly shared by all episodes: the executor's replan `
 real branch and System-1 is not evaluated on steps that do not replan. Each episode draws its
 reset and its sampling noise from its own key, so episode i is the same whatever `num_episodes`.
 No auto-reset: each world plays exactly one episode; success and falls are latched by the task.
+
+Several lower bodies in one program: `Pipeline(..., lower_bodies=(system0, None))` runs every
+episode once per lower-body controller (None: the task's own, its scripted stance), as blocks of
+worlds of one rollout that share their episodes' keys, so each controller meets the same resets
+and the same sampling noise; `rollout_each` returns one record per controller. One compile then
+serves the whole comparison, which on a CPU is most of an evaluation's time.
 """
 
 from __future__ import annotations
@@ -89,18 +95,27 @@ def instruction_token_table(system1: LoadedExpert, instructions: Sequence[str]
 class Pipeline:
     """System-2 features -> System-1 chunks (through `executor`) -> task with System-0 legs.
 
-    `lower_body_policy=None` keeps the task's own (its scripted stance unless it was built with
-    a System-0); otherwise the task is rebuilt around the given policy, sharing its MuJoCo model.
+    `lower_bodies` are the lower-body controllers to run, one block of episodes each (module
+    doc); None keeps the task's own (its scripted stance unless it was built with a System-0).
+    Other controllers rebuild the task around them, sharing its MuJoCo model.
     """
 
     def __init__(self, task: LocoManipulationTask, system1: LoadedExpert, executor: ChunkExecutor,
-                 lower_body_policy: LowerBodyPolicy | None = None,
+                 lower_bodies: Sequence[LowerBodyPolicy | None] = (None,),
                  num_sample_steps: int | None = None):
         check_system1_fits(system1, task)
         executor.validate(system1.chunk_len)
-        if lower_body_policy is not None:
-            task = task.with_lower_body_policy(lower_body_policy)
+        lower_bodies = tuple(lower_bodies)
+        if not lower_bodies:
+            raise PipelineError("lower_bodies is empty: give at least one controller (None for "
+                                "the task's own)")
+        if len(lower_bodies) == 1 and lower_bodies[0] is not None:
+            task = task.with_lower_body_policy(lower_bodies[0])
+        elif len(lower_bodies) > 1:
+            own = task.lower_body_policy
+            task = task.with_lower_body_policies([own if p is None else p for p in lower_bodies])
         self.task = task
+        self.num_lower_bodies = len(lower_bodies)
         self.system1 = system1
         self.executor = executor
         self.num_sample_steps = int(system1.config.flow.num_sample_steps
@@ -161,12 +176,17 @@ class Pipeline:
     # ------------------------------------------------------------------ rollout
     def _rollout(self, params: Any, context_tokens: Array, context_mask: Array,
                  key: Key[Array, ""], num_episodes: int, num_steps: int) -> dict[str, Array]:
-        task = self.task
-        episode_keys = jax.random.split(key, num_episodes)
+        task, blocks = self.task, self.num_lower_bodies
+        # Block b (worlds b*E .. b*E+E-1) replays the E episodes under lower body b.
+        episode_keys = jnp.tile(jax.random.split(key, num_episodes), (blocks, 1))
+        num_worlds = blocks * num_episodes
         reset_keys, policy_keys = jax.vmap(lambda k: tuple(jax.random.split(k)))(episode_keys)
         start: State = jax.vmap(task.reset)(reset_keys)
+        if blocks > 1:
+            lower_body = jnp.repeat(jnp.arange(blocks, dtype=jnp.int32), num_episodes)
+            start = start.replace(info={**start.info, "lower_body": lower_body})
         instruction_id = start.info["instruction_id"]
-        exec_state = self.executor.init(num_episodes, self.system1.chunk_len,
+        exec_state = self.executor.init(num_worlds, self.system1.chunk_len,
                                         self.system1.expert.model_config.action_dim)
         step_task = jax.vmap(task.step)
 
@@ -195,16 +215,18 @@ class Pipeline:
                 "nonfinite": after.metrics["nonfinite_resets"] > 0,
                 "next_states": after.obs["state"],
             }
-            # Episode 0's joint positions alone (not all worlds'), for the rollout video.
-            return (after, exec_state), (record, after.pipeline_state.qpos[0])
+            # Each block's episode 0 alone (not all worlds'), for the rollout videos.
+            return (after, exec_state), (record, after.pipeline_state.qpos[::num_episodes])
 
         steps = jnp.arange(num_steps, dtype=jnp.int32)
         _, (trajectory, qpos0) = jax.lax.scan(control_step, (start, exec_state), steps)
-        # Episode-major, like the demo recorder: [E, T, ...].
+        # Episode-major, like the demo recorder: [B*E, T, ...].
         trajectory = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), trajectory)
         return {
             **trajectory,
-            "episode0_qpos": jnp.concatenate([start.pipeline_state.qpos[:1], qpos0]),
+            # [B, T + 1, nq]
+            "episode0_qpos": jnp.swapaxes(jnp.concatenate(
+                [start.pipeline_state.qpos[None, ::num_episodes], qpos0]), 0, 1),
             "instruction_id": instruction_id,
             "hand": start.info["hand"],
             "target_robot": start.obs["target"],
@@ -214,7 +236,8 @@ class Pipeline:
     def rollout(self, key: Key[Array, ""], num_episodes: int, num_steps: int
                 ) -> dict[str, Array]:
         """`num_episodes` seeded episodes of `num_steps` control steps, one compiled program
-        (compiled once per (num_episodes, num_steps)). Returns device arrays:
+        (compiled once per (num_episodes, num_steps)), with the pipeline's one lower body
+        (`rollout_each` for several). Returns device arrays:
 
         - states [E, T, 36]: g1_36 proprioception System-1 saw at each step; next_states
           [E, T, 36] the proprioception after the step;
@@ -227,14 +250,30 @@ class Pipeline:
           reach target or the push spot);
         - episode0_qpos [T + 1, nq]: episode 0's joint positions from its reset on (for video).
         """
+        if self.num_lower_bodies != 1:
+            raise PipelineError(f"this pipeline runs {self.num_lower_bodies} lower bodies; "
+                                "rollout_each returns one record per lower body")
+        return self.rollout_each(key, num_episodes, num_steps)[0]
+
+    def rollout_each(self, key: Key[Array, ""], num_episodes: int, num_steps: int
+                     ) -> list[dict[str, Array]]:
+        """`rollout`'s records once per lower body, in `lower_bodies` order, from one compiled
+        program: the same `num_episodes` seeded episodes under each controller."""
         if num_episodes < 1 or num_steps < 1:
             raise ValueError(f"num_episodes ({num_episodes}) and num_steps ({num_steps}) must "
                              "be >= 1")
         if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
             key = jax.random.key_data(key)  # the task carries raw uint32 keys in its info
-        return self._jitted_rollout(self.system1.params, self.context_tokens, self.context_mask,
-                                    key, num_episodes=int(num_episodes),
-                                    num_steps=int(num_steps))
+        records = self._jitted_rollout(self.system1.params, self.context_tokens,
+                                       self.context_mask, key, num_episodes=int(num_episodes),
+                                       num_steps=int(num_steps))
+        video = records.pop("episode0_qpos")
+        blocks = []
+        for block in range(self.num_lower_bodies):
+            rows = slice(block * num_episodes, (block + 1) * num_episodes)
+            blocks.append({**{name: value[rows] for name, value in records.items()},
+                           "episode0_qpos": video[block]})
+        return blocks
 
     def instructions_of(self, instruction_ids: Any) -> list[str]:
         return [self.task.instruction(i) for i in np.asarray(instruction_ids)]

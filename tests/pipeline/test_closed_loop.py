@@ -13,6 +13,8 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
+import pathlib
 
 import jax
 import jax.numpy as jnp
@@ -23,6 +25,7 @@ from psi0_jax.configs.registry import get_train_config
 from psi0_jax.configs.tasks import get_task_config
 from psi0_jax.data.lerobot import write_lerobot_dataset
 from psi0_jax.envs.expert import demonstrations_to_episodes
+from psi0_jax.envs.g1 import constants as c
 from psi0_jax.envs.tasks.reach import INSTRUCTIONS
 from psi0_jax.eval import pipeline as eval_pipeline
 from psi0_jax.eval.system1 import load_action_expert
@@ -187,6 +190,73 @@ def test_scene_width_of_another_task_is_refused(pipeline):
         check_system1_fits(pipeline.system1, push)
 
 
+# ------------------------------------------------------------------------------ several lower bodies
+KNEE_OFFSET = 0.3  # rad: the second controller bends both knees this far beyond the stance
+
+
+@pytest.fixture(scope="module")
+def two_lower_bodies(pipeline):
+    """The stance and a crouching controller in one program, on the `records` episodes."""
+    task = pipeline.task
+    knees = np.asarray([c.LOWER_BODY_JOINTS.index(j) for j in c.LOWER_BODY_JOINTS
+                        if "knee" in j])
+    crouch_target = jnp.asarray(task.default_lower).at[knees].add(KNEE_OFFSET)
+
+    def crouch(obs, commands):
+        del obs, commands
+        return crouch_target
+
+    both = Pipeline(task, pipeline.system1, SynchronousExecutor(replan_every=REPLAN_EVERY),
+                    lower_bodies=(None, crouch))
+    blocks = jax.device_get(both.rollout_each(jax.random.PRNGKey(1), NUM_EPISODES, NUM_STEPS))
+    return both, blocks, knees
+
+
+def test_lower_bodies_share_episodes_in_one_program(two_lower_bodies, records, pipeline):
+    both, (stance, crouched), knees = two_lower_bodies
+    assert both.num_lower_bodies == 2 and both._jitted_rollout._cache_size() == 1
+    for block in (stance, crouched):
+        assert block["states"].shape == (NUM_EPISODES, NUM_STEPS, G1_36.dim)
+        assert block["episode0_qpos"].shape == (NUM_STEPS + 1, pipeline.task.mj_model.nq)
+        assert not block["nonfinite"].any()
+    # Block 0 is the one-controller rollout of the same key: same episodes, same actions.
+    for name in ("states", "actions", "distance"):
+        np.testing.assert_allclose(stance[name], records[name], rtol=1e-4, atol=1e-4)
+    np.testing.assert_array_equal(stance["episode0_qpos"][0], records["episode0_qpos"][0])
+    # Block 1 replays the same episodes (resets, targets) under the other controller...
+    for name in ("instruction_id", "hand", "target_world"):
+        np.testing.assert_array_equal(crouched[name], records[name])
+    np.testing.assert_array_equal(crouched["states"][:, 0], records["states"][:, 0])
+    # ... whose knees bend towards its targets while the stance's stay near the default.
+    qpos_knees = c.g1_addresses(pipeline.task.mj_model).lower_qpos[knees]
+    bend = crouched["episode0_qpos"][-1, qpos_knees] - stance["episode0_qpos"][-1, qpos_knees]
+    assert np.all(bend > 0.5 * KNEE_OFFSET), bend
+    with pytest.raises(PipelineError, match="rollout_each"):
+        both.rollout(jax.random.PRNGKey(1), NUM_EPISODES, NUM_STEPS)
+
+
+def test_evaluate_each_writes_one_folder_per_lower_body(two_lower_bodies, tmp_path):
+    both = two_lower_bodies[0]
+    infos = [eval_pipeline.RunInfo(task="debug", system1="system1", system1_step=POSTTRAIN_STEPS,
+                                   system0=name, system0_step=None, replan_every=REPLAN_EVERY,
+                                   chunk_len=both.system1.chunk_len,
+                                   num_sample_steps=both.num_sample_steps)
+             for name in ("stance", "crouch")]
+    out_dirs = [str(tmp_path / "stance"), str(tmp_path / "crouch")]
+    with pytest.raises(ValueError, match="2 run infos and 1 output folders"):
+        eval_pipeline.evaluate_each(both, infos, NUM_EPISODES, 1, out_dirs[:1],
+                                    num_steps=NUM_STEPS)
+    metrics = eval_pipeline.evaluate_each(both, infos, NUM_EPISODES, seed=1, out_dirs=out_dirs,
+                                          num_steps=NUM_STEPS, quiet=True, render=False)
+    assert both._jitted_rollout._cache_size() == 1  # the fixture's program, reused
+    for out_dir, m, name in zip(out_dirs, metrics, ("stance", "crouch"), strict=True):
+        saved = json.loads(pathlib.Path(out_dir, "metrics.json").read_text())
+        assert saved["run"]["system0"] == name and saved["lower_bodies_in_program"] == 2
+        assert saved["num_episodes"] == NUM_EPISODES
+        assert saved["min_distance_m"] == pytest.approx(m["min_distance_m"])
+        assert "one program for 2 lower bodies" in pathlib.Path(out_dir, "summary.txt").read_text()
+
+
 # ------------------------------------------------------------------------------ refusals
 def test_egodex_checkpoint_is_refused(egodex_run, task, tmp_path):
     with pytest.raises(CheckpointError, match="egodex48"):
@@ -201,6 +271,13 @@ def test_egodex_checkpoint_is_refused(egodex_run, task, tmp_path):
     loaded = load_action_expert(egodex_run)
     with pytest.raises(PipelineError, match="'egodex48'"):
         Pipeline(task, loaded, SynchronousExecutor(replan_every=2))
+
+
+def test_with_stance_needs_a_system0(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        eval_pipeline.main(["--system1", str(tmp_path), "--with-stance"])
+    assert "--with-stance compares" in capsys.readouterr().err
+    assert not os.listdir(tmp_path)
 
 
 def test_pipeline_refuses_replan_longer_than_chunk(pipeline):

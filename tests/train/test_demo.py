@@ -53,5 +53,11 @@ def test_every_stage_runs_end_to_end_at_tiny_scale(tmp_path, capsys):
     three = json.load(open(os.path.join(
         results["closed_loop"]["evaluations"]["three_tiers"]["out_dir"], "metrics.json")))
     assert three["run"]["system0"] == str(tmp_path / "demo_system0")
+    stance = json.load(open(os.path.join(
+        results["closed_loop"]["evaluations"]["stance"]["out_dir"], "metrics.json")))
+    assert stance["run"]["system0_step"] is None
+    # Both lower bodies ran as one program on the same seeded episodes.
+    assert three["lower_bodies_in_program"] == stance["lower_bodies_in_program"] == 2
+    assert three["wall_seconds"] == stance["wall_seconds"]
     assert "closed loop (three_tiers, rtc)" in capsys.readouterr().out
     assert three["run"]["executor"] == "rtc" and three["run"]["delay"] == 3

@@ -11,18 +11,18 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Mapping, Sequence
-from typing import Any, Protocol, Self, runtime_checkable
+from typing import Any, NamedTuple, Protocol, Self, runtime_checkable
 
 import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from jaxtyping import Array, Bool, Float, Key
+from jaxtyping import Array, Bool, Float, Int, Key
 from mujoco import mjx
 
 from psi0_jax.configs.tasks import G1TaskConfig
 from psi0_jax.envs import rewards as rw
-from psi0_jax.envs.base import MjxEnv, State, tree_where
+from psi0_jax.envs.base import MjxEnv, State, physics_is_healthy, tree_where
 from psi0_jax.envs.g1 import constants as c
 from psi0_jax.envs.g1.model import default_qpos
 from psi0_jax.envs.locomotion import (
@@ -80,7 +80,8 @@ class LocoManipulationTask(Protocol):
 
     Its states carry obs["state"] [36] (g1_36 proprioception) and obs["target"] [3] (the goal
     in the robot frame), info "hand", "instruction_id", "target_world" [3], latched "success"
-    and "fallen", and metrics "distance" (to the goal, m) and "nonfinite_resets".
+    and "fallen", "lower_body" (which of its lower-body controllers drives the world), and
+    metrics "distance" (to the goal, m) and "nonfinite_resets".
     """
 
     config: Any
@@ -110,11 +111,22 @@ class LocoManipulationTask(Protocol):
 
     def with_lower_body_policy(self, lower_body_policy: LowerBodyPolicy) -> Self: ...
 
+    def with_lower_body_policies(self, policies: Sequence[LowerBodyPolicy | None]) -> Self: ...
+
+
+class TaskProgress(NamedTuple):
+    """What a task's predicate says after a control step (`G1ManipulationTask._progress`)."""
+
+    info: dict[str, Array]  # the task's own info entries, updated (e.g. hold counters)
+    success_now: Bool[Array, ""]  # the predicate completed on this step
+    failed: Bool[Array, ""]  # a task failure that ends the episode (beyond falling)
+
 
 class G1ManipulationTask(MjxEnv):
     """The G1 with g1_36 actions at 30 Hz: upper-body targets straight to the PD actuators, the
     8 commands through the lower-body controller. Subclasses set `instruction_templates` and
-    `instructions` and implement reset and step with the helpers here."""
+    `instructions` and implement the four methods under "what each task adds"; reset and step
+    are shared."""
 
     instruction_templates: tuple[str, ...] = ()  # "{side}" templates, in id order per hand
     instructions: tuple[str, ...] = ()  # side_instructions(instruction_templates)
@@ -157,13 +169,40 @@ class G1ManipulationTask(MjxEnv):
         self.mocap_pos0 = data.mocap_pos.astype(np.float32)
         self.mocap_quat0 = data.mocap_quat.astype(np.float32)
         self._ticks = config.physics_steps_per_system0
-        self.lower_body_policy = (make_stance_policy(self) if lower_body_policy is None
-                                  else lower_body_policy)
+        # Every world runs lower_body_policies[info["lower_body"]]; one controller unless the
+        # task was built by `with_lower_body_policies` to compare several in one program.
+        self.lower_body_policies: tuple[LowerBodyPolicy, ...] = (
+            make_stance_policy(self) if lower_body_policy is None else lower_body_policy,)
+
+    @property
+    def lower_body_policy(self) -> LowerBodyPolicy:
+        """The controller of worlds whose info["lower_body"] is 0 (all, by default)."""
+        return self.lower_body_policies[0]
 
     def with_lower_body_policy(self, lower_body_policy: LowerBodyPolicy) -> Self:
         """The same task (sharing its MuJoCo model) around another lower-body controller."""
         return type(self)(self.config, lower_body_policy=lower_body_policy,
                           mj_model=self.mj_model)
+
+    def with_lower_body_policies(self, policies: Sequence[LowerBodyPolicy | None]) -> Self:
+        """The same task with several lower-body controllers (None: the scripted stance), each
+        world picking one by its info["lower_body"] index (0 after reset; set it on the reset
+        state to choose). Every controller is evaluated on every world and the world's own
+        result kept, so one compiled program compares them on the same episodes; the
+        controllers are small beside a physics step."""
+        if not policies:
+            raise ValueError("with_lower_body_policies needs at least one controller")
+        task = type(self)(self.config, mj_model=self.mj_model)
+        task.lower_body_policies = tuple(make_stance_policy(task) if p is None else p
+                                         for p in policies)
+        return task
+
+    def _lower_body_target(self, obs: Mapping[str, Array], command: Float[Array, "8"],
+                           index: Int[Array, ""]) -> Float[Array, "15"]:
+        if len(self.lower_body_policies) == 1:
+            return self.lower_body_policies[0](obs, command)
+        targets = jnp.stack([policy(obs, command) for policy in self.lower_body_policies])
+        return targets[index]
 
     # ---------------------------------------------------------------- interface sizes
     @property
@@ -312,9 +351,69 @@ class G1ManipulationTask(MjxEnv):
             "system0_history": jnp.tile(frame, self.config.system0_obs_history),
             "physics_step": jnp.zeros((), jnp.int32),
             "step": jnp.zeros((), jnp.int32),
+            "lower_body": jnp.zeros((), jnp.int32),  # index into lower_body_policies
         }
 
     # ---------------------------------------------------------------- step
+    # ---------------------------------------------------------------- what each task adds
+    def _new_episode(self, rng: Key[Array, ""]) -> tuple[mjx.Data, dict]:
+        """A fresh episode's physics state and info (its goal, instruction and counters)."""
+        raise NotImplementedError
+
+    def _observe(self, data: mjx.Data, info: dict) -> dict[str, Array]:
+        """The task's observation: "state" (g1_36 proprioception) and its scene entries."""
+        raise NotImplementedError
+
+    def _distance(self, data: mjx.Data, info: dict) -> Float[Array, ""]:
+        """Distance to the goal (m), penalised every step and logged as `distance`."""
+        raise NotImplementedError
+
+    def _progress(self, data: mjx.Data, info: dict, fallen: Bool[Array, ""]) -> TaskProgress:
+        """This step's predicate bookkeeping, after the physics."""
+        raise NotImplementedError
+
+    # ---------------------------------------------------------------- reset and step
+    def reset(self, rng: Key[Array, ""]) -> State:
+        rng, k_episode = jax.random.split(rng)
+        data, info = self._new_episode(k_episode)
+        info["rng"] = rng
+        metrics = {"distance": self._distance(data, info), "success": jnp.zeros(()),
+                   "nonfinite_resets": jnp.zeros(())}
+        return State(pipeline_state=data, obs=self._observe(data, info), reward=jnp.zeros(()),
+                     done=jnp.zeros(()), metrics=metrics, info=info)
+
+    def step(self, state: State, action: Float[Array, "36"]) -> State:
+        """One 30 Hz control step: physics with the lower-body controller, then the task's
+        predicate. Success is latched and lost to a fall or a task failure, both terminal."""
+        cfg = self.config
+        info = dict(state.info)
+        rng, k_reset = jax.random.split(info["rng"])
+        action = self._sanitize(action, info["last_action"])
+        data, info = self._physics(state.pipeline_state, info, action)
+        healthy = physics_is_healthy(data, cfg.max_joint_velocity)
+
+        fallen = self._fallen(data, info["fallen"])
+        progress = self._progress(data, info, fallen)
+        success = (info["success"] | progress.success_now) & ~fallen & ~progress.failed
+        distance = self._distance(data, info)
+        reward = cfg.reward_distance * distance + cfg.reward_success * progress.success_now
+        info.update(progress.info, rng=rng, success=success, fallen=fallen, last_action=action,
+                    step=info["step"] + 1)
+
+        # A world whose physics blew up restarts in place; the recorder sees the count.
+        fresh_data, fresh_info = self._new_episode(k_reset)
+        fresh_info.update(rng=rng, lower_body=info["lower_body"])  # same controller after it
+        data, info = self._restart_unhealthy(healthy, data, info, (fresh_data, fresh_info))
+
+        metrics = dict(state.metrics)
+        metrics.update(distance=jnp.where(healthy, jnp.nan_to_num(distance), 0.0),
+                       success=info["success"].astype(jnp.float32),
+                       nonfinite_resets=(~healthy).astype(jnp.float32))
+        done = (fallen | progress.failed | ~healthy).astype(jnp.float32)
+        return state.replace(pipeline_state=data, obs=self._observe(data, info),
+                             reward=jnp.where(healthy, jnp.nan_to_num(reward), 0.0), done=done,
+                             metrics=metrics, info=info)
+
     def _sanitize(self, action: Float[Array, "36"], last_action: Float[Array, "36"]
                   ) -> Float[Array, "36"]:
         """NaN/inf entries keep last step's value; joint targets stay within joint ranges."""
@@ -341,7 +440,7 @@ class G1ManipulationTask(MjxEnv):
             frame = self._system0_frame(data, command, last_lower)
             stacked = jnp.concatenate([history.reshape(history_shape)[1:], frame[None]])
             obs = self._system0_obs(data, stacked.reshape(-1))
-            new_target = self.lower_body_policy(obs, command)
+            new_target = self._lower_body_target(obs, command, info["lower_body"])
             lower_target = jnp.where(tick, new_target, lower_target)
             last_lower = jnp.where(tick, (new_target - self.default_lower) / scale, last_lower)
             history = jnp.where(tick, stacked.reshape(-1), history)

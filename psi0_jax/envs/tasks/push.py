@@ -49,13 +49,13 @@ from jaxtyping import Array, Bool, Float, Int, Key
 from mujoco import mjx
 
 from psi0_jax.configs.tasks import PushTaskConfig
-from psi0_jax.envs.base import State, physics_is_healthy
 from psi0_jax.envs.g1 import constants as c
 from psi0_jax.envs.g1.model import build_g1_spec
 from psi0_jax.envs.locomotion import _rotation_z
 from psi0_jax.envs.tasks.common import (
     G1ManipulationTask,
     LowerBodyPolicy,
+    TaskProgress,
     checked_config,
     side_instructions,
     side_sign,
@@ -283,25 +283,8 @@ class PushTask(G1ManipulationTask):
     def _distance(self, data: mjx.Data, info: dict) -> Float[Array, ""]:
         return jnp.linalg.norm(self.box_pos(data)[:2] - info["target_world"][:2])
 
-    def reset(self, rng: Key[Array, ""]) -> State:
-        rng, k_episode = jax.random.split(rng)
-        data, info = self._new_episode(k_episode)
-        info["rng"] = rng
-        metrics = {"distance": self._distance(data, info), "success": jnp.zeros(()),
-                   "nonfinite_resets": jnp.zeros(())}
-        return State(pipeline_state=data, obs=self._observe(data, info), reward=jnp.zeros(()),
-                     done=jnp.zeros(()), metrics=metrics, info=info)
-
-    # ---------------------------------------------------------------- step
-    def step(self, state: State, action: Float[Array, "36"]) -> State:
+    def _progress(self, data: mjx.Data, info: dict, fallen: Bool[Array, ""]) -> TaskProgress:
         cfg = self.config
-        info = dict(state.info)
-        rng, k_reset = jax.random.split(info["rng"])
-        action = self._sanitize(action, info["last_action"])
-        data, info = self._physics(state.pipeline_state, info, action)
-        healthy = physics_is_healthy(data, cfg.max_joint_velocity)
-
-        fallen = self._fallen(data, info["fallen"])
         box = self.box_pos(data)
         dropped_now, _ = push_failure(box, cfg.table_height, self.box_rest_height,
                                       cfg.box_drop_height, fallen)
@@ -309,22 +292,5 @@ class PushTask(G1ManipulationTask):
         on_spot_steps, success_now = push_predicate(
             box, info["target_world"], info["on_spot_steps"], fallen, cfg.success_radius,
             cfg.success_hold_steps, self.box_rest_height, cfg.box_height_tolerance)
-        success = (info["success"] | success_now) & ~fallen & ~dropped
-        distance = self._distance(data, info)
-        reward = cfg.reward_distance * distance + cfg.reward_success * success_now
-        info.update(rng=rng, on_spot_steps=on_spot_steps, success=success, fallen=fallen,
-                    box_dropped=dropped, last_action=action, step=info["step"] + 1)
-
-        # A world whose physics blew up restarts in place; the recorder sees the count.
-        fresh_data, fresh_info = self._new_episode(k_reset)
-        fresh_info["rng"] = rng
-        data, info = self._restart_unhealthy(healthy, data, info, (fresh_data, fresh_info))
-
-        metrics = dict(state.metrics)
-        metrics.update(distance=jnp.where(healthy, jnp.nan_to_num(distance), 0.0),
-                       success=info["success"].astype(jnp.float32),
-                       nonfinite_resets=(~healthy).astype(jnp.float32))
-        done = (fallen | dropped | ~healthy).astype(jnp.float32)
-        return state.replace(pipeline_state=data, obs=self._observe(data, info),
-                             reward=jnp.where(healthy, jnp.nan_to_num(reward), 0.0), done=done,
-                             metrics=metrics, info=info)
+        return TaskProgress({"on_spot_steps": on_spot_steps, "box_dropped": dropped},
+                            success_now, dropped)

@@ -19,7 +19,7 @@ Interface (brax `Env`, pure `reset(rng)` / `step(state, action)`):
 - info: "hand" (0 left, 1 right), "instruction_id", "target_world" [3], "touch_steps",
   "success" (latched predicate), "fallen" (latched), "last_action" [36], plus the lower-body
   controller's state ("lower_target", "system0_last_action", "system0_history",
-  "physics_step") and "rng".
+  "physics_step", "lower_body": which of the task's controllers drives the world) and "rng".
 
 Rates. One `step` is one 30 Hz control step (`robot.ctrl_dt`), the rate the demos record, so
 every step is a demo frame and nothing is resampled. Inside it the physics runs
@@ -58,7 +58,6 @@ from jaxtyping import Array, Bool, Float, Int, Key
 from mujoco import mjx
 
 from psi0_jax.configs.tasks import ReachTaskConfig
-from psi0_jax.envs.base import State, physics_is_healthy
 from psi0_jax.envs.g1 import constants as c
 from psi0_jax.envs.g1.model import build_g1_spec
 from psi0_jax.envs.locomotion import _rotation_z
@@ -67,6 +66,7 @@ from psi0_jax.envs.tasks.common import (  # noqa: F401  (re-exported: the reach 
     HAND_JOINTS_BY_SIDE,
     G1ManipulationTask,
     LowerBodyPolicy,
+    TaskProgress,
     checked_config,
     make_stance_policy,
     make_system0_policy,
@@ -200,47 +200,12 @@ class ReachTask(G1ManipulationTask):
         return {"state": self.proprioception(data),
                 "target": jnp.nan_to_num(self.target_in_robot_frame(data, info["target_world"]))}
 
-    def reset(self, rng: Key[Array, ""]) -> State:
-        rng, k_episode = jax.random.split(rng)
-        data, info = self._new_episode(k_episode)
-        info["rng"] = rng
-        metrics = {"distance": self._distance(data, info), "success": jnp.zeros(()),
-                   "nonfinite_resets": jnp.zeros(())}
-        return State(pipeline_state=data, obs=self._observe(data, info), reward=jnp.zeros(()),
-                     done=jnp.zeros(()), metrics=metrics, info=info)
-
     def _distance(self, data: mjx.Data, info: dict) -> Float[Array, ""]:
         return jnp.linalg.norm(self.fingertip_pos(data, info["hand"]) - info["target_world"])
 
-    # ---------------------------------------------------------------- step
-    def step(self, state: State, action: Float[Array, "36"]) -> State:
+    def _progress(self, data: mjx.Data, info: dict, fallen: Bool[Array, ""]) -> TaskProgress:
         cfg = self.config
-        info = dict(state.info)
-        rng, k_reset = jax.random.split(info["rng"])
-        action = self._sanitize(action, info["last_action"])
-        data, info = self._physics(state.pipeline_state, info, action)
-        healthy = physics_is_healthy(data, cfg.max_joint_velocity)
-
-        fallen = self._fallen(data, info["fallen"])
-        distance = self._distance(data, info)
         touch_steps, success_now = reach_predicate(
             self.fingertip_pos(data, info["hand"]), info["target_world"], info["touch_steps"],
             fallen, cfg.success_radius, cfg.success_hold_steps)
-        success = (info["success"] | success_now) & ~fallen
-        reward = cfg.reward_distance * distance + cfg.reward_success * success_now
-        info.update(rng=rng, touch_steps=touch_steps, success=success, fallen=fallen,
-                    last_action=action, step=info["step"] + 1)
-
-        # A world whose physics blew up restarts in place; the recorder sees the count.
-        fresh_data, fresh_info = self._new_episode(k_reset)
-        fresh_info["rng"] = rng
-        data, info = self._restart_unhealthy(healthy, data, info, (fresh_data, fresh_info))
-
-        metrics = dict(state.metrics)
-        metrics.update(distance=jnp.where(healthy, jnp.nan_to_num(distance), 0.0),
-                       success=info["success"].astype(jnp.float32),
-                       nonfinite_resets=(~healthy).astype(jnp.float32))
-        done = (fallen | ~healthy).astype(jnp.float32)
-        return state.replace(pipeline_state=data, obs=self._observe(data, info),
-                             reward=jnp.where(healthy, jnp.nan_to_num(reward), 0.0), done=done,
-                             metrics=metrics, info=info)
+        return TaskProgress({"touch_steps": touch_steps}, success_now, jnp.zeros((), bool))
