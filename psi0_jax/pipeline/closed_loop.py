@@ -268,6 +268,8 @@ class Pipeline:
                                        self.context_mask, key, num_episodes=int(num_episodes),
                                        num_steps=int(num_steps))
         video = records.pop("episode0_qpos")
+        if self.num_lower_bodies == 1:  # nothing to slice (and nothing added to a timed call)
+            return [{**records, "episode0_qpos": video[0]}]
         blocks = []
         for block in range(self.num_lower_bodies):
             rows = slice(block * num_episodes, (block + 1) * num_episodes)

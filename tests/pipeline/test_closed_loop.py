@@ -280,6 +280,20 @@ def test_with_stance_needs_a_system0(tmp_path, capsys):
     assert not os.listdir(tmp_path)
 
 
+def test_with_stance_evaluates_both_lower_bodies_into_two_folders(tmp_path, monkeypatch):
+    calls = []
+    monkeypatch.setattr(eval_pipeline, "evaluate_lower_bodies",
+                        lambda *args, **kwargs: calls.append((args, kwargs)))
+    run = str(tmp_path / "finetune")
+    eval_pipeline.main(["--system1", run, "--system0", "s0", "--with-stance", "--task", "reach"])
+    eval_pipeline.main(["--system1", run, "--system0", "s0", "--out-dir", "out/"])
+    (both, _), (one, _) = calls
+    default = eval_pipeline.default_out_dir(run, "reach")
+    assert default == str(tmp_path / "finetune" / "eval_pipeline" / "reach")
+    assert both[:3] == (run, ["s0", None], [default, default + "_stance"])
+    assert one[:3] == (run, ["s0"], ["out/"])
+
+
 def test_pipeline_refuses_replan_longer_than_chunk(pipeline):
     with pytest.raises(ValueError, match="replan_every"):
         Pipeline(pipeline.task, pipeline.system1,
