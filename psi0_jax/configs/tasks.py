@@ -38,6 +38,20 @@ def _rate_is_integer(rate: float) -> bool:
     return abs(rate - round(rate)) < 1e-6 * max(1.0, rate)
 
 
+def check_hand_pose(curl: tuple[tuple[str, float], ...], field: str) -> None:
+    """A hand pose as (joint part, curl fraction) pairs: every Dex3-1 part once, in [0, 1]."""
+    parts, known = [part for part, _ in curl], hand_parts()
+    check(sorted(parts) == sorted(known), field,
+          f"must name each hand joint part {known} once, got {tuple(parts)}")
+    for part, fraction in curl:
+        check(0.0 <= fraction <= 1.0, f"{field}.{part}", f"must lie in [0, 1], got {fraction}")
+
+
+def check_nominal_height(height: float | None, field: str) -> None:
+    if height is not None:
+        check(0.3 <= height <= 1.0, field, "must lie in [0.3, 1.0] m")
+
+
 @dataclasses.dataclass(frozen=True)
 class StanceConfig:
     """The default lower-body controller, used when no trained System-0 is plugged in.
@@ -170,15 +184,8 @@ class ReachExpertConfig:
         check(0 < self.ik_gain <= 1.0, f"{prefix}.ik_gain", f"must lie in (0, 1], got {self.ik_gain}")
         check(self.ik_damping > 0, f"{prefix}.ik_damping", "must be positive")
         check(0 < self.max_step <= 0.2, f"{prefix}.max_step", "must lie in (0, 0.2] m")
-        parts, known = [part for part, _ in self.pointing_curl], hand_parts()
-        check(sorted(parts) == sorted(known), f"{prefix}.pointing_curl",
-              f"must name each hand joint part {known} once, got {tuple(parts)}")
-        for part, fraction in self.pointing_curl:
-            check(0.0 <= fraction <= 1.0, f"{prefix}.pointing_curl.{part}",
-                  f"must lie in [0, 1], got {fraction}")
-        if self.nominal_height is not None:
-            check(0.3 <= self.nominal_height <= 1.0, f"{prefix}.nominal_height",
-                  "must lie in [0.3, 1.0] m")
+        check_hand_pose(self.pointing_curl, f"{prefix}.pointing_curl")
+        check_nominal_height(self.nominal_height, f"{prefix}.nominal_height")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -399,15 +406,8 @@ class PushExpertConfig:
               f"must not exceed line_tolerance={self.line_tolerance}")
         check(self.stop_tolerance < self.push_lead, f"{prefix}.stop_tolerance",
               f"must be below push_lead={self.push_lead}")
-        parts, known = [part for part, _ in self.fist_curl], hand_parts()
-        check(sorted(parts) == sorted(known), f"{prefix}.fist_curl",
-              f"must name each hand joint part {known} once, got {tuple(parts)}")
-        for part, fraction in self.fist_curl:
-            check(0.0 <= fraction <= 1.0, f"{prefix}.fist_curl.{part}",
-                  f"must lie in [0, 1], got {fraction}")
-        if self.nominal_height is not None:
-            check(0.3 <= self.nominal_height <= 1.0, f"{prefix}.nominal_height",
-                  "must lie in [0.3, 1.0] m")
+        check_hand_pose(self.fist_curl, f"{prefix}.fist_curl")
+        check_nominal_height(self.nominal_height, f"{prefix}.nominal_height")
 
 
 @dataclasses.dataclass(frozen=True)
