@@ -354,7 +354,6 @@ class G1ManipulationTask(MjxEnv):
             "lower_body": jnp.zeros((), jnp.int32),  # index into lower_body_policies
         }
 
-    # ---------------------------------------------------------------- step
     # ---------------------------------------------------------------- what each task adds
     def _new_episode(self, rng: Key[Array, ""]) -> tuple[mjx.Data, dict]:
         """A fresh episode's physics state and info (its goal, instruction and counters)."""
