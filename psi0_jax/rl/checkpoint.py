@@ -174,10 +174,12 @@ def worlds_saved(assets: Mapping[str, Any]) -> bool:
 
 
 def restore_train_state(ckpt: Checkpointer, abstract_state: Any, step: int | None = None,
-                        fresh_worlds: Callable[[], Any] | None = None) -> Any:
+                        fresh_worlds: Callable[[], Any] | None = None,
+                        assets: Mapping[str, Any] | None = None) -> Any:
     """The train state onto `abstract_state` (ShapeDtypeStructs with shardings). For a
-    checkpoint saved without its worlds, `fresh_worlds()` must supply their env state."""
-    with_worlds = worlds_saved(ckpt.restore_assets(step))
+    checkpoint saved without its worlds, `fresh_worlds()` must supply their env state.
+    `assets` are that checkpoint's, where the caller has read them already."""
+    with_worlds = worlds_saved(ckpt.restore_assets(step) if assets is None else assets)
     if not with_worlds:
         if fresh_worlds is None:
             raise CheckpointError(f"{ckpt.directory}: the checkpoint holds the learner without "

@@ -202,8 +202,8 @@ def train(config: RLConfig, env: Env | None = None) -> RLRunResult:
         abstract = _abstract_on_device(abstract, program.state_shardings(abstract))
         # A learner-only checkpoint resumes into new episodes, drawn from a key of their own.
         fresh_worlds = lambda: init(jax.random.fold_in(init_key, saved["update"])).env_state
-        state: ppo.TrainState = rl_checkpoint.restore_train_state(ckpt, abstract,
-                                                                  fresh_worlds=fresh_worlds)
+        state: ppo.TrainState = rl_checkpoint.restore_train_state(
+            ckpt, abstract, fresh_worlds=fresh_worlds, assets=saved)
     else:
         state = init(init_key)
     with open(os.path.join(run_dir, "config.json"), "w") as f:
