@@ -8,7 +8,7 @@ CKPT   ?=
 STAMP  := $(VENV)/.installed-stamp
 config_flag = $(if $(CONFIG),--config $(CONFIG),)
 
-.PHONY: install test test-all demo demos pretrain posttrain finetune rl eval-rl eval bench lint clean
+.PHONY: install test test-all demo demos pretrain posttrain finetune rl rl-sweep eval-rl eval bench lint clean
 
 $(STAMP): pyproject.toml constraints.txt
 	python3 -m venv $(VENV)
@@ -48,6 +48,11 @@ finetune: install
 # System-0 PPO (CONFIG=debug: the G1 at tiny scale on CPU; point_mass; g1_locomotion on a GPU).
 rl: install
 	$(PY) -m psi0_jax.rl.train $(config_flag) $(ARGS)
+
+# A grid of PPO hyperparameters x seeds as one vmapped program (CONFIG=point_mass|debug), e.g.
+# make rl-sweep CONFIG=point_mass ARGS="--learning-rate 1e-3 3e-3 --entropy-coef 0 1e-2 --seeds 3"
+rl-sweep: install
+	$(PY) -m psi0_jax.rl.sweep $(config_flag) $(ARGS)
 
 # Evaluate a System-0 run (default runs/rl/<CONFIG>; ARGS="--run-dir DIR" for another).
 eval-rl: install

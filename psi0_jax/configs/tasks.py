@@ -457,7 +457,6 @@ def _push() -> PushDemoConfig:
     return PushDemoConfig()
 
 
-
 @TASK_CONFIGS.register("push_debug")
 def _push_debug() -> PushDemoConfig:
     # CPU-test scale: 150 Hz physics (5 substeps, System-0 every 3) with the push config's 6

@@ -48,10 +48,6 @@ _EPISODE_KEYS = ("episode/return", "episode/length", "episode/truncated_fraction
 GUARDED_METRICS = ("loss/total", "loss/policy", "loss/value", "optim/grad_norm")
 
 
-
-
-
-
 @dataclasses.dataclass(frozen=True)
 class RLRunResult:
     run_dir: str
@@ -87,8 +83,6 @@ def make_randomization(config: RLConfig) -> ppo.RandomizationFn | None:
     from psi0_jax.envs.g1.randomize import make_randomization_fn
 
     return make_randomization_fn(config.g1.randomization)
-
-
 
 
 def first_nonfinite_update(metrics: dict[str, np.ndarray]) -> int | None:

@@ -183,7 +183,6 @@ def test_policy_video_is_an_mp4(tmp_path):
         render.write_mp4(str(tmp_path / "odd.mp4"), np.zeros((2, 7, 8, 3), np.uint8), fps=10)
 
 
-
 def test_undisturbed_switches_off_pushes_noise_and_latency_only():
     from psi0_jax.configs.rl import get_rl_config
     from psi0_jax.eval.system0 import undisturbed
