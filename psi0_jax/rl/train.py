@@ -5,7 +5,8 @@ donated); this module is the thin host loop around it:
 
 - refuses to reuse an occupied run directory unless `--overwrite` (wipe) or `--resume` (continue
   from the newest checkpoint, bit-for-bit the run that would have happened without the stop:
-  the train state carries the worlds and the run key, and update k draws from fold_in(key, k));
+  the train state carries the worlds and the run key, and update k draws from fold_in(key, k);
+  loss weights, discounting and step size changed on the command line apply from there on);
 - after every chunk, checks loss and gradient norm and stops on a non-finite value, naming the
   update, *before* anything from that chunk is saved, so the last checkpoint stays good;
 - writes metrics (JSONL + TensorBoard, `reward/<name>` terms included) every `log_every`
@@ -198,6 +199,11 @@ def train(config: RLConfig, env: Env | None = None) -> RLRunResult:
         fresh_worlds = lambda: init(jax.random.fold_in(init_key, saved["update"])).env_state
         state: ppo.TrainState = rl_checkpoint.restore_train_state(
             ckpt, abstract, fresh_worlds=fresh_worlds, assets=saved)
+        # This run's config, not the checkpoint's, sets the traced hyperparameters: a resume
+        # may change loss weights, discounting and (except under the adaptive schedule, whose
+        # step size is optimiser state) the learning rate.
+        state = state.replace(hparams=jax.device_put(
+            ppo.PPOHParams.from_config(cfg), jax.tree.map(lambda x: x.sharding, state.hparams)))
     else:
         state = init(init_key)
     with open(os.path.join(run_dir, "config.json"), "w") as f:

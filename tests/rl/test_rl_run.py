@@ -188,6 +188,29 @@ def test_resume_continues_exactly_the_uninterrupted_run(full_run, tmp_path):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7)
 
 
+def test_resume_takes_the_new_configs_hyperparameters(full_run, tmp_path):
+    """A resume may change loss weights and the step size: the run's config wins over the
+    values saved in the checkpoint's train state."""
+    _, result = full_run
+    run_dir = str(tmp_path / "new_hparams")
+    shutil.copytree(result.run_dir, run_dir)
+    config = small_config(run_dir, resume=True)
+    changed = dataclasses.replace(config.ppo, num_updates=NUM_UPDATES + 2, learning_rate=1e-3,
+                                  entropy_coef=0.05)
+    rl_train.train(dataclasses.replace(config, ppo=changed))
+    records = _records(run_dir)
+    assert records[NUM_UPDATES]["optim/learning_rate"] == pytest.approx(config.ppo.learning_rate)
+    assert records[NUM_UPDATES + 2]["optim/learning_rate"] == pytest.approx(1e-3)
+    program = ppo.make_program(PointMassReach(), changed)
+    abstract = rl_train._abstract_on_device(jax.eval_shape(program.init, jax.random.PRNGKey(0)))
+    ckpt = Checkpointer(os.path.join(run_dir, "checkpoints"), read_only=True)
+    state = rl_checkpoint.restore_train_state(ckpt, abstract)
+    ckpt.close()
+    assert int(state.update_step) == NUM_UPDATES + 2
+    assert float(state.hparams.entropy_coef) == pytest.approx(0.05)
+    assert float(state.hparams.learning_rate) == pytest.approx(1e-3)
+
+
 def test_learner_only_checkpoint_resumes_into_fresh_episodes(full_run, tmp_path):
     _, result = full_run
     run_dir = str(tmp_path / "learner_only")
