@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib.util
+import json
 import pathlib
 
 import mujoco
@@ -67,3 +68,31 @@ def test_holding_ctrl_targets_each_actuator_joint(physics_cost):
     for actuator in range(model.nu):
         joint = model.actuator_trnid[actuator, 0]
         assert ctrl[actuator] == qpos[model.jnt_qposadr[joint]]
+
+
+def test_compare_runs_tabulates_the_record_nearest_each_step(tmp_path):
+    compare = _load("compare_runs")
+    run_dirs = []
+    for name, kl in (("a", 0.01), ("b", 0.04)):
+        run_dir = tmp_path / name
+        run_dir.mkdir()
+        with open(run_dir / "metrics.jsonl", "w") as f:
+            for step in (1, 2, 3):
+                record = {"step": step, "env_steps": 100.0 * step, "policy/approx_kl": kl * step,
+                          "optim/learning_rate": 3e-4, "policy/entropy": 1.0}
+                if step > 1:  # no episode finished in the first update
+                    record.update({"episode/return": 10.0 * step, "episode/length": 5.0 * step})
+                f.write(json.dumps(record) + "\n")
+        run_dirs.append(str(run_dir))
+    out = tmp_path / "out"
+    table = compare.main([*run_dirs, "--labels", "adaptive", "constant", "--out", str(out),
+                          "--at", "190", "1000"])
+    assert table["constant"][0]["env_steps"] == 200.0  # nearest to 190
+    assert table["constant"][0]["policy/approx_kl"] == pytest.approx(0.08)
+    assert table["adaptive"][1]["episode/return"] == 30.0
+    assert table["adaptive"][0]["policy/clip_fraction"] is None  # not logged
+    xs, ys = compare.curve(compare.read_metrics(str(out / "adaptive.jsonl")), "episode/return")
+    assert xs.tolist() == [200.0, 300.0] and ys.tolist() == [20.0, 30.0]
+    assert (out / "compare.png").exists() and (out / "compare.json").exists()
+    with pytest.raises(SystemExit):
+        compare.main([*run_dirs, "--labels", "one", "--out", str(out)])
