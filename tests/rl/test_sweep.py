@@ -203,3 +203,21 @@ def test_members_split_over_four_devices_match_one_device(tiny_sweep, tmp_path):
         for name in ("loss/total", "policy/approx_kl", "episode/return"):
             np.testing.assert_allclose(curves[name], result.metrics[name], rtol=1e-4,
                                        atol=1e-6, equal_nan=True, err_msg=name)
+
+
+@pytest.mark.slow
+def test_g1_debug_sweep_trains_and_its_best_member_evaluates(tmp_path):
+    """The registered G1 sweep (4 members of 8 worlds, domain randomisation per world) as one
+    program, and its best member evaluated from its run directory alone (~7 min on 2 cores)."""
+    from psi0_jax.eval.system0 import evaluate_run
+
+    config = dataclasses.replace(get_sweep_config("debug"), run_dir=str(tmp_path / "g1"))
+    result = sweep.run_sweep(config)
+    summary = result.summary
+    assert summary["num_members"] == 4
+    assert all(r["nonfinite_at_update"] is None for r in summary["members"])
+    assert all(p["mean"] is not None and np.isfinite(p["mean"]) for p in summary["points"])
+    eval_path, video = evaluate_run(summary["best_run_dir"], num_episodes=4, render=False)
+    with open(eval_path) as f:
+        assert json.load(f)["num_episodes"] == 4
+    assert video is None
