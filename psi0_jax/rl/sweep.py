@@ -102,8 +102,12 @@ def _finite_or_none(value: float) -> float | None:
     return value if math.isfinite(value) else None
 
 
+def point_label(point: dict[str, float]) -> str:
+    return ", ".join(f"{k}={v:g}" for k, v in point.items()) or "base"
+
+
 def summarize(config: SweepConfig, members: list[Member], metrics: dict[str, np.ndarray],
-              wall_seconds: float) -> dict[str, Any]:
+              wall_seconds: float, num_devices: int = 1) -> dict[str, Any]:
     """sweep.json: members, points (mean and std over seeds), the best of each."""
     rows = []
     for index, member in enumerate(members):
@@ -116,11 +120,11 @@ def summarize(config: SweepConfig, members: list[Member], metrics: dict[str, np.
     points = []
     for point in config.grid():
         scores = [r["score"] for r in rows if r["point"] == point]
-        finite = [s for s in scores if s is not None]
+        # A point with a diverged seed is not better than its worst seed: no mean.
+        complete = None not in scores
         points.append({"point": point, "scores": scores,
-                       # A point with a diverged seed is not better than its worst seed.
-                       "mean": float(np.mean(finite)) if len(finite) == len(scores) else None,
-                       "std": float(np.std(finite)) if len(finite) == len(scores) else None})
+                       "mean": float(np.mean(scores)) if complete else None,
+                       "std": float(np.std(scores)) if complete else None})
     ranked_points = sorted(points, key=lambda p: -math.inf if p["mean"] is None else p["mean"],
                            reverse=True)
     ranked_members = sorted(rows, key=lambda r: -math.inf if r["score"] is None else r["score"],
@@ -135,7 +139,7 @@ def summarize(config: SweepConfig, members: list[Member], metrics: dict[str, np.
         "score": f"episode-weighted mean return over the last {config.score_fraction:g} of "
                  f"{cfg.num_updates} updates",
         "wall_seconds": wall_seconds,  # compile + every member's training, one program
-        "devices": resolve_devices(config),
+        "devices": num_devices,
         "device_kind": jax.devices()[0].device_kind,
         "best_point": ranked_points[0],
         "best_member": ranked_members[0],
@@ -145,9 +149,9 @@ def summarize(config: SweepConfig, members: list[Member], metrics: dict[str, np.
     }
 
 
-def make_sweep_train(config: SweepConfig):
+def make_sweep_train(config: SweepConfig, num_devices: int = 1):
     """Jitted `train(keys [M], hparams [M]) -> (TrainState [M], metrics [M, updates])`, with
-    the members split over `config.devices` devices."""
+    the members split over `num_devices` local devices (`resolve_devices(config)`)."""
     rl = config.rl
     env = make_env(rl)
     program = ppo.make_program(env, rl.ppo, make_randomization(rl))
@@ -156,9 +160,8 @@ def make_sweep_train(config: SweepConfig):
         return program.run(program.init(key, hparams), rl.ppo.num_updates)
 
     train_all = jax.vmap(train_one)
-    count = resolve_devices(config)
-    if count > 1:
-        mesh = Mesh(np.asarray(jax.local_devices()[:count]), (MEMBER_AXIS,))
+    if num_devices > 1:
+        mesh = Mesh(np.asarray(jax.local_devices()[:num_devices]), (MEMBER_AXIS,))
         split = PartitionSpec(MEMBER_AXIS)
         # Members share nothing, so no value is replicated and there is nothing to check.
         train_all = jax.shard_map(train_all, mesh=mesh, in_specs=(split, split),
@@ -169,9 +172,8 @@ def make_sweep_train(config: SweepConfig):
 def member_hparams(config: SweepConfig, members: list[Member]) -> ppo.PPOHParams:
     """The stacked hyperparameters, one row per member."""
     values = {axis: [m.point[axis] for m in members] for axis in config.swept_axes}
-    if not values:  # seeds only
-        base = ppo.PPOHParams.from_config(config.rl.ppo)
-        return jax.tree.map(lambda x: jnp.stack([x] * len(members)), base)
+    # Seeds only: every member keeps the base values (sweep_hparams needs one field listed).
+    values = values or {"learning_rate": [config.rl.ppo.learning_rate] * len(members)}
     return ppo.sweep_hparams(config.rl.ppo, **values)
 
 
@@ -213,7 +215,7 @@ def plot_sweep(summary: dict[str, Any], metrics: dict[str, np.ndarray], out_path
             warnings.simplefilter("ignore", RuntimeWarning)
             mean, low, high = (np.nanmean(curves, axis=0), np.nanmin(curves, axis=0),
                                np.nanmax(curves, axis=0))
-        label = ", ".join(f"{k}={v:g}" for k, v in point["point"].items()) or "base"
+        label = point_label(point["point"])
         shown = np.isfinite(mean)  # drawn through the gaps
         (line,) = ax.plot(steps[shown], mean[shown], label=label)
         if len(rows) > 1:
@@ -232,10 +234,10 @@ def plot_sweep(summary: dict[str, Any], metrics: dict[str, np.ndarray], out_path
 
 def run_sweep(config: SweepConfig) -> SweepResult:
     config.validate()  # before anything is allocated or written
-    resolve_devices(config)
+    num_devices = resolve_devices(config)
     run_dir = prepare_run_dir(config.resolved_run_dir, config.overwrite, resume=False)
     members = members_of(config)
-    env, program, train = make_sweep_train(config)
+    env, program, train = make_sweep_train(config, num_devices)
     keys = jnp.stack([jax.random.PRNGKey(m.seed) for m in members])
     hparams = member_hparams(config, members)
     print(f"[psi0_jax.rl.sweep] {config.name}: {len(members)} members "
@@ -247,7 +249,7 @@ def run_sweep(config: SweepConfig) -> SweepResult:
     metrics = ppo.metrics_to_numpy(device_metrics)  # waits for the program
     wall_seconds = time.perf_counter() - start
 
-    summary = summarize(config, members, metrics, wall_seconds)
+    summary = summarize(config, members, metrics, wall_seconds, num_devices)
     np.savez_compressed(os.path.join(run_dir, "curves.npz"), **metrics)
     plot_sweep(summary, metrics, os.path.join(run_dir, "sweep.png"))
     best = summary["best_member"]
@@ -265,7 +267,7 @@ def format_table(summary: dict[str, Any]) -> str:
     """The grid points ranked by mean score, one line each."""
     lines = [f"{'rank':>4}  {'point':<40} {'mean':>10} {'std':>8}  seeds"]
     for rank, point in enumerate(summary["points"], 1):
-        label = ", ".join(f"{k}={v:g}" for k, v in point["point"].items()) or "base"
+        label = point_label(point["point"])
         mean = "n/a" if point["mean"] is None else f"{point['mean']:.3f}"
         std = "n/a" if point["std"] is None else f"{point['std']:.3f}"
         seeds = " ".join("nan" if s is None else f"{s:.2f}" for s in point["scores"])
