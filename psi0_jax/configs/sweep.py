@@ -19,7 +19,7 @@ from psi0_jax.configs.rl import RLConfig, get_rl_config
 # The sweepable axes, in the order the grid is enumerated (the first varies slowest). A test
 # pins them to PPOHParams' fields, so the two cannot drift apart.
 SWEEP_AXES = ("learning_rate", "clip_eps", "entropy_coef", "value_coef", "gamma", "gae_lambda",
-              "reward_scaling")
+              "reward_scaling", "desired_kl")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -36,6 +36,7 @@ class SweepConfig:
     gamma: tuple[float, ...] = ()  # discount per env step
     gae_lambda: tuple[float, ...] = ()  # GAE lambda
     reward_scaling: tuple[float, ...] = ()  # reward multiplier before GAE
+    desired_kl: tuple[float, ...] = ()  # KL per minibatch the adaptive_kl step size steers to
     devices: int = 1  # local devices the members are split over, dividing them evenly (0 = most)
     score_fraction: float = 0.1  # a member's score: mean episode return over this last share
     run_dir: str = ""  # sweep.json, curves.npz, sweep.png, best/; "" = runs/rl_sweep/<name>

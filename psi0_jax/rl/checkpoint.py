@@ -5,6 +5,9 @@ holds, for every saved update, three items:
 
 - `train_state`: the whole `ppo.TrainState` (params, optimiser moments, observation statistics,
   every world's env state and the run key), so a resumed run continues exactly where it stopped;
+  its traced hyperparameters' names are listed in the assets (`hparams_fields`), so that a
+  checkpoint from before a hyperparameter became traced still restores, taking the new one
+  from its config;
 - `params`: the deployment `PolicyParams` (actor weights + the actor input's mean/std);
 - `assets`: JSON with the resolved `RLConfig`, the env's name, observation shapes, action size
   and, for the G1, the controlled joints in action order with their default pose and the action
@@ -17,6 +20,7 @@ params into a jitted `policy_fn(obs) -> action`.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from collections.abc import Callable, Mapping
 from typing import Any
@@ -35,6 +39,12 @@ from psi0_jax.train.checkpoints import Checkpointer, CheckpointError, checkpoint
 ASSETS_FORMAT = "psi0_jax.system0.v1"  # bump when the assets' meaning changes
 
 Policy = Callable[[PolicyParams, Observation], Array]
+
+# `ppo.PPOHParams`' fields, in the saved tree; checkpoints whose assets do not list them hold
+# the first seven (desired_kl came later).
+HPARAMS_FIELDS = ("learning_rate", "clip_eps", "entropy_coef", "value_coef", "gamma",
+                  "gae_lambda", "reward_scaling", "desired_kl")
+_FIRST_HPARAMS_FIELDS = HPARAMS_FIELDS[:7]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -85,6 +95,7 @@ def make_assets(config: RLConfig, env: Env) -> dict[str, Any]:
         "obs_shapes": observation_shapes(env),
         "action_size": int(env.action_size),
         "actor_obs_key": config.ppo.actor_obs_key,
+        "hparams_fields": list(HPARAMS_FIELDS),
     }
     if config.env_name == "g1_locomotion":
         assets.update(_g1_assets(env))
@@ -179,14 +190,29 @@ def restore_train_state(ckpt: Checkpointer, abstract_state: Any, step: int | Non
     """The train state onto `abstract_state` (ShapeDtypeStructs with shardings). For a
     checkpoint saved without its worlds, `fresh_worlds()` must supply their env state.
     `assets` are that checkpoint's, where the caller has read them already."""
-    with_worlds = worlds_saved(ckpt.restore_assets(step) if assets is None else assets)
+    assets = ckpt.restore_assets(step) if assets is None else assets
+    with_worlds = worlds_saved(assets)
     if not with_worlds:
         if fresh_worlds is None:
             raise CheckpointError(f"{ckpt.directory}: the checkpoint holds the learner without "
                                   "its worlds; pass fresh_worlds to start new episodes")
         abstract_state = abstract_state.replace(env_state=None)
+    # A checkpoint from before some hyperparameter was traced: restore the ones it has, take
+    # the others from its config.
+    saved_fields = tuple(assets.get("hparams_fields", _FIRST_HPARAMS_FIELDS))
+    full_hparams = abstract_state.hparams
+    added = [f.name for f in dataclasses.fields(full_hparams) if f.name not in saved_fields]
+    if added:
+        abstract_state = abstract_state.replace(
+            hparams={name: getattr(full_hparams, name) for name in saved_fields})
     stored = ckpt.restore_train_state(_without_empty_arrays(abstract_state), step)
     state = _with_empty_arrays(stored, abstract_state)
+    if added:
+        defaults = type(full_hparams).from_config(config_from_assets(assets, ckpt.directory).ppo)
+        state = state.replace(hparams=type(full_hparams)(**state.hparams, **{
+            name: jax.device_put(getattr(defaults, name),
+                                 getattr(getattr(full_hparams, name), "sharding", None))
+            for name in added}))
     return state if with_worlds else state.replace(env_state=fresh_worlds())
 
 

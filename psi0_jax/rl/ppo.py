@@ -85,6 +85,7 @@ class PPOHParams:
     gamma: Float[Array, ""]
     gae_lambda: Float[Array, ""]
     reward_scaling: Float[Array, ""]
+    desired_kl: Float[Array, ""]  # read by the adaptive_kl schedule only
 
     @classmethod
     def from_config(cls, config: PPOConfig) -> PPOHParams:
@@ -481,7 +482,8 @@ class PPOProgram:
             if cfg.lr_schedule == "adaptive_kl":
                 # The KL of the params about to step, from this minibatch's forward pass
                 # (already averaged over devices, so every replica adapts alike).
-                opt_state = adapt_learning_rate(opt_state, metrics["policy/approx_kl"], cfg)
+                opt_state = adapt_learning_rate(opt_state, metrics["policy/approx_kl"],
+                                                hp.desired_kl, cfg)
             updates, opt_state = optimizer.update(grads, opt_state, params)
             params = optax.apply_updates(params, updates)
             metrics["optim/grad_norm"] = optax.tree.norm(grads)
@@ -551,15 +553,15 @@ class PPOProgram:
 
 
 def adapt_learning_rate(opt_state: optax.OptState, approx_kl: Float[Array, ""],
-                        config: PPOConfig) -> optax.OptState:
+                        desired_kl: Float[Array, ""], config: PPOConfig) -> optax.OptState:
     """One step of the KL-adaptive schedule: shrink the step size when the policy has moved too
     far from the behaviour policy, grow it when it barely moved, within the configured bounds.
     `opt_state` is an `optax.inject_hyperparams` state."""
     lr = opt_state.hyperparams["learning_rate"]
     factor = config.lr_adapt_factor
-    lr = jnp.where(approx_kl > 2.0 * config.desired_kl,
+    lr = jnp.where(approx_kl > 2.0 * desired_kl,
                    jnp.maximum(lr / factor, config.min_learning_rate),
-                   jnp.where(approx_kl < 0.5 * config.desired_kl,
+                   jnp.where(approx_kl < 0.5 * desired_kl,
                              jnp.minimum(lr * factor, config.max_learning_rate), lr))
     return opt_state._replace(hyperparams={**opt_state.hyperparams,
                                            "learning_rate": lr.astype(jnp.float32)})

@@ -217,18 +217,19 @@ def test_adaptive_learning_rate_rule_hand_computed():
                                unroll_length=4, num_minibatches=2))
     params = {"w": jnp.zeros(3)}
     opt_state = program.optimizer(ppo.PPOHParams.from_config(config)).init(params)
+    target = ppo.PPOHParams.from_config(config).desired_kl
 
     def lr_after(kl, state=opt_state):
-        return float(ppo.adapt_learning_rate(state, jnp.float32(kl), config)
+        return float(ppo.adapt_learning_rate(state, jnp.float32(kl), target, config)
                      .hyperparams["learning_rate"])
 
     assert lr_after(0.03) == pytest.approx(1e-3 / 1.5)  # KL above 2x the target: shrink
     assert lr_after(0.004) == pytest.approx(1.5e-3)  # below half the target: grow
     assert lr_after(0.01) == pytest.approx(1e-3)  # within the band: keep
     assert lr_after(0.019) == pytest.approx(1e-3) and lr_after(0.0051) == pytest.approx(1e-3)
-    low = ppo.adapt_learning_rate(opt_state, jnp.float32(1.0), config)
+    low = ppo.adapt_learning_rate(opt_state, jnp.float32(1.0), target, config)
     assert lr_after(1.0, low) == pytest.approx(5e-4)  # clamped at the floor
-    high = ppo.adapt_learning_rate(opt_state, jnp.float32(0.0), config)
+    high = ppo.adapt_learning_rate(opt_state, jnp.float32(0.0), target, config)
     assert lr_after(0.0, high) == pytest.approx(2e-3)  # and at the ceiling
     # The adapted step size is the one Adam applies.
     grads = {"w": jnp.ones(3)}
