@@ -285,6 +285,24 @@ def test_hparam_sweep_member_equals_standalone_run(small_run):
                                                      strict=True))
 
 
+def test_desired_kl_sweep_steers_each_members_step_size(small_run):
+    """The adaptive schedule reads its target KL from the traced hyperparameters: a member
+    aiming at a tiny KL shrinks its step size, one aiming at a huge KL grows it, and each is the
+    standalone run with that target."""
+    env, config, key, _, _ = small_run
+    config = dataclasses.replace(config, lr_schedule="adaptive_kl", learning_rate=1e-3,
+                                 min_learning_rate=1e-5, max_learning_rate=1e-1)
+    train = ppo.make_train(env, config)
+    targets = [1e-7, 10.0]
+    _, swept = jax.vmap(train)(jnp.stack([key, key]),
+                               ppo.sweep_hparams(config, desired_kl=targets))
+    lr = np.asarray(swept["optim/learning_rate"])
+    assert lr[0, -1] < 1e-3 < lr[1, -1], lr[:, -1]
+    _, alone = train(key, ppo.PPOHParams.from_config(dataclasses.replace(config,
+                                                                         desired_kl=targets[0])))
+    np.testing.assert_allclose(lr[0], np.asarray(alone["optim/learning_rate"]), rtol=1e-5)
+
+
 def test_update_step_chunks_match_train(small_run):
     env, config, key, state, metrics = small_run
     init = ppo.make_init(env, config)
