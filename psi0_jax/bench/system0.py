@@ -370,6 +370,13 @@ def bench_playground_ppo(target: EnvUnderTest, shape: PPOShape, repeats: int,
     epochs = skipped + repeats
     epoch_steps = shape.updates_per_call * shape.env_steps_per_update
     reports: list[tuple[float, dict]] = []
+
+    def report(step: int, metrics: dict) -> None:
+        # Printed as they come, so a run cut short by a time limit shows how far brax got.
+        reports.append((time.perf_counter(), dict(metrics)))
+        print(f"[bench] brax ppo: {step} env steps after {reports[-1][0] - start:.1f} s"
+              + (f", {float(metrics['training/sps']):.4g} env steps/s"
+                 if "training/sps" in metrics else ""), flush=True)
     network_factory = functools.partial(
         ppo_networks.make_ppo_networks, policy_hidden_layer_sizes=shape.hidden_sizes,
         value_hidden_layer_sizes=shape.hidden_sizes, activation=getattr(jax.nn, shape.activation),
@@ -382,7 +389,7 @@ def bench_playground_ppo(target: EnvUnderTest, shape: PPOShape, repeats: int,
         batch_size=shape.num_envs // shape.num_minibatches, num_minibatches=shape.num_minibatches,
         num_updates_per_batch=shape.update_epochs, normalize_observations=True,
         wrap_env_fn=wrap_env_fn, network_factory=network_factory, seed=seed,
-        progress_fn=lambda step, metrics: reports.append((time.perf_counter(), dict(metrics))))
+        progress_fn=report)
     total_s = time.perf_counter() - start
     rates = [float(m["training/sps"]) for _, m in reports if "training/sps" in m]
     if len(rates) != epochs:
