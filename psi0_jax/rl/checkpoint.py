@@ -34,17 +34,18 @@ from jaxtyping import Array
 from psi0_jax.configs.base import from_dict, to_dict
 from psi0_jax.configs.rl import RLConfig
 from psi0_jax.rl.networks import ActorCritic, Observation, PolicyParams, make_actor_critic
+from psi0_jax.rl.ppo import PPOHParams
 from psi0_jax.train.checkpoints import Checkpointer, CheckpointError, checkpoint_dir_of
 
 ASSETS_FORMAT = "psi0_jax.system0.v1"  # bump when the assets' meaning changes
 
 Policy = Callable[[PolicyParams, Observation], Array]
 
-# `ppo.PPOHParams`' fields, in the saved tree; checkpoints whose assets do not list them hold
-# the first seven (desired_kl came later).
-HPARAMS_FIELDS = ("learning_rate", "clip_eps", "entropy_coef", "value_coef", "gamma",
-                  "gae_lambda", "reward_scaling", "desired_kl")
-_FIRST_HPARAMS_FIELDS = HPARAMS_FIELDS[:7]
+# The traced hyperparameters in the saved tree. Checkpoints whose assets do not list them hold
+# the seven that came first (desired_kl came later).
+HPARAMS_FIELDS = tuple(f.name for f in dataclasses.fields(PPOHParams))
+_FIRST_HPARAMS_FIELDS = ("learning_rate", "clip_eps", "entropy_coef", "value_coef", "gamma",
+                         "gae_lambda", "reward_scaling")
 
 
 # ----------------------------------------------------------------------------------------------
