@@ -8,14 +8,19 @@ fresh key and takes its pipeline state, obs and every info key the env itself ow
 brax's `EpisodeWrapper` keeps (step count, episode metrics) stay as that wrapper left them.
 Resetting costs one kinematics pass per world per step (the env's reset runs no dynamics).
 
+`WorldModelWrapper` is the per-world model randomisation (brax's `randomization_fn(sys, rng)
+-> (sys_batch, in_axes)` contract) with the models carried in the worlds' state instead of
+closed over: see its docstring for why.
+
 brax's env, wrappers and `ppo.train` use this unchanged: pass `wrap_for_training` as
 `ppo.train(..., wrap_env_fn=wrap_for_training)`. Plain `brax.envs.wrappers.training.wrap`
-works too, with brax's reset semantics.
+works too, with brax's reset and randomisation semantics.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -27,6 +32,7 @@ State = brax_base.State
 
 _RESET_KEY = "autoreset_rng"
 PRE_RESET_OBS = "pre_reset_obs"  # the observation a step produced before any reset replaced it
+WORLD_MODEL = "world_model"  # info key: a world's randomised model fields (WorldModelWrapper)
 
 
 class FreshAutoResetWrapper(brax_base.Wrapper):
@@ -75,6 +81,92 @@ class FreshAutoResetWrapper(brax_base.Wrapper):
         )
 
 
+class WorldModelWrapper(brax_base.Wrapper):
+    """Vmaps a one-world env over worlds that each step with their own randomised model.
+
+    `randomization_fn(sys, rng=keys) -> (sys_batch, in_axes)` is brax's contract (in_axes: a
+    sys-shaped tree, 0 on the fields that vary per world, None elsewhere). brax's
+    `DomainRandomizationVmapWrapper` calls it once, when the env is wrapped, and closes over the
+    batch: the models become constants of every program built from that env, the same for
+    every seed and for every member of a `jax.vmap`-ed sweep. Here `reset` draws them from the
+    worlds' keys inside the traced program and each world carries its fields in
+    `info["world_model"]`, so the models follow the run's key (seeds and sweep members get their
+    own), shard with their worlds over devices and are saved with them in a checkpoint.
+
+    A world keeps its model for the whole run: an auto-reset (`FreshAutoResetWrapper`) keeps
+    wrapper-owned info keys, so only the episode starts afresh. Episodes start from states the
+    env's own model computes (a reset runs kinematics, not dynamics), so randomise what acts
+    in dynamics (masses, friction, gains), as `psi0_jax.envs.g1.randomize` does, not geometry.
+    """
+
+    def __init__(self, env: brax_base.Env, randomization_fn: Callable[..., tuple[Any, Any]]):
+        super().__init__(env)
+        self._randomize = randomization_fn
+        self._layout_cache: tuple[list[str | None], Any] | None = None
+
+    def _layout(self) -> tuple[list[str | None], Any]:
+        """in_axes cut at the sys tree's prefix: per subtree, its name ("body_mass") where it
+        varies per world and None where it is shared, and the treedef of that prefix."""
+        if self._layout_cache is None:
+            captured = {}
+
+            def probe(keys):  # traced abstractly: nothing is computed
+                batch, in_axes = self._randomize(self.env.unwrapped.sys, rng=keys)
+                captured["in_axes"] = in_axes
+                return batch
+
+            jax.eval_shape(probe, jnp.zeros((1, 2), jnp.uint32))
+            is_axis = lambda axis: axis is None  # noqa: E731
+            with_paths, treedef = jax.tree_util.tree_flatten_with_path(
+                captured["in_axes"], is_leaf=is_axis)
+            for path, axis in with_paths:
+                if axis not in (None, 0):
+                    raise ValueError(f"randomization_fn's in_axes must be 0 or None; "
+                                     f"{jax.tree_util.keystr(path)} is {axis!r}")
+            names = [None if axis is None else jax.tree_util.keystr(path, simple=True,
+                                                                    separator="/")
+                     for path, axis in with_paths]
+            self._layout_cache = (names, treedef)
+        return self._layout_cache
+
+    def draw_models(self, rng: Key[Array, " worlds"]) -> dict[str, Any]:
+        """The randomised fields of one model per key (worlds axis first), by field name."""
+        names, treedef = self._layout()
+        batch, _ = self._randomize(self.env.unwrapped.sys, rng=rng)
+        return {name: part for name, part in zip(names, treedef.flatten_up_to(batch),
+                                                 strict=True) if name is not None}
+
+    def _one_world_sys(self, fields: dict[str, Any]) -> Any:
+        """The env's model with one world's randomised fields in place."""
+        names, treedef = self._layout()
+        shared = treedef.flatten_up_to(self.env.unwrapped.sys)
+        return treedef.unflatten([part if name is None else fields[name]
+                                  for name, part in zip(names, shared, strict=True)])
+
+    def reset(self, rng: Key[Array, " worlds"]) -> State:
+        model_rng, episode_rng = _split_each(rng)
+        state = jax.vmap(self.env.reset)(episode_rng)
+        return state.replace(info={**state.info, WORLD_MODEL: self.draw_models(model_rng)})
+
+    def step(self, state: State, action: Float[Array, "worlds act"]) -> State:
+        fields = state.info[WORLD_MODEL]
+        inner = state.replace(info={k: v for k, v in state.info.items() if k != WORLD_MODEL})
+        unwrapped = self.env.unwrapped
+        shared_sys = unwrapped.sys
+
+        def one_world(world_fields, world_state, world_action):
+            # brax's way to give a traced model to an env that reads `self.sys`: swap it in
+            # while tracing, and put the shared one back whatever happens.
+            unwrapped.sys = self._one_world_sys(world_fields)
+            try:
+                return self.env.step(world_state, world_action)
+            finally:
+                unwrapped.sys = shared_sys
+
+        next_state = jax.vmap(one_world)(fields, inner, action)
+        return next_state.replace(info={**next_state.info, WORLD_MODEL: fields})
+
+
 def _split_each(keys: Array) -> tuple[Array, Array]:
     pairs = jax.vmap(jax.random.split)(keys)  # [B, 2, 2]
     return pairs[:, 0], pairs[:, 1]
@@ -86,11 +178,12 @@ def wrap_for_training(
     action_repeat: int = 1,
     randomization_fn: Callable | None = None,
 ) -> brax_base.Wrapper:
-    """brax's `training.wrap`, with `FreshAutoResetWrapper` in place of brax's auto-reset.
-    `reset` then takes one raw key per world, shape [B, 2]."""
+    """brax's `training.wrap`, with `FreshAutoResetWrapper` in place of brax's auto-reset and
+    `WorldModelWrapper` in place of brax's domain-randomisation vmap. `reset` then takes one raw
+    key per world, shape [B, 2]."""
     if randomization_fn is None:
         env = brax_training.VmapWrapper(env)
     else:
-        env = brax_training.DomainRandomizationVmapWrapper(env, randomization_fn)
+        env = WorldModelWrapper(env, randomization_fn)
     env = brax_training.EpisodeWrapper(env, episode_length, action_repeat)
     return FreshAutoResetWrapper(env)

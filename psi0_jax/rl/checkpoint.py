@@ -7,7 +7,9 @@ holds, for every saved update, three items:
   every world's env state and the run key), so a resumed run continues exactly where it stopped;
   its traced hyperparameters' names are listed in the assets (`hparams_fields`), so that a
   checkpoint from before a hyperparameter became traced still restores, taking the new one
-  from its config;
+  from its config; with domain randomisation each world's model rides in its env state
+  (`info["world_model"]`), and a checkpoint from before that restores its learner into new
+  episodes;
 - `params`: the deployment `PolicyParams` (actor weights + the actor input's mean/std);
 - `assets`: JSON with the resolved `RLConfig`, the env's name, observation shapes, action size
   and, for the G1, the controlled joints in action order with their default pose and the action
@@ -22,6 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import warnings
 from collections.abc import Callable, Mapping
 from typing import Any
 
@@ -33,6 +36,7 @@ from jaxtyping import Array
 
 from psi0_jax.configs.base import from_dict, to_dict
 from psi0_jax.configs.rl import RLConfig
+from psi0_jax.envs.wrappers import WORLD_MODEL
 from psi0_jax.rl.networks import ActorCritic, Observation, PolicyParams, make_actor_critic
 from psi0_jax.rl.ppo import PPOHParams
 from psi0_jax.train.checkpoints import Checkpointer, CheckpointError, checkpoint_dir_of
@@ -175,8 +179,14 @@ def save_checkpoint(ckpt: Checkpointer, update: int, train_state: Any, policy_pa
     (recorded as `assets["worlds_saved"]`), so the checkpoint holds the learner alone."""
     if not with_worlds:
         train_state = train_state.replace(env_state=None)
+    models = with_worlds and _carries_world_models(train_state.env_state)
     ckpt.save(update, _without_empty_arrays(train_state), policy_params,
-              {**assets, "worlds_saved": with_worlds})
+              {**assets, "worlds_saved": with_worlds, "world_models_in_state": models})
+
+
+def _carries_world_models(env_state: Any) -> bool:
+    """Whether the worlds carry their randomised models (`WorldModelWrapper`)."""
+    return WORLD_MODEL in getattr(env_state, "info", {})
 
 
 def worlds_saved(assets: Mapping[str, Any]) -> bool:
@@ -185,19 +195,47 @@ def worlds_saved(assets: Mapping[str, Any]) -> bool:
     return bool(assets.get("worlds_saved", True))
 
 
+def _target_for_saved_worlds(directory: str, abstract_state: Any, assets: Mapping[str, Any],
+                             fresh_worlds: Callable[[], Any] | None) -> tuple[Any, bool]:
+    """The restore target for what the checkpoint holds of the worlds, and whether its worlds
+    are this program's (False: the caller supplies `fresh_worlds()`)."""
+    with_worlds = worlds_saved(assets)
+    saved_models = bool(assets.get("world_models_in_state", False))  # absent: saved before
+    wanted_models = _carries_world_models(abstract_state.env_state)
+    if with_worlds and saved_models and not wanted_models:
+        raise CheckpointError(f"{directory}: the checkpoint's worlds carry randomised models "
+                              f"(info[{WORLD_MODEL!r}]) and this program's do not; resume with "
+                              "domain randomisation on, or from a checkpoint saved without its "
+                              "worlds")
+    if with_worlds and not (wanted_models and not saved_models):
+        return abstract_state, True
+    if fresh_worlds is None:
+        what = ("the checkpoint holds the learner without its worlds" if not with_worlds else
+                "the checkpoint's worlds were saved without their randomised models "
+                f"(info[{WORLD_MODEL!r}])")
+        raise CheckpointError(f"{directory}: {what}; pass fresh_worlds to start new episodes")
+    if not with_worlds:
+        return abstract_state.replace(env_state=None), False
+    # Saved without randomisation, or while the models were constants of the program: the
+    # worlds lack the models this program carries in them, so only the learner carries over.
+    warnings.warn(f"{directory}: the checkpoint's worlds carry no randomised models (saved "
+                  "without domain randomisation, or before the worlds carried them); restoring "
+                  "the learner into new episodes", stacklevel=3)
+    info = abstract_state.env_state.info
+    return abstract_state.replace(env_state=abstract_state.env_state.replace(
+        info={key: value for key, value in info.items() if key != WORLD_MODEL})), False
+
+
 def restore_train_state(ckpt: Checkpointer, abstract_state: Any, step: int | None = None,
                         fresh_worlds: Callable[[], Any] | None = None,
                         assets: Mapping[str, Any] | None = None) -> Any:
     """The train state onto `abstract_state` (ShapeDtypeStructs with shardings). For a
-    checkpoint saved without its worlds, `fresh_worlds()` must supply their env state.
-    `assets` are that checkpoint's, where the caller has read them already."""
+    checkpoint saved without its worlds, or whose worlds lack the randomised models this
+    program carries in them (saved before they did), `fresh_worlds()` must supply their env
+    state. `assets` are that checkpoint's, where the caller has read them already."""
     assets = ckpt.restore_assets(step) if assets is None else assets
-    with_worlds = worlds_saved(assets)
-    if not with_worlds:
-        if fresh_worlds is None:
-            raise CheckpointError(f"{ckpt.directory}: the checkpoint holds the learner without "
-                                  "its worlds; pass fresh_worlds to start new episodes")
-        abstract_state = abstract_state.replace(env_state=None)
+    abstract_state, worlds_restored = _target_for_saved_worlds(ckpt.directory, abstract_state,
+                                                               assets, fresh_worlds)
     # A checkpoint from before some hyperparameter was traced: restore the ones it has, take
     # the others from its config.
     saved_fields = tuple(assets.get("hparams_fields", _FIRST_HPARAMS_FIELDS))
@@ -214,7 +252,7 @@ def restore_train_state(ckpt: Checkpointer, abstract_state: Any, step: int | Non
             name: jax.device_put(getattr(defaults, name),
                                  getattr(getattr(full_hparams, name), "sharding", None))
             for name in added}))
-    return state if with_worlds else state.replace(env_state=fresh_worlds())
+    return state if worlds_restored else state.replace(env_state=fresh_worlds())
 
 
 # ----------------------------------------------------------------------------------------------

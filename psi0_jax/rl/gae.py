@@ -11,7 +11,7 @@ taken at step t.
   the task: the world would have gone on, so the TD target still bootstraps,
   r_t + gamma * V(s'_{t+1}), where s'_{t+1} is the state the limit cut off, *not* the auto-reset
   state that sits in the next row. `truncation_values[t]` carries V(s'_{t+1}); the PPO rollout
-  gets it by keeping the pre-reset observation (see `psi0_jax.rl.ppo.FreshAutoResetWrapper`).
+  gets it by keeping the pre-reset observation (see `psi0_jax.envs.wrappers.FreshAutoResetWrapper`).
   Without it, V(s_t) stands in for V(s'_{t+1}): a one-step-stale guess. (brax's PPO instead
   zeroes the advantage and TD error of truncated steps, which drops them from learning.)
 - A true termination (done and not truncated) bootstraps nothing.

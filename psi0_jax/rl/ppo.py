@@ -20,6 +20,10 @@ Choices worth knowing:
 - Auto-reset draws a *fresh* initial state (brax's `AutoResetWrapper` replays the first one it
   ever saw, so every episode of a world would start alike). This costs one reset per step for
   every world, selected with `where`; for MJX that is one `forward` next to `n_frames` steps.
+- Domain randomisation (`randomization_fn`, brax's contract) draws each world's model from its
+  key in `init` and carries it in the world's state (`WorldModelWrapper`), rather than baking
+  one model batch into the program as brax's wrapper does: seeds and members of a vmapped
+  sweep get worlds of their own, and the models shard with their worlds.
 - Observation statistics are updated with each rollout before the SGD epochs (brax's order);
   old values for GAE are recomputed under the new statistics so the critic's targets and inputs
   agree, while old log-probs stay those of the behaviour policy that actually acted.
@@ -44,7 +48,6 @@ With one device (the default) none of this is traced and the program is exactly 
 from __future__ import annotations
 
 import dataclasses
-import functools
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -54,14 +57,13 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 from brax.envs.base import Env, State
-from brax.envs.wrappers import training as brax_training
 from brax.training.acme import running_statistics
 from jax.sharding import Mesh, NamedSharding, PartitionSpec, SingleDeviceSharding
 from jaxtyping import Array, Float, Int
 
 from psi0_jax.configs.base import ConfigError
 from psi0_jax.configs.ppo import PPOConfig
-from psi0_jax.envs.wrappers import FreshAutoResetWrapper, wrap_for_training
+from psi0_jax.envs.wrappers import wrap_for_training
 from psi0_jax.rl.gae import compute_gae
 from psi0_jax.rl.networks import ActorCritic, ActorCriticParams, Observation, make_actor_critic
 
@@ -598,35 +600,6 @@ def _minibatch_shares(gathered: Batch, order: Int[Array, " TB"], config: PPOConf
     return jax.tree.map(lambda x: x[gathered_rows], gathered)
 
 
-class _ShardRandomizationWrapper(brax_training.DomainRandomizationVmapWrapper):
-    """brax's per-world model wrapper for one device's block of the worlds.
-
-    brax's wrapper vmaps over a model batch that holds every world. Inside `shard_map` a
-    device steps only its own worlds, so the batch is cut to this device's block (by
-    `axis_index`) whenever the wrapped reset or step reads it; world b keeps the model it has
-    on one device.
-    """
-
-    @property
-    def _sys_v(self) -> Any:
-        num_shards = jax.lax.axis_size(WORLD_AXIS)
-        index = jax.lax.axis_index(WORLD_AXIS)
-
-        def block(x: Array, axis: int) -> Array:
-            size = x.shape[axis] // num_shards
-            return jax.lax.dynamic_slice_in_dim(x, index * size, size, axis=axis)
-
-        # in_axes is model-shaped: an int on per-world fields, None on shared ones.
-        return jax.tree.map(
-            lambda axis, subtree: subtree if axis is None
-            else jax.tree.map(lambda x: block(x, axis), subtree),
-            self._in_axes, self._all_worlds_sys, is_leaf=lambda axis: axis is None)
-
-    @_sys_v.setter
-    def _sys_v(self, value: Any) -> None:  # brax's __init__ stores every world's model here
-        self._all_worlds_sys = value
-
-
 def resolve_num_devices(config: PPOConfig) -> int:
     """`config.num_devices` with 0 read as every local device, checked against the devices
     this process sees and against the config's world and minibatch counts."""
@@ -653,24 +626,17 @@ def make_program(
 ) -> PPOProgram:
     """Validate the config, wrap the env and build the networks (nothing is traced yet).
     `randomization_fn(sys, rng) -> (sys_batch, in_axes)` gives each world its own model
-    (domain randomisation, brax's convention); the batch of keys fixes the number of worlds.
+    (domain randomisation, brax's convention), drawn from the world's key when it is reset.
     With `config.num_devices` other than 1, the program splits the worlds over that many local
     devices (see the module docstring)."""
     config.validate()
     mesh = world_mesh(config)
     obs_spec = jax.eval_shape(env.reset, jax.random.PRNGKey(0)).obs
     networks = make_actor_critic(obs_spec, env.action_size, config)
-    if randomization_fn is not None:
-        world_keys = jax.random.split(jax.random.PRNGKey(config.seed), config.num_envs)
-        randomization_fn = functools.partial(randomization_fn, rng=world_keys)
-    if mesh is not None and randomization_fn is not None:
-        # `wrap_for_training`'s stack, with the model batch cut to each device's worlds.
-        batched = _ShardRandomizationWrapper(env, randomization_fn)
-        wrapped = FreshAutoResetWrapper(
-            brax_training.EpisodeWrapper(batched, config.episode_length, config.action_repeat))
-    else:
-        wrapped = wrap_for_training(env, config.episode_length, config.action_repeat,
-                                    randomization_fn)
+    # Per-world models ride in the worlds' state (`WorldModelWrapper`), drawn from the worlds'
+    # keys in `init`: they shard with the worlds and differ between seeds and sweep members.
+    wrapped = wrap_for_training(env, config.episode_length, config.action_repeat,
+                                randomization_fn)
     return PPOProgram(env=wrapped, networks=networks, config=config, obs_spec=obs_spec,
                       mesh=mesh)
 

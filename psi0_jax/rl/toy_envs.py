@@ -7,6 +7,10 @@ actor-critic the way System-0's pushes and contact forces will. Leaving the aren
 episode (a true termination, as opposed to the wrapper's time-limit truncation), so both kinds of
 episode end can appear. A step is a handful of flops, and PPO (`PPO_CONFIGS["point_mass"]`)
 solves it within about 40k env steps, under ten seconds on CPU including compilation.
+
+`WorldParameterPointMass` gives it a brax-style `sys` (its force scale), which
+`randomize_max_accel` randomises per world, so per-world model randomisation can be tested at
+the cost of a point mass.
 """
 
 from __future__ import annotations
@@ -114,3 +118,21 @@ class PointMassReach(Env):
         if not self.dict_obs:
             return state
         return {"state": state, "privileged_state": jnp.concatenate([state, p.wind])}
+
+
+class WorldParameterPointMass(PointMassReach):
+    """The point mass with a brax-style `sys` (`{"max_accel": ...}`) that its step reads, so a
+    domain-randomisation wrapper can give every world its own force scale."""
+
+    def __init__(self):
+        super().__init__()
+        self.sys = {"max_accel": jnp.asarray(self.max_accel)}
+
+    def step(self, state: State, action: Float[Array, "2"]) -> State:
+        return super().step(state, action * self.sys["max_accel"] / self.max_accel)
+
+
+def randomize_max_accel(sys: dict[str, Array], rng: Array) -> tuple[dict[str, Array], dict]:
+    """brax's `randomization_fn` contract: a force scale in [0.5, 1.5) per key in `rng`."""
+    scale = jax.vmap(lambda key: jax.random.uniform(key, (), minval=0.5, maxval=1.5))(rng)
+    return {"max_accel": sys["max_accel"] * scale}, {"max_accel": 0}

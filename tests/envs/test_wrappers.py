@@ -1,15 +1,22 @@
-"""The fresh auto-reset on a toy env (no physics, compiles in moments) and on the G1 by tracing."""
+"""The fresh auto-reset and the per-world models on toy envs (no physics, compiles in moments)
+and on the G1 by tracing."""
 
 from __future__ import annotations
+
+import functools
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from brax.envs import base as brax_base
+from brax.envs.wrappers import training as brax_training
 
 from psi0_jax.configs.envs import get_env_config
+from psi0_jax.envs.g1.randomize import RANDOMIZED_FIELDS, make_randomization_fn
 from psi0_jax.envs.locomotion import G1LocomotionEnv
-from psi0_jax.envs.wrappers import wrap_for_training
+from psi0_jax.envs.wrappers import WORLD_MODEL, WorldModelWrapper, wrap_for_training
+from psi0_jax.rl.toy_envs import WorldParameterPointMass, randomize_max_accel
 
 
 class _CounterEnv(brax_base.Env):
@@ -67,4 +74,76 @@ def test_g1_env_traces_through_the_training_wrapper():
     state = jax.eval_shape(wrapped.reset, keys)
     after = jax.eval_shape(wrapped.step, state, jax.ShapeDtypeStruct((2, 15), jnp.float32))
     assert after.obs["state"].shape == (2, env.actor_obs_size)
+    assert jax.tree.structure(after) == jax.tree.structure(state)
+
+
+def _rollout(wrapped, state, actions):
+    step = jax.jit(wrapped.step)
+    states = []
+    for action in actions:
+        state = step(state, action)
+        states.append(state)
+    return states
+
+
+def test_world_models_ride_in_the_state_and_step_like_brax_randomisation():
+    env = WorldParameterPointMass()
+    keys = jax.random.split(jax.random.PRNGKey(0), 4)
+    ours = WorldModelWrapper(env, randomize_max_accel)
+    state = jax.jit(ours.reset)(keys)
+    scale = np.asarray(state.info[WORLD_MODEL]["max_accel"])
+    assert scale.shape == (4,) and len(np.unique(scale)) == 4
+    # Drawn from each world's key: one half of its split for the model, one for the episode.
+    model_keys, episode_keys = np.moveaxis(np.asarray(jax.vmap(jax.random.split)(keys)), 1, 0)
+    np.testing.assert_allclose(scale, randomize_max_accel(env.sys, model_keys)[0]["max_accel"])
+
+    # The same models, closed over by brax's wrapper, step the same worlds.
+    theirs = brax_training.DomainRandomizationVmapWrapper(
+        env, functools.partial(randomize_max_accel, rng=model_keys))
+    nominal = brax_training.VmapWrapper(env)
+    actions = jax.random.uniform(jax.random.PRNGKey(1), (3, 4, 2), minval=-1.0, maxval=1.0)
+    ours_after = _rollout(ours, state, actions)
+    theirs_after = _rollout(theirs, jax.jit(theirs.reset)(episode_keys), actions)
+    nominal_after = _rollout(nominal, jax.jit(nominal.reset)(episode_keys), actions)
+    for a, b in zip(ours_after, theirs_after, strict=True):
+        np.testing.assert_allclose(a.obs["state"], b.obs["state"], rtol=1e-6, atol=1e-6)
+        np.testing.assert_allclose(a.reward, b.reward, rtol=1e-6, atol=1e-6)
+        np.testing.assert_array_equal(a.info[WORLD_MODEL]["max_accel"], scale)
+    # ... and the models act: the nominal model's worlds end elsewhere.
+    assert not np.allclose(ours_after[-1].pipeline_state.pos, nominal_after[-1].pipeline_state.pos)
+    # Tracing swapped each world's model in and put the env's own back.
+    assert not isinstance(env.sys["max_accel"], jax.core.Tracer)
+    assert float(env.sys["max_accel"]) == env.max_accel
+
+
+def test_a_world_keeps_its_model_through_auto_resets():
+    env = wrap_for_training(WorldParameterPointMass(), episode_length=3,
+                            randomization_fn=randomize_max_accel)
+    state = jax.jit(env.reset)(jax.random.split(jax.random.PRNGKey(2), 4))
+    scale = np.asarray(state.info[WORLD_MODEL]["max_accel"])
+    goals = np.asarray(state.pipeline_state.goal)
+    after = _rollout(env, state, jnp.zeros((4, 4, 2)))[-1]  # 4 steps: every world has reset
+    assert not np.allclose(np.asarray(after.pipeline_state.goal), goals)  # new episodes ...
+    np.testing.assert_array_equal(after.info[WORLD_MODEL]["max_accel"], scale)  # ... same model
+
+
+def test_in_axes_other_than_zero_are_refused():
+    def transposed(sys, rng):
+        return {"max_accel": sys["max_accel"] * jnp.ones((1, rng.shape[0]))}, {"max_accel": 1}
+
+    wrapped = WorldModelWrapper(WorldParameterPointMass(), transposed)
+    with pytest.raises(ValueError, match=r"in_axes must be 0 or None; \['max_accel'\] is 1"):
+        wrapped.reset(jax.random.split(jax.random.PRNGKey(0), 2))
+
+
+def test_g1_worlds_carry_their_randomised_fields():
+    env = G1LocomotionEnv(get_env_config("debug"))
+    wrapped = wrap_for_training(env, episode_length=10,
+                                randomization_fn=make_randomization_fn(env.config.randomization))
+    state = jax.eval_shape(wrapped.reset, jax.random.split(jax.random.PRNGKey(1), 2))
+    models = state.info[WORLD_MODEL]
+    assert sorted(models) == sorted(RANDOMIZED_FIELDS)
+    assert models["body_mass"].shape == (2, env.mj_model.nbody)
+    assert models["actuator_gainprm"].shape == (2,) + env.mj_model.actuator_gainprm.shape
+    after = jax.eval_shape(wrapped.step, state, jax.ShapeDtypeStruct((2, 15), jnp.float32))
     assert jax.tree.structure(after) == jax.tree.structure(state)

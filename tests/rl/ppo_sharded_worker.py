@@ -25,10 +25,14 @@ from jax.sharding import PartitionSpec  # noqa: E402
 from psi0_jax.configs.base import ConfigError  # noqa: E402
 from psi0_jax.configs.ppo import PPOConfig  # noqa: E402
 from psi0_jax.configs.rl import EvalConfig, RLConfig  # noqa: E402
+from psi0_jax.envs.wrappers import WORLD_MODEL  # noqa: E402
 from psi0_jax.rl import checkpoint as rl_checkpoint  # noqa: E402
 from psi0_jax.rl import ppo  # noqa: E402
 from psi0_jax.rl import train as rl_train  # noqa: E402
-from psi0_jax.rl.toy_envs import PointMassReach  # noqa: E402
+from psi0_jax.rl.toy_envs import (  # noqa: E402
+    WorldParameterPointMass,
+    randomize_max_accel,
+)
 from psi0_jax.train.checkpoints import Checkpointer  # noqa: E402
 from psi0_jax.train.metrics import read_metrics  # noqa: E402
 
@@ -39,22 +43,6 @@ SEED = 5
 CONFIG = PPOConfig(num_envs=16, unroll_length=8, episode_length=6, num_updates=4,
                    update_epochs=2, num_minibatches=2, learning_rate=3e-3, lr_schedule="adaptive_kl",
                    value_clip_eps=0.2, actor_hidden_sizes=(16,), critic_hidden_sizes=(16,))
-
-
-class WorldParameterPointMass(PointMassReach):
-    """The point mass with a brax-style `sys`: a per-world force scale via domain randomisation."""
-
-    def __init__(self):
-        super().__init__()
-        self.sys = {"max_accel": jnp.asarray(self.max_accel)}
-
-    def step(self, state, action):
-        return super().step(state, action * self.sys["max_accel"] / self.max_accel)
-
-
-def randomize_accel(sys, rng):
-    scale = jax.vmap(lambda key: jax.random.uniform(key, (), minval=0.5, maxval=1.5))(rng)
-    return {"max_accel": sys["max_accel"] * scale}, {"max_accel": 0}
 
 
 def flat_tree(prefix, tree):
@@ -152,19 +140,15 @@ def main():
                           (state.params, state.opt_state, state.obs_stats, state.key))]}
 
     # 4. Per-world models (domain randomisation, as the G1 trains): the wrapped env stepped on
-    # 1 and on 8 devices, and what each device's wrapper hands its worlds.
+    # 1 and on 8 devices; the models ride in the worlds' state, so they shard with them.
     for devices in (1, 8):
         program = ppo.make_program(WorldParameterPointMass(),
                                    dataclasses.replace(CONFIG, num_devices=devices),
-                                   randomize_accel)
+                                   randomize_max_accel)
         env_state, rewards = env_rollout(program)
         arrays |= flat_tree(f"randomized{devices}/env_state", env_state)
         arrays[f"randomized{devices}/rewards"] = np.asarray(rewards)
-    wrapper = program.env.env.env  # FreshAutoReset -> Episode -> per-world models
-    device_blocks = jax.shard_map(lambda: wrapper._sys_v["max_accel"], mesh=program.mesh,
-                                  in_specs=(), out_specs=PartitionSpec(ppo.WORLD_AXIS))()
-    arrays["randomized/device_blocks"] = np.asarray(device_blocks)
-    arrays["randomized/all_worlds"] = np.asarray(wrapper._all_worlds_sys["max_accel"])
+        facts[f"randomized{devices}"] = layout(env_state.info[WORLD_MODEL]["max_accel"])
 
     # 5. Device counts that cannot work are refused before anything is traced.
     facts["errors"] = {

@@ -14,9 +14,10 @@ import pytest
 
 from psi0_jax.configs.base import ConfigError
 from psi0_jax.configs.ppo import PPO_CONFIGS, PPOConfig
+from psi0_jax.envs.wrappers import WORLD_MODEL
 from psi0_jax.rl import ppo
 from psi0_jax.rl.networks import make_actor_critic
-from psi0_jax.rl.toy_envs import PointMassReach
+from psi0_jax.rl.toy_envs import PointMassReach, WorldParameterPointMass, randomize_max_accel
 
 LEARN_UPDATES = 120  # ~96k env steps: well past the point where the toy task is solved
 
@@ -208,6 +209,19 @@ def test_vmap_over_two_seeds_both_learn(toy_setup):
     # Two genuinely different runs, not one run twice.
     first_layer = jax.tree.leaves(state.params.actor)[0]
     assert not np.allclose(first_layer[0], first_layer[1])
+
+
+def test_each_seed_trains_on_worlds_of_its_own():
+    """Per-world models are drawn from the run's key inside the program, so seeds (and members
+    of a vmapped sweep) get their own, and one key always the same."""
+    config = dataclasses.replace(PPO_CONFIGS.get("point_mass"), num_envs=8)
+    program = ppo.make_program(WorldParameterPointMass(), config, randomize_max_accel)
+    keys = jax.random.split(jax.random.PRNGKey(3), 2)
+    models = jax.jit(jax.vmap(program.init))(keys).env_state.info[WORLD_MODEL]["max_accel"]
+    assert models.shape == (2, 8)
+    assert not np.any(np.isclose(models[0], models[1]))
+    alone = jax.jit(program.init)(keys[1]).env_state.info[WORLD_MODEL]["max_accel"]
+    np.testing.assert_array_equal(alone, models[1])
 
 
 def test_adaptive_learning_rate_rule_hand_computed():

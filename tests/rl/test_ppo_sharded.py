@@ -90,12 +90,13 @@ def test_worlds_are_split_and_the_learner_replicated(sharded):
 
 
 def test_per_world_models_follow_their_worlds_onto_devices(sharded):
-    _, arrays = sharded
     # The env state after 10 steps (resets included) and every step's rewards.
+    facts, arrays = sharded
     _assert_close(arrays, "randomized8/", "randomized1/")
-    all_worlds = arrays["randomized/all_worlds"]
-    assert len(np.unique(all_worlds)) == all_worlds.size == 16  # the models do differ
-    np.testing.assert_array_equal(arrays["randomized/device_blocks"], all_worlds)
+    models = arrays["randomized1/env_state/.info['world_model']['max_accel']"]
+    assert len(np.unique(models)) == models.size == 16  # the models do differ
+    # Each device holds its own worlds' models: 2 rows of 16 on each of 8 devices.
+    assert facts["randomized8"]["shard_rows"] == [2] * 8 and not facts["randomized8"]["replicated"]
     # Episodes of 6 steps: within the 10 steps every world went through a fresh reset.
     assert np.all(arrays["randomized1/env_state/.info['steps']"] < 10)
 

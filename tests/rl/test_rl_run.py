@@ -17,12 +17,13 @@ from psi0_jax.cli import config_from_cli
 from psi0_jax.configs.base import ConfigError, from_dict, to_dict
 from psi0_jax.configs.ppo import PPO_CONFIGS
 from psi0_jax.configs.rl import RL_CONFIGS, EvalConfig, RLConfig, get_rl_config
+from psi0_jax.envs.wrappers import WORLD_MODEL
 from psi0_jax.eval.system0 import evaluate_run
 from psi0_jax.rl import checkpoint as rl_checkpoint
 from psi0_jax.rl import export as rl_export
 from psi0_jax.rl import ppo
 from psi0_jax.rl import train as rl_train
-from psi0_jax.rl.toy_envs import PointMassReach
+from psi0_jax.rl.toy_envs import PointMassReach, WorldParameterPointMass, randomize_max_accel
 from psi0_jax.train.checkpoints import Checkpointer
 from psi0_jax.train.metrics import read_metrics
 
@@ -278,6 +279,48 @@ def test_learner_only_checkpoint_resumes_into_fresh_episodes(full_run, tmp_path)
     assert np.isfinite(resumed[4]["loss/total"])
     # New episodes, so updates 3-4 saw other transitions than the uninterrupted run's.
     assert resumed[4]["loss/total"] != pytest.approx(uninterrupted[4]["loss/total"], rel=1e-4)
+
+
+def test_worlds_saved_without_their_models_restore_the_learner_into_new_episodes(tmp_path):
+    """Checkpoints whose worlds carry no randomised models (saved while the models were
+    program constants, or without randomisation) cannot fill this program's worlds: the
+    learner is restored and the episodes start afresh; the opposite mismatch is refused."""
+    config = dataclasses.replace(PPO_CONFIGS.get("point_mass"), num_envs=8)
+    randomized = ppo.make_program(WorldParameterPointMass(), config, randomize_max_accel)
+    plain = ppo.make_program(WorldParameterPointMass(), config)
+    key = jax.random.PRNGKey(0)
+    abstract = rl_train._abstract_on_device(jax.eval_shape(randomized.init, key))
+    state = jax.jit(randomized.init)(key)
+    state = state.replace(params=jax.tree.map(lambda x: x + 1.0, state.params))  # recognisable
+    info = state.env_state.info
+    old_worlds = state.env_state.replace(info={k: v for k, v in info.items() if k != WORLD_MODEL})
+    assets = rl_checkpoint.make_assets(small_config(str(tmp_path)), PointMassReach())
+    ckpt = Checkpointer(str(tmp_path / "old"))
+    rl_checkpoint.save_checkpoint(ckpt, 1, state.replace(env_state=old_worlds),
+                                  randomized.policy_params(state), assets)
+    assert ckpt.restore_assets()["world_models_in_state"] is False
+    with pytest.raises(rl_checkpoint.CheckpointError, match="without their randomised models"):
+        rl_checkpoint.restore_train_state(ckpt, abstract)
+    fresh = jax.jit(randomized.init)(jax.random.PRNGKey(1)).env_state
+    with pytest.warns(UserWarning, match="restoring the learner into new episodes"):
+        restored = rl_checkpoint.restore_train_state(ckpt, abstract, fresh_worlds=lambda: fresh)
+    ckpt.close()
+    for a, b in zip(jax.tree.leaves(restored.params), jax.tree.leaves(state.params), strict=True):
+        np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(restored.env_state.info[WORLD_MODEL]["max_accel"],
+                                  fresh.info[WORLD_MODEL]["max_accel"])
+
+    # A checkpoint whose worlds carry models restores them exactly ...
+    ckpt = Checkpointer(str(tmp_path / "new"))
+    rl_checkpoint.save_checkpoint(ckpt, 1, state, randomized.policy_params(state), assets)
+    exact = rl_checkpoint.restore_train_state(ckpt, abstract)
+    np.testing.assert_array_equal(exact.env_state.info[WORLD_MODEL]["max_accel"],
+                                  info[WORLD_MODEL]["max_accel"])
+    # ... and is refused by a program without randomisation, which has nowhere to put them.
+    plain_abstract = rl_train._abstract_on_device(jax.eval_shape(plain.init, key))
+    with pytest.raises(rl_checkpoint.CheckpointError, match="carry randomised models"):
+        rl_checkpoint.restore_train_state(ckpt, plain_abstract)
+    ckpt.close()
 
 
 def test_occupied_run_dir_is_refused_without_overwrite(full_run):
