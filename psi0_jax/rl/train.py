@@ -37,6 +37,7 @@ from psi0_jax import distributed
 from psi0_jax.cli import config_from_cli, use_compilation_cache
 from psi0_jax.configs.base import ConfigError
 from psi0_jax.configs.rl import RL_CONFIGS, RLConfig
+from psi0_jax.envs.wrappers import WORLD_MODEL
 from psi0_jax.rl import checkpoint as rl_checkpoint
 from psi0_jax.rl import ppo
 from psi0_jax.train.checkpoints import Checkpointer, CheckpointError
@@ -162,6 +163,18 @@ def _abstract_on_device(tree: Any, shardings: Any = None) -> Any:
                         tree, shardings)
 
 
+def resume_worlds(init: Callable[[jax.Array], ppo.TrainState], init_key: jax.Array,
+                  update: int) -> Any:
+    """The worlds a run resumes into when its checkpoint holds the learner alone: new episodes,
+    drawn from a key of their own, in the run's own randomised worlds (the models its first
+    `init` drew), so a resumed run trains on the models an uninterrupted one would."""
+    worlds = init(jax.random.fold_in(init_key, update)).env_state
+    if WORLD_MODEL not in worlds.info:
+        return worlds
+    models = init(init_key).env_state.info[WORLD_MODEL]
+    return worlds.replace(info={**worlds.info, WORLD_MODEL: models})
+
+
 def _last_wall_seconds(metrics_path: str) -> float:
     if not os.path.exists(metrics_path):
         return 0.0
@@ -195,8 +208,7 @@ def train(config: RLConfig, env: Env | None = None) -> RLRunResult:
         # split over the mesh, or one device) whatever the device count of the saving run.
         abstract = jax.eval_shape(init, init_key)
         abstract = _abstract_on_device(abstract, program.state_shardings(abstract))
-        # A learner-only checkpoint resumes into new episodes, drawn from a key of their own.
-        fresh_worlds = lambda: init(jax.random.fold_in(init_key, saved["update"])).env_state
+        fresh_worlds = lambda: resume_worlds(init, init_key, saved["update"])
         state: ppo.TrainState = rl_checkpoint.restore_train_state(
             ckpt, abstract, fresh_worlds=fresh_worlds, assets=saved)
         # This run's config, not the checkpoint's, sets the traced hyperparameters: a resume

@@ -323,6 +323,22 @@ def test_worlds_saved_without_their_models_restore_the_learner_into_new_episodes
     ckpt.close()
 
 
+def test_a_learner_only_resume_keeps_the_runs_randomised_worlds():
+    config = dataclasses.replace(PPO_CONFIGS.get("point_mass"), num_envs=8)
+    init = jax.jit(ppo.make_program(WorldParameterPointMass(), config, randomize_max_accel).init)
+    key = jax.random.PRNGKey(4)
+    first = init(key).env_state
+    resumed = rl_train.resume_worlds(init, key, 6)
+    np.testing.assert_array_equal(resumed.info[WORLD_MODEL]["max_accel"],
+                                  first.info[WORLD_MODEL]["max_accel"])
+    assert not np.allclose(resumed.pipeline_state.goal, first.pipeline_state.goal)  # new episodes
+    # Without randomisation the worlds are just the new episodes.
+    init_plain = jax.jit(ppo.make_program(PointMassReach(), config).init)
+    plain = rl_train.resume_worlds(init_plain, key, 6)
+    np.testing.assert_array_equal(plain.pipeline_state.goal,
+                                  init_plain(jax.random.fold_in(key, 6)).env_state.pipeline_state.goal)
+
+
 def test_occupied_run_dir_is_refused_without_overwrite(full_run):
     config, result = full_run
     metrics_path = os.path.join(result.run_dir, "metrics.jsonl")
