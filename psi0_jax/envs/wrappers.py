@@ -116,9 +116,8 @@ class WorldModelWrapper(brax_base.Wrapper):
                 return batch
 
             jax.eval_shape(probe, jnp.zeros((1, 2), jnp.uint32))
-            is_axis = lambda axis: axis is None  # noqa: E731
             with_paths, treedef = jax.tree_util.tree_flatten_with_path(
-                captured["in_axes"], is_leaf=is_axis)
+                captured["in_axes"], is_leaf=lambda axis: axis is None)
             for path, axis in with_paths:
                 if axis not in (None, 0):
                     raise ValueError(f"randomization_fn's in_axes must be 0 or None; "
@@ -165,6 +164,11 @@ class WorldModelWrapper(brax_base.Wrapper):
 
         next_state = jax.vmap(one_world)(fields, inner, action)
         return next_state.replace(info={**next_state.info, WORLD_MODEL: fields})
+
+
+def carries_world_models(env_state: State) -> bool:
+    """Whether these worlds carry their randomised models (`WorldModelWrapper`)."""
+    return WORLD_MODEL in getattr(env_state, "info", {})
 
 
 def _split_each(keys: Array) -> tuple[Array, Array]:

@@ -36,7 +36,7 @@ from jaxtyping import Array
 
 from psi0_jax.configs.base import from_dict, to_dict
 from psi0_jax.configs.rl import RLConfig
-from psi0_jax.envs.wrappers import WORLD_MODEL
+from psi0_jax.envs.wrappers import WORLD_MODEL, carries_world_models
 from psi0_jax.rl.networks import ActorCritic, Observation, PolicyParams, make_actor_critic
 from psi0_jax.rl.ppo import PPOHParams
 from psi0_jax.train.checkpoints import Checkpointer, CheckpointError, checkpoint_dir_of
@@ -179,14 +179,9 @@ def save_checkpoint(ckpt: Checkpointer, update: int, train_state: Any, policy_pa
     (recorded as `assets["worlds_saved"]`), so the checkpoint holds the learner alone."""
     if not with_worlds:
         train_state = train_state.replace(env_state=None)
-    models = with_worlds and _carries_world_models(train_state.env_state)
+    models = with_worlds and carries_world_models(train_state.env_state)
     ckpt.save(update, _without_empty_arrays(train_state), policy_params,
               {**assets, "worlds_saved": with_worlds, "world_models_in_state": models})
-
-
-def _carries_world_models(env_state: Any) -> bool:
-    """Whether the worlds carry their randomised models (`WorldModelWrapper`)."""
-    return WORLD_MODEL in getattr(env_state, "info", {})
 
 
 def worlds_saved(assets: Mapping[str, Any]) -> bool:
@@ -201,13 +196,14 @@ def _target_for_saved_worlds(directory: str, abstract_state: Any, assets: Mappin
     are this program's (False: the caller supplies `fresh_worlds()`)."""
     with_worlds = worlds_saved(assets)
     saved_models = bool(assets.get("world_models_in_state", False))  # absent: saved before
-    wanted_models = _carries_world_models(abstract_state.env_state)
+    wanted_models = carries_world_models(abstract_state.env_state)
     if with_worlds and saved_models and not wanted_models:
         raise CheckpointError(f"{directory}: the checkpoint's worlds carry randomised models "
                               f"(info[{WORLD_MODEL!r}]) and this program's do not; resume with "
                               "domain randomisation on, or from a checkpoint saved without its "
                               "worlds")
-    if with_worlds and not (wanted_models and not saved_models):
+    models_missing = wanted_models and not saved_models
+    if with_worlds and not models_missing:
         return abstract_state, True
     if fresh_worlds is None:
         what = ("the checkpoint holds the learner without its worlds" if not with_worlds else

@@ -37,7 +37,7 @@ from psi0_jax import distributed
 from psi0_jax.cli import config_from_cli, use_compilation_cache
 from psi0_jax.configs.base import ConfigError
 from psi0_jax.configs.rl import RL_CONFIGS, RLConfig
-from psi0_jax.envs.wrappers import WORLD_MODEL
+from psi0_jax.envs.wrappers import WORLD_MODEL, carries_world_models
 from psi0_jax.rl import checkpoint as rl_checkpoint
 from psi0_jax.rl import ppo
 from psi0_jax.train.checkpoints import Checkpointer, CheckpointError
@@ -169,7 +169,7 @@ def resume_worlds(init: Callable[[jax.Array], ppo.TrainState], init_key: jax.Arr
     drawn from a key of their own, in the run's own randomised worlds (the models its first
     `init` drew), so a resumed run trains on the models an uninterrupted one would."""
     worlds = init(jax.random.fold_in(init_key, update)).env_state
-    if WORLD_MODEL not in worlds.info:
+    if not carries_world_models(worlds):
         return worlds
     models = init(init_key).env_state.info[WORLD_MODEL]
     return worlds.replace(info={**worlds.info, WORLD_MODEL: models})
