@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from jaxtyping import Array, Float, Key
+from jaxtyping import Array, Bool, Float, Key
 from mujoco import mjx
 
 from psi0_jax.configs.envs import G1LocomotionConfig
@@ -283,6 +283,16 @@ class G1LocomotionEnv(MjxEnv):
         return State(pipeline_state=data, obs=obs, reward=jnp.zeros(()), done=jnp.zeros(()),
                      metrics=metrics, info=info)
 
+    def push_due(self, info: dict[str, Array]) -> Bool[Array, ""]:
+        """Whether the next `step` from a state with this `info` kicks the pelvis."""
+        return (info["push_countdown"] <= 0) & (self.config.randomization.push_velocity > 0)
+
+    def is_moving_command(self, command: Float[Array, "8"]) -> Bool[Array, ""]:
+        """Whether a command asks to move (the gait rewards apply) rather than stand."""
+        velocity = command[COMMANDS.slice("base_velocity")]
+        threshold = self.config.commands.moving_threshold
+        return (jnp.linalg.norm(velocity[:2]) > threshold) | (jnp.abs(velocity[2]) > threshold)
+
     # ---------------------------------------------------------------- step
     def step(self, state: State, action: Float[Array, "15"]) -> State:
         cfg = self.config
@@ -299,7 +309,7 @@ class G1LocomotionEnv(MjxEnv):
         ctrl = self._ctrl(lower_target, self._upper_body_target(info["upper_body"], time))
 
         data = state.pipeline_state
-        push_now = (info["push_countdown"] <= 0) & (cfg.randomization.push_velocity > 0)
+        push_now = self.push_due(info)
         kick = jax.random.uniform(k_push, (2,), minval=-1.0, maxval=1.0)
         kick = kick * cfg.randomization.push_velocity * push_now
         data = data.replace(qvel=data.qvel.at[self._addr.root_qvel:self._addr.root_qvel + 2].add(kick))
@@ -328,8 +338,7 @@ class G1LocomotionEnv(MjxEnv):
         foot_speed = jnp.linalg.norm(self._foot_velocity(data)[:, :2], axis=-1)
         command = info["command"]
         velocity_command = command[COMMANDS.slice("base_velocity")]
-        moving = (jnp.linalg.norm(velocity_command[:2]) > cfg.commands.moving_threshold) | (
-            jnp.abs(velocity_command[2]) > cfg.commands.moving_threshold)
+        moving = self.is_moving_command(command)
         tilt = jnp.arccos(jnp.clip(-gravity[2], -1.0, 1.0))
         fell = (height < cfg.fall_height) | (tilt > cfg.fall_tilt)
         rc = cfg.rewards

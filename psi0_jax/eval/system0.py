@@ -21,7 +21,12 @@ at the first `done` or at the time limit). The returned dict (and `eval.json`) h
   it, in the frames the env rewards (velocities in the pelvis heading frame, torso angles
   relative to it). The target-yaw error only counts heading-mode steps (elsewhere the target
   follows the robot); `tracking/heading_mode_fraction` says how many there were. NaN (null in
-  JSON) where no step qualified.
+  JSON) where no step qualified;
+- G1 locomotion only, where the falls happen, each against how common that moment is among
+  alive steps: `fall/count`, `fall/step_median`, `fall/within_1s_of_push_fraction` (falls whose
+  last push came at most 1 s before) against `steps/within_1s_of_push_fraction`, and
+  `fall/while_standing_fraction` (falls under a standing command) against
+  `steps/standing_fraction`. A fall fraction well above its step fraction names the cause.
 """
 
 from __future__ import annotations
@@ -59,6 +64,7 @@ _COMMAND_FIELD_DIMS = {
     "target_yaw": ("target_yaw",),
 }
 _ANGLE_DIMS = ("torso_roll", "torso_pitch", "torso_yaw", "target_yaw")
+PUSH_WINDOW_S = 1.0  # a fall this soon after a push counts as one after a push
 
 
 def _command_dims() -> tuple[str, ...]:
@@ -186,7 +192,7 @@ def make_rollout(env: Env, apply_fn: Callable[[Any, Any], Array], episode_length
         state = reset(reset_keys)
 
         def body(carry, _):
-            state, alive = carry
+            state, alive, since_push = carry
             next_state = step(state, apply_fn(params, state.obs))
             record = {
                 "alive": alive,  # before this step: it counts toward the episode
@@ -199,12 +205,18 @@ def make_rollout(env: Env, apply_fn: Callable[[Any, Any], Array], episode_length
                 record["command_error"] = jax.vmap(tracker.error)(
                     state.info["command"], next_state.pipeline_state)
                 record["heading_mode"] = state.info["heading_mode"]
+                record["moving"] = jax.vmap(env.is_moving_command)(state.info["command"])
+                # Seconds from the latest push (made at the start of a step) to this step's end.
+                since_push = jnp.where(jax.vmap(env.push_due)(state.info), 0.0,
+                                       since_push) + env.dt
+                record["since_push"] = since_push
             if to_qpos is not None:
                 record["qpos"] = to_qpos(jax.tree.map(lambda x: x[0], next_state.pipeline_state))
-            return (next_state, alive & (next_state.done == 0)), record
+            return (next_state, alive & (next_state.done == 0), since_push), record
 
         alive = jnp.ones(reset_keys.shape[0], dtype=bool)
-        _, records = jax.lax.scan(body, (state, alive), None, length=episode_length)
+        since_push = jnp.full(reset_keys.shape[0], jnp.inf)
+        _, records = jax.lax.scan(body, (state, alive, since_push), None, length=episode_length)
         if to_qpos is not None:
             first = to_qpos(jax.tree.map(lambda x: x[0], state.pipeline_state))
             records["qpos"] = jnp.concatenate([first[None], records["qpos"]])
@@ -263,7 +275,29 @@ def summarize_episodes(records: dict[str, Any], episode_length: int, seed: int
             results[f"tracking_rmse/{dim}"] = math.sqrt(mean_square) if mean_square >= 0 \
                 else math.nan
         results["tracking/heading_mode_fraction"] = _masked_mean(heading, alive)
+    if "since_push" in records:
+        results.update(_where_falls_happen(records, alive, ended, terminated & ~nonfinite))
     return results
+
+
+def _where_falls_happen(records: dict[str, Any], alive: np.ndarray, ended: np.ndarray,
+                        fell: np.ndarray) -> dict[str, float]:
+    """The `fall/` and `steps/` keys of the module docstring: each fall's moment (its push
+    history and command) against the share of alive steps with the same property."""
+    fall_step = np.argmax(ended, axis=0)[fell]  # first ending step of each fallen episode
+    fallen = np.flatnonzero(fell)
+    after_push = records["since_push"] <= PUSH_WINDOW_S  # [T, N]
+    standing = records["moving"] == 0
+    count = len(fallen)
+    share = lambda flags: float(flags[fall_step, fallen].mean()) if count else math.nan
+    return {
+        "fall/count": count,
+        "fall/step_median": float(np.median(fall_step)) if count else math.nan,
+        "fall/within_1s_of_push_fraction": share(after_push),
+        "fall/while_standing_fraction": share(standing),
+        "steps/within_1s_of_push_fraction": _masked_mean(after_push, alive),
+        "steps/standing_fraction": _masked_mean(standing, alive),
+    }
 
 
 def evaluate(env: Env, policy_fn: PolicyFn, num_episodes: int, seed: int,
@@ -339,6 +373,12 @@ def evaluate_run(run_dir: str, env: Env | None = None, step: int | None = None,
     print(f"[psi0_jax.eval] update {assets['checkpoint_step']}: return "
           f"{results['episode/return_mean']:.3f}, fall rate {results['episode/fall_rate']:.2f}, "
           f"length {results['episode/length_mean']:.1f} -> {eval_path}", flush=True)
+    if results.get("fall/count"):
+        print(f"[psi0_jax.eval] {results['fall/count']} falls: "
+              f"{results['fall/within_1s_of_push_fraction']:.0%} within 1 s of a push "
+              f"({results['steps/within_1s_of_push_fraction']:.0%} of steps), "
+              f"{results['fall/while_standing_fraction']:.0%} while standing "
+              f"({results['steps/standing_fraction']:.0%} of steps)", flush=True)
     video_path = None
     if view is not None:
         path = os.path.join(run_dir, "rollout_nominal.mp4" if nominal else "rollout.mp4")

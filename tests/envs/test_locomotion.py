@@ -6,6 +6,7 @@ reset and step once (2 worlds) and every test reuses them.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import jax
@@ -153,12 +154,25 @@ def test_commands_stay_in_range(env):
     assert np.all((height >= cfg.base_height[0]) & (height <= cfg.base_height[1]))
     standing = np.all(velocity == 0.0, axis=1)
     assert 0 < standing.mean() < 0.5  # standing_probability = 0.15
+    # The gait rewards and the evaluation's fall breakdown tell standing from moving alike.
+    moving = np.asarray(jax.vmap(env.is_moving_command)(commands))
+    assert np.all(~moving[standing])
+    fast = np.any(np.abs(velocity) > cfg.moving_threshold, axis=1)
+    assert fast.mean() > 0.5 and np.all(moving[fast])
     assert np.all(np.asarray(heading)[standing] == 0.0)
     # Heading mode steers the yaw rate toward the target, clipped to the yaw-rate range.
     command = jnp.zeros(8).at[COMMANDS.slice("target_yaw")].set(1.0)
     steered = env._follow_heading(command, jnp.array(1.0), jnp.array(0.0))
     rate = float(steered[COMMANDS.slice("base_velocity")][2])
     assert rate == pytest.approx(min(cfg.heading_gain * 1.0, cfg.yaw_rate[1]))
+
+
+def test_a_push_is_due_when_its_countdown_runs_out(env):
+    assert bool(env.push_due({"push_countdown": jnp.array(0)}))
+    assert not bool(env.push_due({"push_countdown": jnp.array(3)}))
+    quiet = G1LocomotionEnv(dataclasses.replace(env.config, randomization=dataclasses.replace(
+        env.config.randomization, push_velocity=0.0)))
+    assert not bool(quiet.push_due({"push_countdown": jnp.array(0)}))
 
 
 def test_upper_body_reference_moves_within_joint_ranges(env):

@@ -97,6 +97,35 @@ def test_tracking_errors_hand_computed():
         assert f"tracking_error/{dim}" in results and f"tracking_rmse/{dim}" in results
 
 
+def test_where_falls_happen_hand_computed():
+    # Three worlds, four steps: world 0 falls at step 1, 0.5 s after a push, while moving;
+    # world 1 falls at step 2 under a standing command, long after its last push; world 2
+    # lives throughout, standing for its last two steps.
+    alive = np.array([[1, 1, 1], [1, 1, 1], [0, 1, 1], [0, 0, 1]], dtype=bool)
+    done = np.zeros((4, 3))
+    done[1, 0] = done[2, 1] = 1.0
+    inf = np.inf
+    records = {
+        "alive": alive, "reward": np.zeros((4, 3)), "done": done, "metrics": {},
+        "command_error": np.zeros((4, 3, 8)), "heading_mode": np.zeros((4, 3)),
+        "since_push": np.array([[0.48, 5.0, inf], [0.5, 5.02, inf], [0.52, 5.04, 0.02],
+                                [0.54, 5.06, 0.04]]),
+        "moving": np.array([[1, 0, 1], [1, 0, 1], [1, 0, 0], [1, 0, 0]]),
+    }
+    results = summarize_episodes(records, episode_length=4, seed=0)
+    assert results["fall/count"] == 2
+    assert results["fall/step_median"] == pytest.approx(1.5)
+    assert results["fall/within_1s_of_push_fraction"] == pytest.approx(0.5)
+    assert results["fall/while_standing_fraction"] == pytest.approx(0.5)
+    # 9 alive steps: 4 within a second of a push (world 0 twice, world 2 twice), 5 standing.
+    assert results["steps/within_1s_of_push_fraction"] == pytest.approx(4 / 9)
+    assert results["steps/standing_fraction"] == pytest.approx(5 / 9)
+
+    survived = dict(records, done=np.zeros((4, 3)), alive=np.ones((4, 3), bool))
+    results = summarize_episodes(survived, episode_length=4, seed=0)
+    assert results["fall/count"] == 0 and math.isnan(results["fall/while_standing_fraction"])
+
+
 def test_g1_tracker_measures_heading_frame_quantities():
     from psi0_jax.configs.envs import G1RobotConfig
     from psi0_jax.envs.g1 import constants as c

@@ -479,6 +479,10 @@ def test_g1_debug_run_trains_checkpoints_and_evaluates(tmp_path):
     nominal_path, _ = evaluate_run(result.run_dir, render=False, nominal=True)
     assert nominal_path.endswith("eval_nominal.json")
     with open(nominal_path) as f:
-        assert json.load(f)["disturbances"] == "none"
+        nominal = json.load(f)
+    assert nominal["disturbances"] == "none"
+    assert nominal["steps/within_1s_of_push_fraction"] == 0.0  # no pushes at all
+    assert 0.0 <= evaluation["steps/standing_fraction"] <= 1.0
+    assert evaluation["fall/count"] == round(evaluation["episode/fall_rate"] * 2)
     with open(result.eval_path) as f:
         assert json.load(f) == evaluation  # the disturbed evaluation is kept
