@@ -4,7 +4,7 @@ What changes against the XML, and why:
 - mesh colliders go (MJX's convex-mesh collisions are slow and feet-on-floor is what matters);
   feet get primitive spheres (or a box) and the hands capsules, all named in `constants`;
 - every geom has contype = conaffinity = 0 and contacts come from explicit pairs only, so the
-  collision work is known at build time (feet-floor now; hands-objects later);
+  collision work is known at build time (feet-floor here; the task scenes add hand-object pairs);
 - visual meshes stay when their files exist and are dropped cleanly when they don't (GPU
   machines carry a slim copy of the assets with XML only);
 - all 43 actuators become PD position servos with one kp/kd per joint group from config;
