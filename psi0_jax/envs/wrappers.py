@@ -10,7 +10,8 @@ Resetting costs one kinematics pass per world per step (the env's reset runs no 
 
 `WorldModelWrapper` is the per-world model randomisation (brax's `randomization_fn(sys, rng)
 -> (sys_batch, in_axes)` contract) with the models carried in the worlds' state instead of
-closed over: see its docstring for why.
+closed over: see its docstring for why. Under it, the auto-reset starts each world's new
+episode in that world's own model.
 
 brax's env, wrappers and `ppo.train` use this unchanged: pass `wrap_for_training` as
 `ppo.train(..., wrap_env_fn=wrap_for_training)`. Plain `brax.envs.wrappers.training.wrap`
@@ -62,7 +63,7 @@ class FreshAutoResetWrapper(brax_base.Wrapper):
             info["steps"] = jnp.where(state.done > 0, jnp.zeros_like(info["steps"]), info["steps"])
         state = self.env.step(state.replace(done=jnp.zeros_like(state.done), info=info), action)
         next_rng, episode_rng = _split_each(state.info[_RESET_KEY])
-        fresh = self.env.reset(episode_rng)
+        fresh = self._new_episodes(state, episode_rng)
         done = state.done
 
         def where_done(new, old):
@@ -80,6 +81,13 @@ class FreshAutoResetWrapper(brax_base.Wrapper):
             info=info,
         )
 
+    def _new_episodes(self, state: State, rng: Key[Array, " worlds"]) -> State:
+        if carries_world_models(state):
+            # Each world keeps its randomised model: its next episode starts in it, so what
+            # the reset observes of the model (the critic's privileged inputs) is that world's.
+            return self.env.reset_in_models(rng, state.info[WORLD_MODEL])
+        return self.env.reset(rng)
+
 
 class WorldModelWrapper(brax_base.Wrapper):
     """Vmaps a one-world env over worlds that each step with their own randomised model.
@@ -94,9 +102,9 @@ class WorldModelWrapper(brax_base.Wrapper):
     own), shard with their worlds over devices and are saved with them in a checkpoint.
 
     A world keeps its model for the whole run: an auto-reset (`FreshAutoResetWrapper`) keeps
-    wrapper-owned info keys, so only the episode starts afresh. Episodes start from states the
-    env's own model computes (a reset runs kinematics, not dynamics), so randomise what acts
-    in dynamics (masses, friction, gains), as `psi0_jax.envs.g1.randomize` does, not geometry.
+    wrapper-owned info keys and starts the world's next episode in that model
+    (`reset_in_models`). Resets and steps alike run with the world's model in place of
+    `env.unwrapped.sys`, as brax's wrapper runs them.
     """
 
     def __init__(self, env: brax_base.Env, randomization_fn: Callable[..., tuple[Any, Any]]):
@@ -142,27 +150,34 @@ class WorldModelWrapper(brax_base.Wrapper):
         return treedef.unflatten([part if name is None else fields[name]
                                   for name, part in zip(names, shared, strict=True)])
 
+    def _in_world(self, fields: dict[str, Any], fn: Callable[..., State], *args: Any) -> State:
+        """`fn(*args)` for one world, traced with that world's model as `env.unwrapped.sys`.
+        brax's way to give a traced model to an env that reads `self.sys`: swap it in while
+        tracing, and put the shared one back whatever happens."""
+        unwrapped = self.env.unwrapped
+        shared_sys = unwrapped.sys
+        world_sys = self._one_world_sys(fields)  # built from the shared model, before the swap
+        unwrapped.sys = world_sys
+        try:
+            return fn(*args)
+        finally:
+            unwrapped.sys = shared_sys
+
     def reset(self, rng: Key[Array, " worlds"]) -> State:
         model_rng, episode_rng = _split_each(rng)
-        state = jax.vmap(self.env.reset)(episode_rng)
-        return state.replace(info={**state.info, WORLD_MODEL: self.draw_models(model_rng)})
+        return self.reset_in_models(episode_rng, self.draw_models(model_rng))
+
+    def reset_in_models(self, rng: Key[Array, " worlds"], models: dict[str, Any]) -> State:
+        """A new episode per key, each in its world's model (`draw_models`' layout)."""
+        state = jax.vmap(lambda fields, key: self._in_world(fields, self.env.reset, key))(
+            models, rng)
+        return state.replace(info={**state.info, WORLD_MODEL: models})
 
     def step(self, state: State, action: Float[Array, "worlds act"]) -> State:
         fields = state.info[WORLD_MODEL]
         inner = state.replace(info={k: v for k, v in state.info.items() if k != WORLD_MODEL})
-        unwrapped = self.env.unwrapped
-        shared_sys = unwrapped.sys
-
-        def one_world(world_fields, world_state, world_action):
-            # brax's way to give a traced model to an env that reads `self.sys`: swap it in
-            # while tracing, and put the shared one back whatever happens.
-            unwrapped.sys = self._one_world_sys(world_fields)
-            try:
-                return self.env.step(world_state, world_action)
-            finally:
-                unwrapped.sys = shared_sys
-
-        next_state = jax.vmap(one_world)(fields, inner, action)
+        next_state = jax.vmap(lambda f, s, a: self._in_world(f, self.env.step, s, a))(
+            fields, inner, action)
         return next_state.replace(info={**next_state.info, WORLD_MODEL: fields})
 
 

@@ -86,8 +86,17 @@ def _rollout(wrapped, state, actions):
     return states
 
 
+class _ModelSeeingPointMass(WorldParameterPointMass):
+    """Observes its own force scale, as the G1's critic observes its friction, masses and gains."""
+
+    def _obs(self, p):
+        obs = super()._obs(p)
+        scale = self.sys["max_accel"][None]
+        return {**obs, "privileged_state": jnp.concatenate([obs["privileged_state"], scale])}
+
+
 def test_world_models_ride_in_the_state_and_step_like_brax_randomisation():
-    env = WorldParameterPointMass()
+    env = _ModelSeeingPointMass()
     keys = jax.random.split(jax.random.PRNGKey(0), 4)
     ours = WorldModelWrapper(env, randomize_max_accel)
     state = jax.jit(ours.reset)(keys)
@@ -102,11 +111,15 @@ def test_world_models_ride_in_the_state_and_step_like_brax_randomisation():
         env, functools.partial(randomize_max_accel, rng=model_keys))
     nominal = brax_training.VmapWrapper(env)
     actions = jax.random.uniform(jax.random.PRNGKey(1), (3, 4, 2), minval=-1.0, maxval=1.0)
+    theirs_state = jax.jit(theirs.reset)(episode_keys)
+    np.testing.assert_array_equal(state.obs["privileged_state"],
+                                  theirs_state.obs["privileged_state"])  # resets in the models
     ours_after = _rollout(ours, state, actions)
-    theirs_after = _rollout(theirs, jax.jit(theirs.reset)(episode_keys), actions)
+    theirs_after = _rollout(theirs, theirs_state, actions)
     nominal_after = _rollout(nominal, jax.jit(nominal.reset)(episode_keys), actions)
     for a, b in zip(ours_after, theirs_after, strict=True):
-        np.testing.assert_allclose(a.obs["state"], b.obs["state"], rtol=1e-6, atol=1e-6)
+        np.testing.assert_allclose(a.obs["privileged_state"], b.obs["privileged_state"],
+                                   rtol=1e-6, atol=1e-6)
         np.testing.assert_allclose(a.reward, b.reward, rtol=1e-6, atol=1e-6)
         np.testing.assert_array_equal(a.info[WORLD_MODEL]["max_accel"], scale)
     # ... and the models act: the nominal model's worlds end elsewhere.
@@ -125,6 +138,22 @@ def test_a_world_keeps_its_model_through_auto_resets():
     after = _rollout(env, state, jnp.zeros((4, 4, 2)))[-1]  # 4 steps: every world has reset
     assert not np.allclose(np.asarray(after.pipeline_state.goal), goals)  # new episodes ...
     np.testing.assert_array_equal(after.info[WORLD_MODEL]["max_accel"], scale)  # ... same model
+
+
+def test_every_episode_starts_in_its_worlds_model():
+    env = _ModelSeeingPointMass()
+    wrapped = wrap_for_training(env, episode_length=3, randomization_fn=randomize_max_accel)
+    keys = jax.random.split(jax.random.PRNGKey(3), 4)
+    state = jax.jit(wrapped.reset)(keys)
+    scale = np.asarray(state.info[WORLD_MODEL]["max_accel"])
+    assert not np.allclose(scale, env.max_accel)
+    np.testing.assert_array_equal(state.obs["privileged_state"][:, -1], scale)
+    step = jax.jit(wrapped.step)
+    for _ in range(3):  # the time limit ends every episode on the third step
+        state = step(state, jnp.zeros((4, 2)))
+        np.testing.assert_array_equal(state.obs["privileged_state"][:, -1], scale)
+    assert np.all(np.asarray(state.done) == 1.0)  # the last obs checked were fresh episodes'
+    assert step._cache_size() == 1
 
 
 def test_in_axes_other_than_zero_are_refused():
