@@ -25,7 +25,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import warnings
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import jax
@@ -146,6 +146,20 @@ def check_resume_compatible(saved: Mapping[str, Any], wanted: Mapping[str, Any],
                               "setup:\n  " + "\n  ".join(diffs))
 
 
+def model_draw_changes(saved: Mapping[str, Any], wanted: Mapping[str, Any]) -> list[str]:
+    """How this run would draw its worlds' randomised models differently from the run that
+    saved `saved` (both assets): models restored from that checkpoint are then not this run's."""
+    if saved.get("env_name") != "g1_locomotion" or wanted.get("env_name") != "g1_locomotion":
+        return []  # the toy envs' randomisation has no settings
+    from psi0_jax.envs.g1.randomize import CONFIG_FIELDS
+
+    ranges = [assets["config"]["g1"]["randomization"] for assets in (saved, wanted)]
+    return [f"g1.randomization.{name}: checkpoint has {ranges[0].get(name)!r}, this run has "
+            f"{ranges[1].get(name)!r}"
+            for name in CONFIG_FIELDS
+            if _as_tuple(ranges[0].get(name)) != _as_tuple(ranges[1].get(name))]
+
+
 def _as_tuple(value: Any) -> Any:
     return tuple(value) if isinstance(value, list) else value
 
@@ -191,7 +205,8 @@ def worlds_saved(assets: Mapping[str, Any]) -> bool:
 
 
 def _target_for_saved_worlds(directory: str, abstract_state: Any, assets: Mapping[str, Any],
-                             fresh_worlds: Callable[[], Any] | None) -> tuple[Any, bool]:
+                             fresh_worlds: Callable[[], Any] | None,
+                             models_changed: Sequence[str]) -> tuple[Any, bool]:
     """The restore target for what the checkpoint holds of the worlds, and whether its worlds
     are this program's (False: the caller supplies `fresh_worlds()`)."""
     with_worlds = worlds_saved(assets)
@@ -203,15 +218,24 @@ def _target_for_saved_worlds(directory: str, abstract_state: Any, assets: Mappin
                               "domain randomisation on, or from a checkpoint saved without its "
                               "worlds")
     models_missing = wanted_models and not saved_models
-    if with_worlds and not models_missing:
+    models_stale = with_worlds and saved_models and wanted_models and bool(models_changed)
+    if with_worlds and not models_missing and not models_stale:
         return abstract_state, True
     if fresh_worlds is None:
         what = ("the checkpoint holds the learner without its worlds" if not with_worlds else
                 "the checkpoint's worlds were saved without their randomised models "
-                f"(info[{WORLD_MODEL!r}])")
+                f"(info[{WORLD_MODEL!r}])" if models_missing else
+                "the checkpoint's worlds were drawn under other randomisation settings ("
+                + "; ".join(models_changed) + ")")
         raise CheckpointError(f"{directory}: {what}; pass fresh_worlds to start new episodes")
     if not with_worlds:
         return abstract_state.replace(env_state=None), False
+    if models_stale:
+        # The saved models came from the old ranges: new worlds, drawn from this run's.
+        warnings.warn(f"{directory}: the randomisation settings changed ("
+                      + "; ".join(models_changed) + "); restoring the learner into new worlds "
+                      "drawn under this run's settings", stacklevel=3)
+        return abstract_state, False  # the saved worlds are read, then replaced
     # Saved without randomisation, or while the models were constants of the program: the
     # worlds lack the models this program carries in them, so only the learner carries over.
     warnings.warn(f"{directory}: the checkpoint's worlds carry no randomised models (saved "
@@ -224,14 +248,16 @@ def _target_for_saved_worlds(directory: str, abstract_state: Any, assets: Mappin
 
 def restore_train_state(ckpt: Checkpointer, abstract_state: Any, step: int | None = None,
                         fresh_worlds: Callable[[], Any] | None = None,
-                        assets: Mapping[str, Any] | None = None) -> Any:
+                        assets: Mapping[str, Any] | None = None,
+                        models_changed: Sequence[str] = ()) -> Any:
     """The train state onto `abstract_state` (ShapeDtypeStructs with shardings). For a
     checkpoint saved without its worlds, or whose worlds lack the randomised models this
-    program carries in them (saved before they did), `fresh_worlds()` must supply their env
-    state. `assets` are that checkpoint's, where the caller has read them already."""
+    program carries in them (saved before they did), or whose models were drawn under other
+    settings (`models_changed`, from `model_draw_changes`), `fresh_worlds()` must supply their
+    env state. `assets` are that checkpoint's, where the caller has read them already."""
     assets = ckpt.restore_assets(step) if assets is None else assets
-    abstract_state, worlds_restored = _target_for_saved_worlds(ckpt.directory, abstract_state,
-                                                               assets, fresh_worlds)
+    abstract_state, worlds_restored = _target_for_saved_worlds(
+        ckpt.directory, abstract_state, assets, fresh_worlds, models_changed)
     # A checkpoint from before some hyperparameter was traced: restore the ones it has, take
     # the others from its config.
     saved_fields = tuple(assets.get("hparams_fields", _FIRST_HPARAMS_FIELDS))

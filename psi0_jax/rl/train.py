@@ -166,8 +166,11 @@ def _abstract_on_device(tree: Any, shardings: Any = None) -> Any:
 def resume_worlds(init: Callable[[jax.Array], ppo.TrainState], init_key: jax.Array,
                   update: int) -> Any:
     """The worlds a run resumes into when its checkpoint holds the learner alone: new episodes,
-    drawn from a key of their own, in the run's own randomised worlds (the models its first
-    `init` drew), so a resumed run trains on the models an uninterrupted one would."""
+    drawn from a key of their own, in the run's own randomised worlds (the models `init`
+    draws from the run's key: the first run's, unless the randomisation settings changed), so
+    a resumed run trains on the models an uninterrupted one would. Only the first observation
+    of these episodes was made under another model; every step and reset after it runs in the
+    world's own."""
     worlds = init(jax.random.fold_in(init_key, update)).env_state
     if not carries_world_models(worlds):
         return worlds
@@ -210,7 +213,8 @@ def train(config: RLConfig, env: Env | None = None) -> RLRunResult:
         abstract = _abstract_on_device(abstract, program.state_shardings(abstract))
         fresh_worlds = lambda: resume_worlds(init, init_key, saved["update"])
         state: ppo.TrainState = rl_checkpoint.restore_train_state(
-            ckpt, abstract, fresh_worlds=fresh_worlds, assets=saved)
+            ckpt, abstract, fresh_worlds=fresh_worlds, assets=saved,
+            models_changed=rl_checkpoint.model_draw_changes(saved, assets))
         # This run's config, not the checkpoint's, sets the traced hyperparameters: a resume
         # may change loss weights, discounting and (except under the adaptive schedule, whose
         # step size is optimiser state) the learning rate.

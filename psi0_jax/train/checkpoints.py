@@ -80,21 +80,54 @@ class Checkpointer:
 
     def restore_train_state(self, abstract_state: Any, step: int | None = None) -> Any:
         """Restore onto `abstract_state` (shapes, dtypes and shardings from jax.eval_shape)."""
-        step = self._step_or_latest(step)
-        restored = self._manager.restore(
-            step, args=ocp.args.Composite(train_state=self._restore(abstract_state))
-        )
-        return restored["train_state"]
+        return self._restore_item("train_state", abstract_state, step)
 
     def restore_params(self, abstract_params: Any, step: int | None = None) -> Any:
+        return self._restore_item("params", abstract_params, step)
+
+    def _restore_item(self, item: str, abstract: Any, step: int | None) -> Any:
         step = self._step_or_latest(step)
-        restored = self._manager.restore(
-            step, args=ocp.args.Composite(params=self._restore(abstract_params))
-        )
-        return restored["params"]
+        try:
+            restored = self._manager.restore(
+                step, args=ocp.args.Composite(**{item: self._restore(abstract)}))
+        except ValueError as error:
+            # Orbax's word for a tree or shape that differs from the saved one.
+            raise CheckpointError(
+                f"{self.directory}: step {step}'s {item!r} does not fit what this program "
+                f"expects ({self._mismatch(item, abstract, step) or _first_line(error)})"
+            ) from error
+        return restored[item]
+
+    def _mismatch(self, item: str, abstract: Any, step: int) -> str | None:
+        """Which arrays differ between the saved `item` and `abstract`, by name; None where
+        the saved tree's metadata cannot be read."""
+        try:
+            saved_tree = self._manager.item_metadata(step)[item].tree
+        except Exception:  # noqa: BLE001 - a best-effort message only
+            return None
+        saved, wanted = _shapes_by_name(saved_tree), _shapes_by_name(abstract)
+        parts = []
+        if missing := sorted(set(wanted) - set(saved)):
+            parts.append("not in the checkpoint: " + ", ".join(missing[:5]))
+        if extra := sorted(set(saved) - set(wanted)):
+            parts.append("only in the checkpoint: " + ", ".join(extra[:5]))
+        parts += [f"{name}: saved {saved[name]}, expected {wanted[name]}"
+                  for name in sorted(set(saved) & set(wanted)) if saved[name] != wanted[name]][:5]
+        return "; ".join(parts) or None
 
     def close(self) -> None:
         self._manager.close()
+
+
+def _shapes_by_name(tree: Any) -> dict[str, tuple[int, ...]]:
+    leaves = jax.tree_util.tree_flatten_with_path(tree)[0]
+    return {jax.tree_util.keystr(path, simple=True, separator="."): tuple(leaf.shape)
+            for path, leaf in leaves if hasattr(leaf, "shape")}
+
+
+def _first_line(error: Exception) -> str:
+    text = str(error).strip()
+    return text.splitlines()[0] if text else repr(error)
 
 
 def checkpoint_dir_of(path: str) -> str:

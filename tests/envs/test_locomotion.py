@@ -19,6 +19,7 @@ from psi0_jax.configs.envs import get_env_config
 from psi0_jax.envs import rewards as rw
 from psi0_jax.envs.base import MjxEnv
 from psi0_jax.envs.g1 import constants as c
+from psi0_jax.envs.g1.randomize import CONFIG_FIELDS as RANDOMIZATION_CONFIG_FIELDS
 from psi0_jax.envs.g1.randomize import RANDOMIZED_FIELDS, make_randomization_fn, randomize
 from psi0_jax.envs.locomotion import ACTOR_FRAME, COMMANDS, PRIVILEGED_EXTRAS, G1LocomotionEnv
 
@@ -140,6 +141,28 @@ def test_randomize_values_and_axes(env):
     for field in RANDOMIZED_FIELDS:
         assert getattr(in_axes, field) == 0
     assert in_axes.geom_size is None
+
+
+def _perturbed(value):
+    if isinstance(value, bool):
+        return not value
+    if isinstance(value, tuple):
+        return tuple(0.8 * v + 0.05 for v in value)
+    return value + 1 if isinstance(value, int) else 0.5 * value + 0.1
+
+
+def test_the_model_draw_reads_exactly_its_config_fields(env):
+    """`CONFIG_FIELDS` decides whether a resumed run's saved models are still its own."""
+    config = env.config.randomization
+    keys = jax.random.split(jax.random.PRNGKey(6), 3)
+    fields = lambda cfg: [np.asarray(getattr(randomize(env.mj_model, keys, cfg)[0], name))
+                          for name in RANDOMIZED_FIELDS]
+    nominal = fields(config)
+    for field in dataclasses.fields(config):
+        changed = fields(dataclasses.replace(config, **{
+            field.name: _perturbed(getattr(config, field.name))}))
+        differs = any(not np.array_equal(a, b) for a, b in zip(nominal, changed, strict=True))
+        assert differs == (field.name in RANDOMIZATION_CONFIG_FIELDS), field.name
 
 
 def test_commands_stay_in_range(env):

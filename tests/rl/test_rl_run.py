@@ -323,6 +323,54 @@ def test_worlds_saved_without_their_models_restore_the_learner_into_new_episodes
     ckpt.close()
 
 
+def test_models_drawn_under_other_settings_restore_the_learner_into_new_worlds(tmp_path):
+    config = dataclasses.replace(PPO_CONFIGS.get("point_mass"), num_envs=8)
+    randomized = ppo.make_program(WorldParameterPointMass(), config, randomize_max_accel)
+    init = jax.jit(randomized.init)
+    abstract = rl_train._abstract_on_device(jax.eval_shape(randomized.init, jax.random.PRNGKey(0)))
+    state = init(jax.random.PRNGKey(0))
+    state = state.replace(params=jax.tree.map(lambda x: x - 1.0, state.params))  # recognisable
+    ckpt = Checkpointer(str(tmp_path / "ckpt"))
+    rl_checkpoint.save_checkpoint(ckpt, 1, state, randomized.policy_params(state),
+                                  rl_checkpoint.make_assets(small_config(str(tmp_path)),
+                                                            PointMassReach()))
+    changes = ["g1.randomization.friction: checkpoint has [0.4, 1.25], this run has [0.2, 1.0]"]
+    with pytest.raises(rl_checkpoint.CheckpointError, match="other randomisation settings"):
+        rl_checkpoint.restore_train_state(ckpt, abstract, models_changed=changes)
+    fresh = init(jax.random.PRNGKey(1)).env_state
+    with pytest.warns(UserWarning, match=r"settings changed \(g1.randomization.friction"):
+        restored = rl_checkpoint.restore_train_state(ckpt, abstract, fresh_worlds=lambda: fresh,
+                                                     models_changed=changes)
+    for a, b in zip(jax.tree.leaves(restored.params), jax.tree.leaves(state.params), strict=True):
+        np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(restored.env_state.info[WORLD_MODEL]["max_accel"],
+                                  fresh.info[WORLD_MODEL]["max_accel"])
+    # A state of another layout is a CheckpointError too, not orbax's ValueError.
+    wider = jax.tree.map(lambda x: jax.ShapeDtypeStruct((x.shape[0] + 1,) + x.shape[1:], x.dtype,
+                                                        sharding=x.sharding)
+                         if x.ndim else x, abstract)
+    with pytest.raises(rl_checkpoint.CheckpointError, match="does not fit what this program"):
+        rl_checkpoint.restore_train_state(ckpt, wider)
+    ckpt.close()
+
+
+def test_model_draw_changes_name_the_ranges_that_moved():
+    base = get_rl_config("debug")
+
+    def assets(**randomization):
+        g1 = dataclasses.replace(base.g1, randomization=dataclasses.replace(
+            base.g1.randomization, **randomization))
+        return json.loads(json.dumps({"env_name": "g1_locomotion",
+                                      "config": to_dict(dataclasses.replace(base, g1=g1))}))
+
+    assert rl_checkpoint.model_draw_changes(assets(), assets(push_velocity=1.0)) == []
+    changes = rl_checkpoint.model_draw_changes(assets(), assets(friction=(0.2, 1.0)))
+    assert changes == ["g1.randomization.friction: checkpoint has [0.4, 1.25], this run has "
+                       "[0.2, 1.0]"]
+    point_mass = {"env_name": "point_mass", "config": {}}
+    assert rl_checkpoint.model_draw_changes(point_mass, point_mass) == []
+
+
 def test_a_learner_only_resume_keeps_the_runs_randomised_worlds():
     config = dataclasses.replace(PPO_CONFIGS.get("point_mass"), num_envs=8)
     init = jax.jit(ppo.make_program(WorldParameterPointMass(), config, randomize_max_accel).init)

@@ -21,6 +21,9 @@ from psi0_jax.envs.g1 import constants as c
 
 RANDOMIZED_FIELDS = ("pair_friction", "body_mass", "body_inertia", "actuator_gainprm",
                      "actuator_biasprm")
+# The RandomizationConfig fields `randomize` reads: models drawn under other values of these
+# are other worlds (the rest of that config acts per step, in the env).
+CONFIG_FIELDS = ("friction", "mass_scale", "torso_added_mass", "kp_scale", "kd_scale")
 
 
 def _floor_pairs(model: mjx.Model) -> np.ndarray:
