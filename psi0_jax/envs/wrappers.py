@@ -62,9 +62,20 @@ class FreshAutoResetWrapper(brax_base.Wrapper):
         if "steps" in info:  # a world that just finished starts counting again
             info["steps"] = jnp.where(state.done > 0, jnp.zeros_like(info["steps"]), info["steps"])
         state = self.env.step(state.replace(done=jnp.zeros_like(state.done), info=info), action)
+        return self._start_new_episodes(state, state.done)
+
+    def restart(self, state: State) -> State:
+        """Every world of `state` begins a new episode, in the model it carries (if any). For
+        worlds whose wrapper counters are already at an episode's start, as `reset` leaves
+        them: a resumed run replaces `init`'s models with the run's own, then restarts."""
+        restarted = self._start_new_episodes(state, jnp.ones_like(state.done))
+        return restarted.replace(info={**restarted.info, PRE_RESET_OBS: restarted.obs})
+
+    def _start_new_episodes(self, state: State, done: Float[Array, " worlds"]) -> State:
+        """`state` with a new episode in place of each world's where `done`, and the
+        observations it had in PRE_RESET_OBS."""
         next_rng, episode_rng = _split_each(state.info[_RESET_KEY])
         fresh = self._new_episodes(state, episode_rng)
-        done = state.done
 
         def where_done(new, old):
             mask = jnp.reshape(done, done.shape + (1,) * (old.ndim - done.ndim))

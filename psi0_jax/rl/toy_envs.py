@@ -122,7 +122,9 @@ class PointMassReach(Env):
 
 class WorldParameterPointMass(PointMassReach):
     """The point mass with a brax-style `sys` (`{"max_accel": ...}`) that its step reads, so a
-    domain-randomisation wrapper can give every world its own force scale."""
+    domain-randomisation wrapper can give every world its own force scale. Its critic observes
+    that scale, as the G1's critic observes its world's friction, masses and gains: the
+    observations show which model a reset or step ran in."""
 
     def __init__(self):
         super().__init__()
@@ -130,6 +132,11 @@ class WorldParameterPointMass(PointMassReach):
 
     def step(self, state: State, action: Float[Array, "2"]) -> State:
         return super().step(state, action * self.sys["max_accel"] / self.max_accel)
+
+    def _obs(self, p: PointMassState):
+        obs = super()._obs(p)
+        scale = self.sys["max_accel"][None]
+        return {**obs, "privileged_state": jnp.concatenate([obs["privileged_state"], scale])}
 
 
 def randomize_max_accel(sys: dict[str, Array], rng: Array) -> tuple[dict[str, Array], dict]:

@@ -163,19 +163,20 @@ def _abstract_on_device(tree: Any, shardings: Any = None) -> Any:
                         tree, shardings)
 
 
-def resume_worlds(init: Callable[[jax.Array], ppo.TrainState], init_key: jax.Array,
-                  update: int) -> Any:
+def resume_worlds(program: ppo.PPOProgram, init: Callable[[jax.Array], ppo.TrainState],
+                  init_key: jax.Array, update: int) -> Any:
     """The worlds a run resumes into when its checkpoint holds the learner alone: new episodes,
     drawn from a key of their own, in the run's own randomised worlds (the models `init`
     draws from the run's key: the first run's, unless the randomisation settings changed), so
-    a resumed run trains on the models an uninterrupted one would. Only the first observation
-    of these episodes was made under another model; every step and reset after it runs in the
-    world's own."""
+    a resumed run trains on the models an uninterrupted one would, from its first
+    observation on."""
     worlds = init(jax.random.fold_in(init_key, update)).env_state
     if not carries_world_models(worlds):
         return worlds
+    # `init` started these episodes in the models it drew for the fold-in key: start them
+    # again in the run's, so the critic's first look at each world reads that world's model.
     models = init(init_key).env_state.info[WORLD_MODEL]
-    return worlds.replace(info={**worlds.info, WORLD_MODEL: models})
+    return jax.jit(program.env.restart)(worlds.replace(info={**worlds.info, WORLD_MODEL: models}))
 
 
 def _last_wall_seconds(metrics_path: str) -> float:
@@ -211,7 +212,7 @@ def train(config: RLConfig, env: Env | None = None) -> RLRunResult:
         # split over the mesh, or one device) whatever the device count of the saving run.
         abstract = jax.eval_shape(init, init_key)
         abstract = _abstract_on_device(abstract, program.state_shardings(abstract))
-        fresh_worlds = lambda: resume_worlds(init, init_key, saved["update"])
+        fresh_worlds = lambda: resume_worlds(program, init, init_key, saved["update"])
         state: ppo.TrainState = rl_checkpoint.restore_train_state(
             ckpt, abstract, fresh_worlds=fresh_worlds, assets=saved,
             models_changed=rl_checkpoint.model_draw_changes(saved, assets))

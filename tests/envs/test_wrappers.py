@@ -86,17 +86,8 @@ def _rollout(wrapped, state, actions):
     return states
 
 
-class _ModelSeeingPointMass(WorldParameterPointMass):
-    """Observes its own force scale, as the G1's critic observes its friction, masses and gains."""
-
-    def _obs(self, p):
-        obs = super()._obs(p)
-        scale = self.sys["max_accel"][None]
-        return {**obs, "privileged_state": jnp.concatenate([obs["privileged_state"], scale])}
-
-
 def test_world_models_ride_in_the_state_and_step_like_brax_randomisation():
-    env = _ModelSeeingPointMass()
+    env = WorldParameterPointMass()
     keys = jax.random.split(jax.random.PRNGKey(0), 4)
     ours = WorldModelWrapper(env, randomize_max_accel)
     state = jax.jit(ours.reset)(keys)
@@ -141,7 +132,7 @@ def test_a_world_keeps_its_model_through_auto_resets():
 
 
 def test_every_episode_starts_in_its_worlds_model():
-    env = _ModelSeeingPointMass()
+    env = WorldParameterPointMass()
     wrapped = wrap_for_training(env, episode_length=3, randomization_fn=randomize_max_accel)
     keys = jax.random.split(jax.random.PRNGKey(3), 4)
     state = jax.jit(wrapped.reset)(keys)

@@ -1,6 +1,7 @@
 """Run in a subprocess with 8 simulated CPU devices: the toy PPO run loop on 8 devices, stopped
 and resumed, against the one-device program; the layout of a sharded train state; per-world
-models (as the G1 trains) stepped on 1 and on 8 devices; device counts that must be refused.
+models (as the G1 trains) stepped on 1 and on 8 devices; a learner-only resume's new worlds on
+1 and on 8 devices; device counts that must be refused.
 
 Usage: `ppo_sharded_worker.py OUT_DIR`. Writes OUT_DIR/arrays.npz (params, statistics and env
 states, keyed by run and tree path) and prints one JSON line of metrics and layouts.
@@ -150,7 +151,21 @@ def main():
         arrays[f"randomized{devices}/rewards"] = np.asarray(rewards)
         facts[f"randomized{devices}"] = layout(env_state.info[WORLD_MODEL]["max_accel"])
 
-    # 5. Device counts that cannot work are refused before anything is traced.
+    # 5. A learner-only resume: new episodes restarted in the run's models, on 1 and on 8
+    # devices, then one update run on them.
+    for devices in (1, 8):
+        program = ppo.make_program(WorldParameterPointMass(),
+                                   dataclasses.replace(CONFIG, num_devices=devices),
+                                   randomize_max_accel)
+        init = jax.jit(program.init)
+        key = jax.random.PRNGKey(SEED)
+        worlds = rl_train.resume_worlds(program, init, key, 3)
+        state, _ = jax.jit(program.run, static_argnums=1)(init(key).replace(env_state=worlds), 1)
+        arrays |= flat_tree(f"restarted{devices}/worlds", worlds)
+        arrays |= flat_tree(f"restarted{devices}/after_update", state.env_state)
+        facts[f"restarted{devices}"] = layout(worlds.info[WORLD_MODEL]["max_accel"])
+
+    # 6. Device counts that cannot work are refused before anything is traced.
     facts["errors"] = {
         "all_devices_uneven": error_of(lambda: ppo.make_program(
             env, dataclasses.replace(CONFIG, num_envs=12, num_devices=0))),

@@ -101,6 +101,16 @@ def test_per_world_models_follow_their_worlds_onto_devices(sharded):
     assert np.all(arrays["randomized1/env_state/.info['steps']"] < 10)
 
 
+def test_a_learner_only_resume_restarts_the_same_worlds_on_any_device_count(sharded):
+    facts, arrays = sharded
+    _assert_close(arrays, "restarted8/", "restarted1/")
+    assert facts["restarted8"]["shard_rows"] == [2] * 8 and not facts["restarted8"]["replicated"]
+    # Restarted in their models: the critic's last input is each world's force scale.
+    np.testing.assert_array_equal(
+        arrays["restarted1/worlds/.obs['privileged_state']"][:, -1],
+        arrays["restarted1/worlds/.info['world_model']['max_accel']"])
+
+
 def test_device_counts_the_worlds_cannot_use_are_refused(sharded):
     facts, _ = sharded
     assert facts["all_devices"] == 8  # num_devices = 0: every local device

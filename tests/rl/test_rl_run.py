@@ -373,16 +373,23 @@ def test_model_draw_changes_name_the_ranges_that_moved():
 
 def test_a_learner_only_resume_keeps_the_runs_randomised_worlds():
     config = dataclasses.replace(PPO_CONFIGS.get("point_mass"), num_envs=8)
-    init = jax.jit(ppo.make_program(WorldParameterPointMass(), config, randomize_max_accel).init)
+    program = ppo.make_program(WorldParameterPointMass(), config, randomize_max_accel)
+    init = jax.jit(program.init)
     key = jax.random.PRNGKey(4)
     first = init(key).env_state
-    resumed = rl_train.resume_worlds(init, key, 6)
-    np.testing.assert_array_equal(resumed.info[WORLD_MODEL]["max_accel"],
-                                  first.info[WORLD_MODEL]["max_accel"])
+    resumed = rl_train.resume_worlds(program, init, key, 6)
+    scale = np.asarray(first.info[WORLD_MODEL]["max_accel"])
+    np.testing.assert_array_equal(resumed.info[WORLD_MODEL]["max_accel"], scale)
     assert not np.allclose(resumed.pipeline_state.goal, first.pipeline_state.goal)  # new episodes
+    # ... whose first observation was made in the run's models, not the fold-in key's.
+    fold_in_scale = init(jax.random.fold_in(key, 6)).env_state.info[WORLD_MODEL]["max_accel"]
+    assert not np.allclose(fold_in_scale, scale)
+    for obs in (resumed.obs, resumed.info["pre_reset_obs"]):
+        np.testing.assert_array_equal(obs["privileged_state"][:, -1], scale)
     # Without randomisation the worlds are just the new episodes.
-    init_plain = jax.jit(ppo.make_program(PointMassReach(), config).init)
-    plain = rl_train.resume_worlds(init_plain, key, 6)
+    plain_program = ppo.make_program(PointMassReach(), config)
+    init_plain = jax.jit(plain_program.init)
+    plain = rl_train.resume_worlds(plain_program, init_plain, key, 6)
     np.testing.assert_array_equal(plain.pipeline_state.goal,
                                   init_plain(jax.random.fold_in(key, 6)).env_state.pipeline_state.goal)
 
