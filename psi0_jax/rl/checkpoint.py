@@ -222,11 +222,14 @@ def _target_for_saved_worlds(directory: str, abstract_state: Any, assets: Mappin
     if with_worlds and not models_missing and not models_stale:
         return abstract_state, True
     if fresh_worlds is None:
-        what = ("the checkpoint holds the learner without its worlds" if not with_worlds else
-                "the checkpoint's worlds were saved without their randomised models "
-                f"(info[{WORLD_MODEL!r}])" if models_missing else
-                "the checkpoint's worlds were drawn under other randomisation settings ("
-                + "; ".join(models_changed) + ")")
+        if not with_worlds:
+            what = "the checkpoint holds the learner without its worlds"
+        elif models_missing:
+            what = ("the checkpoint's worlds were saved without their randomised models "
+                    f"(info[{WORLD_MODEL!r}])")
+        else:
+            what = ("the checkpoint's worlds were drawn under other randomisation settings ("
+                    + "; ".join(models_changed) + ")")
         raise CheckpointError(f"{directory}: {what}; pass fresh_worlds to start new episodes")
     if not with_worlds:
         return abstract_state.replace(env_state=None), False
