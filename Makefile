@@ -25,44 +25,44 @@ test: install
 test-all: install
 	$(PY) -m pytest -n 2 --dist loadfile -q $(ARGS)
 
-# Every stage at CPU scale (ARGS="--stages pretrain" for one; see python -m psi0_jax.demo -h).
+# Every stage at CPU scale (ARGS="--stages pretrain" for one; see python -m psi0_jax.pipeline.demo -h).
 demo: install
-	$(PY) -m psi0_jax.demo $(ARGS)
+	$(PY) -m psi0_jax.pipeline.demo $(ARGS)
 
 # Scripted-expert demonstrations recorded in MJX, written as a LeRobot dataset (TASK=reach|debug).
 TASK ?= debug
 demos: install
-	$(PY) -m psi0_jax.data.record_demos --task $(TASK) $(ARGS)
+	$(PY) -m psi0_jax.pipeline.record_demos --task $(TASK) $(ARGS)
 
 pretrain: install
-	$(PY) -m psi0_jax.train.pretrain $(config_flag) $(ARGS)
+	$(PY) -m psi0_jax.system1.pretrain $(config_flag) $(ARGS)
 
 # Joint-space stages (default configs posttrain_g1 / finetune_g1; CONFIG=posttrain_debug and
 # finetune_debug chain from `make pretrain CONFIG=debug` on CPU). ARGS="--init-from ''": scratch.
 posttrain: install
-	$(PY) -m psi0_jax.train.posttrain $(config_flag) $(ARGS)
+	$(PY) -m psi0_jax.system1.posttrain $(config_flag) $(ARGS)
 
 finetune: install
-	$(PY) -m psi0_jax.train.finetune $(config_flag) $(ARGS)
+	$(PY) -m psi0_jax.system1.finetune $(config_flag) $(ARGS)
 
 # System-0 PPO (CONFIG=debug: the G1 at tiny scale on CPU; point_mass; g1_locomotion on a GPU).
 rl: install
-	$(PY) -m psi0_jax.rl.train $(config_flag) $(ARGS)
+	$(PY) -m psi0_jax.system0.train $(config_flag) $(ARGS)
 
 # A grid of PPO hyperparameters x seeds as one vmapped program (CONFIG=point_mass|debug), e.g.
 # make rl-sweep CONFIG=point_mass ARGS="--learning-rate 1e-3 3e-3 --entropy-coef 0 1e-2 --seeds 3"
 rl-sweep: install
-	$(PY) -m psi0_jax.rl.sweep $(config_flag) $(ARGS)
+	$(PY) -m psi0_jax.system0.sweep $(config_flag) $(ARGS)
 
 # Evaluate a System-0 run (default runs/rl/<CONFIG>; ARGS="--run-dir DIR" for another).
 eval-rl: install
-	$(PY) -m psi0_jax.eval.system0 $(config_flag) $(ARGS)
+	$(PY) -m psi0_jax.system0.evaluate $(config_flag) $(ARGS)
 
 # Closed-loop eval of System-1 (+ System-0 with ARGS="--system0 DIR") on a reach task, e.g.
 # make eval CKPT=runs/posttrain_debug ARGS="--task debug --episodes 16".
 eval: install
 	$(if $(CKPT),,$(error CKPT=<System-1 run dir> is required))
-	$(PY) -m psi0_jax.eval.pipeline --system1 $(CKPT) $(ARGS)
+	$(PY) -m psi0_jax.pipeline.evaluate --system1 $(CKPT) $(ARGS)
 
 bench: install
 	$(PY) -m psi0_jax.bench $(ARGS)

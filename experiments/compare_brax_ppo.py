@@ -8,7 +8,7 @@
 Both trainers see the same raw env, wrapped the same way (vmap, brax's `EpisodeWrapper` time
 limit, an auto-reset that draws a fresh initial state), and the same hyperparameters (below).
 Every `eval_every` updates, each trainer's current policy is evaluated by one evaluator,
-`psi0_jax.eval.system0.evaluate`'s rollout and scoring: deterministic actions, `--eval-episodes`
+`psi0_jax.system0.evaluate.evaluate`'s rollout and scoring: deterministic actions, `--eval-episodes`
 fresh episodes of `episode_length` steps (one per world, ending at the first `done` or the time
 limit), from the same `--eval-seed`, so the two curves are scored on identical episodes. This is
 brax's own protocol (`deterministic_eval=True`, one episode per eval world); brax's own
@@ -50,9 +50,9 @@ from jaxtyping import Array
 
 from psi0_jax.configs.ppo import PPO_CONFIGS, PPOConfig
 from psi0_jax.envs.wrappers import wrap_for_training
-from psi0_jax.eval.system0 import make_rollout, summarize_episodes
-from psi0_jax.rl import ppo
-from psi0_jax.rl.brax_compat import ensure_brax_compat
+from psi0_jax.system0 import ppo
+from psi0_jax.system0.brax_compat import ensure_brax_compat
+from psi0_jax.system0.evaluate import make_rollout, summarize_episodes
 
 ENVS = ("point_mass", "g1_cpu", "g1_debug")
 
@@ -75,14 +75,14 @@ def make_env_and_config(name: str) -> tuple[Env, PPOConfig]:
     brax's fixed choices: Adam's epsilon (brax: optax's default 1e-8) and no clipping of
     normalised observations (brax normalises without clipping)."""
     if name == "point_mass":
-        from psi0_jax.rl.toy_envs import PointMassReach
+        from psi0_jax.system0.toy_envs import PointMassReach
 
         # Twice the registry run's 60 updates, so both curves show their plateau.
         env = PointMassReach()
         config = dataclasses.replace(PPO_CONFIGS.get("point_mass"), num_updates=120)
     elif name == "g1_cpu":
         from psi0_jax.configs.envs import get_env_config
-        from psi0_jax.envs.locomotion import G1LocomotionEnv
+        from psi0_jax.system0.locomotion import G1LocomotionEnv
 
         # The debug env (2 substeps, 2 solver iterations, 1 sinusoid per arm joint) with 4 s
         # episodes instead of 1 s: untrained, the robot falls after about 1 s, so 50-step
@@ -104,7 +104,7 @@ def make_env_and_config(name: str) -> tuple[Env, PPOConfig]:
             init_log_std=BRAX_INITIAL_LOG_STD)
     elif name == "g1_debug":
         from psi0_jax.configs.envs import get_env_config
-        from psi0_jax.envs.locomotion import G1LocomotionEnv
+        from psi0_jax.system0.locomotion import G1LocomotionEnv
 
         env_config = get_env_config("debug")
         env = G1LocomotionEnv(env_config)
@@ -216,12 +216,12 @@ REMAINING_DIFFERENCES = (
 # ----------------------------------------------------------------------------------------------
 
 
-EVALUATOR_NAME = ("compare_brax_ppo.CompiledEvaluator (psi0_jax.eval.system0.evaluate's rollout, "
+EVALUATOR_NAME = ("compare_brax_ppo.CompiledEvaluator (psi0_jax.system0.evaluate.evaluate's rollout, "
                   "scored by system0.summarize_episodes)")
 
 
 class CompiledEvaluator:
-    """`psi0_jax.eval.system0.evaluate` for one policy network, compiled once.
+    """`psi0_jax.system0.evaluate.evaluate` for one policy network, compiled once.
 
     `evaluate` closes over the policy's parameters, so every curve point would pay a full MJX
     compilation. This runs the same rollout (`system0.make_rollout`, the one `evaluate` runs)

@@ -19,7 +19,7 @@ import shutil
 
 import numpy as np
 
-from psi0_jax.train.metrics import read_metrics
+from psi0_jax.runs.metrics import read_metrics
 
 PANELS = (("episode/return", "mean episode return"), ("episode/length", "mean episode length"),
           ("policy/approx_kl", "KL per minibatch"), ("policy/clip_fraction", "clipped fraction"),

@@ -25,7 +25,7 @@ import numpy as np
 from mujoco import mjx
 
 from psi0_jax.configs.envs import get_env_config
-from psi0_jax.envs.locomotion import G1LocomotionEnv
+from psi0_jax.system0.locomotion import G1LocomotionEnv
 
 REFERENCE = (50, 50)  # (iterations, line-search iterations) taken as converged
 

@@ -23,7 +23,7 @@ from brax.envs.wrappers import training as brax_training
 
 from psi0_jax.configs.rl import get_rl_config
 from psi0_jax.envs.wrappers import FreshAutoResetWrapper, WorldModelWrapper
-from psi0_jax.rl import train as rl_train
+from psi0_jax.system0 import train as rl_train
 
 
 def stacks(config_name: str, keys: jax.Array) -> dict[str, FreshAutoResetWrapper]:

@@ -45,7 +45,7 @@ def reach_task():
 def reach_demos(reach_task):
     """Scripted-expert demonstrations on the debug reach task (`record_demonstrations`), shared
     by the reach-task tests and the closed loop, which trains its System-1 on them."""
-    from psi0_jax.envs.expert import record_demonstrations
+    from psi0_jax.envs.tasks.reach_expert import record_demonstrations
 
     recording = get_task_config("debug").recording
     return record_demonstrations(reach_task, recording.num_episodes, recording.episode_steps,

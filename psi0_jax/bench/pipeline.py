@@ -64,16 +64,16 @@ from psi0_jax.bench.system0 import device_peak_bytes
 from psi0_jax.configs.rl import get_rl_config
 from psi0_jax.configs.system1 import DataConfig, FlowConfig, TrainConfig
 from psi0_jax.configs.tasks import get_task_config
+from psi0_jax.data.layouts import G1_36, get_layout
 from psi0_jax.data.normalize import NormStats
-from psi0_jax.envs.locomotion import G1LocomotionEnv
 from psi0_jax.envs.tasks import G1ManipulationTask, LowerBodyPolicy, make_system0_policy, make_task
-from psi0_jax.eval.system1 import LoadedExpert
-from psi0_jax.layouts import G1_36, get_layout
-from psi0_jax.models.action_expert import ActionExpert
-from psi0_jax.models.mmdit import count_params, get_model_preset
 from psi0_jax.pipeline.closed_loop import Pipeline
 from psi0_jax.pipeline.executors import SynchronousExecutor
-from psi0_jax.rl.checkpoint import make_assets, make_policy, networks_from_assets, obs_spec_from_shapes
+from psi0_jax.system0.checkpoint import make_assets, make_policy, networks_from_assets, obs_spec_from_shapes
+from psi0_jax.system0.locomotion import G1LocomotionEnv
+from psi0_jax.system1.action_expert import ActionExpert
+from psi0_jax.system1.inference import LoadedExpert
+from psi0_jax.system1.mmdit import count_params, get_model_preset
 from psi0_jax.system2.text_features import make_feature_source
 
 COLUMNS = ["bench", "task", "num_episodes", "num_steps", "preset", "replan_every", "euler_steps",

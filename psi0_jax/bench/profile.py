@@ -12,7 +12,7 @@ per kernel on a GPU, one per thunk on the CPU) and sums their durations:
   compiled module's metadata when its text is given;
 - by scope: the first name-stack component of that source after the `jit(...)` wrappers, so a
   train step splits into `jvp(flow_loss)` (forward), `transpose(jvp(flow_loss))` (backward) and
-  the `jax.named_scope`s of `psi0_jax.train.step` (`optimizer`, `ema`, `guard`, `metrics`).
+  the `jax.named_scope`s of `psi0_jax.system1.step` (`optimizer`, `ema`, `guard`, `metrics`).
 
 XLA's GPU command buffers replay many kernels as one thunk, so every kernel they hold carries the
 buffer's name (`command_buffer_7`) as its `hlo_op`. Those kernels are attributed by their own

@@ -75,7 +75,7 @@ from psi0_jax.bench.common import device_name, print_table, time_calls, write_re
 from psi0_jax.configs.envs import get_env_config
 from psi0_jax.configs.ppo import PPOConfig
 from psi0_jax.envs.g1.model import g1_assets_dir
-from psi0_jax.envs.locomotion import G1LocomotionEnv
+from psi0_jax.system0.locomotion import G1LocomotionEnv
 
 OURS = "psi0_jax"
 PLAYGROUND = "playground"
@@ -324,7 +324,7 @@ class PPOShape:
 
 def bench_our_ppo(target: EnvUnderTest, shape: PPOShape, repeats: int,
                   seed: int = 0) -> dict[str, Any]:
-    from psi0_jax.rl.ppo import make_init, make_update_step
+    from psi0_jax.system0.ppo import make_init, make_update_step
 
     config = PPOConfig(num_envs=shape.num_envs, unroll_length=shape.unroll_length,
                        episode_length=shape.episode_length, update_epochs=shape.update_epochs,
@@ -358,7 +358,7 @@ def bench_playground_ppo(target: EnvUnderTest, shape: PPOShape, repeats: int,
     from brax.training.agents.ppo import networks as ppo_networks
     from brax.training.agents.ppo import train as brax_ppo
 
-    from psi0_jax.rl.brax_compat import ensure_brax_compat
+    from psi0_jax.system0.brax_compat import ensure_brax_compat
 
     if wrap_env_fn is None:
         from mujoco_playground import wrapper
@@ -405,7 +405,7 @@ def bench_playground_ppo(target: EnvUnderTest, shape: PPOShape, repeats: int,
 
 def _ppo_row(target, shape, first_call_s, call_s, rate, repeats) -> dict[str, Any]:
     return {"bench": "ppo", "impl": target.impl, "num_worlds": shape.num_envs, **target.facts,
-            "trainer": "psi0_jax.rl.ppo.make_update_step",
+            "trainer": "psi0_jax.system0.ppo.make_update_step",
             "unroll_length": shape.unroll_length, "num_minibatches": shape.num_minibatches,
             "update_epochs": shape.update_epochs, "updates_per_call": shape.updates_per_call,
             "env_steps_per_call": shape.updates_per_call * shape.env_steps_per_update,

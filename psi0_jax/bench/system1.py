@@ -20,12 +20,12 @@ import jax.numpy as jnp
 from psi0_jax.bench.common import device_name, device_peaks, print_table, time_calls, write_results
 from psi0_jax.bench.profile import print_profile, profile_calls
 from psi0_jax.configs.system1 import FlowConfig, OptimizerConfig
-from psi0_jax.models import flow
-from psi0_jax.models.action_expert import ActionExpert
-from psi0_jax.models.mmdit import count_params, forward_flops_per_sample, get_model_preset
-from psi0_jax.train.optimizer import make_optimizer
-from psi0_jax.train.state import create_train_state
-from psi0_jax.train.step import make_train_step
+from psi0_jax.runs.optimizer import make_optimizer
+from psi0_jax.system1 import flow
+from psi0_jax.system1.action_expert import ActionExpert
+from psi0_jax.system1.mmdit import count_params, forward_flops_per_sample, get_model_preset
+from psi0_jax.system1.state import create_train_state
+from psi0_jax.system1.step import make_train_step
 
 
 def synthetic_batch(key, model_config, batch_size, chunk_len, num_context_tokens):

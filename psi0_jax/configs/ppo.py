@@ -2,7 +2,7 @@
 
 Every field carries a comment; `validate()` rejects out-of-range values before anything is traced
 or allocated, with a message naming the field. Fields that a sweep may vary inside one compiled
-program (learning rate, loss weights, discounting) are copied into `psi0_jax.rl.ppo.PPOHParams`;
+program (learning rate, loss weights, discounting) are copied into `psi0_jax.system0.ppo.PPOHParams`;
 everything else shapes the program and is static.
 """
 
@@ -163,7 +163,7 @@ def _debug() -> PPOConfig:
 
 @PPO_CONFIGS.register("point_mass")
 def _point_mass() -> PPOConfig:
-    """The toy reach task of `psi0_jax.rl.toy_envs`: learns in well under a minute on CPU."""
+    """The toy reach task of `psi0_jax.system0.toy_envs`: learns in well under a minute on CPU."""
     return PPOConfig(num_envs=32, unroll_length=25, episode_length=50, num_updates=60,
                      update_epochs=4, num_minibatches=4, learning_rate=3e-3, gamma=0.95,
                      entropy_coef=1e-3, actor_hidden_sizes=(32, 32), critic_hidden_sizes=(32, 32),

@@ -20,7 +20,7 @@ TRAIN_CONFIGS: Registry[TrainConfig] = Registry("train")
 
 
 def _model(preset: str, **overrides):
-    from psi0_jax.models.mmdit import get_model_preset
+    from psi0_jax.system1.mmdit import get_model_preset
 
     return dataclasses.replace(get_model_preset(preset), **overrides)
 
@@ -167,7 +167,7 @@ def _finetune_g1() -> TrainConfig:
 # The reach task at full scale on one GPU, on `make demos TASK=reach` data (scene state
 # included): Psi-0's recipe shapes (chunk 16 constant, then chunk 30 cosine, batch 128, lr 1e-4,
 # bf16) on the Psi-0-sized expert, with step counts that fit a few minutes of an H100.
-# `python -m psi0_jax.demo --task reach --posttrain-config reach_posttrain --finetune-config
+# `python -m psi0_jax.pipeline.demo --task reach --posttrain-config reach_posttrain --finetune-config
 # reach_finetune ...` chains them (docs/benchmarks.md has the command and the results).
 
 

@@ -2,7 +2,7 @@
 
 `RLConfig` composes an environment config (the G1 locomotion task of `configs/envs.py`, or the
 toy point mass), a `PPOConfig`, evaluation settings and the host loop's settings (run directory,
-logging and checkpoint cadence). `python -m psi0_jax.rl.train --config NAME` picks an entry of
+logging and checkpoint cadence). `python -m psi0_jax.system0.train --config NAME` picks an entry of
 `RL_CONFIGS`; every field can be overridden from the command line.
 
 Both the env config and the PPO config carry an episode length (the env's is what its own tests
@@ -24,7 +24,7 @@ ENV_NAMES = ("g1_locomotion", "point_mass")
 
 @dataclasses.dataclass(frozen=True)
 class PointMassConfig:
-    """The toy reach task of `psi0_jax.rl.toy_envs.PointMassReach` (its constructor's arguments)."""
+    """The toy reach task of `psi0_jax.system0.toy_envs.PointMassReach` (its constructor's arguments)."""
 
     dt: float = 0.05  # seconds per env step
     max_accel: float = 4.0  # acceleration at |action| = 1

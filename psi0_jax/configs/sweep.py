@@ -1,7 +1,7 @@
 """Typed, frozen config for a System-0 hyperparameter sweep, and its registry.
 
-A sweep is a grid over PPO's traced hyperparameters (`psi0_jax.rl.ppo.PPOHParams`) times a few
-seeds, every member of it trained by one vmapped, jitted program (`psi0_jax.rl.sweep`). An axis
+A sweep is a grid over PPO's traced hyperparameters (`psi0_jax.system0.ppo.PPOHParams`) times a few
+seeds, every member of it trained by one vmapped, jitted program (`psi0_jax.system0.sweep`). An axis
 is a tuple of values; an empty tuple keeps the base run's value. Fields that change the
 program's shapes (worlds, unroll length, network widths, the learning-rate schedule) cannot
 vary inside one program: sweep those with separate runs.

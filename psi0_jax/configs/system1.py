@@ -10,7 +10,7 @@ import dataclasses
 import os
 
 from psi0_jax.configs.base import check, check_choice
-from psi0_jax.layouts import ACTION_LAYOUTS, MAX_ACTION_DIM
+from psi0_jax.data.layouts import ACTION_LAYOUTS, MAX_ACTION_DIM
 
 DTYPES = ("float32", "bfloat16")
 TIME_SAMPLERS = ("uniform", "logit_normal", "beta")
@@ -113,7 +113,7 @@ class DataConfig:
     # "lerobot" reads the LeRobot dataset at `path`, "synthetic_g1" writes one first (joint space)
     source: str = "synthetic"
     path: str = ""  # EgoDex folder or LeRobot dataset root; "" = <run_dir>/data for synthetic
-    action_layout: str = "egodex48"  # layout the actions are stored in (psi0_jax.layouts)
+    action_layout: str = "egodex48"  # layout the actions are stored in (psi0_jax.data.layouts)
     num_synthetic_episodes: int = 16  # episodes the synthetic generators write
     synthetic_episode_len: int = 90  # frames per synthetic episode (30 Hz: 3 s)
     chunk_len: int = 16  # action chunk length H (Psi-0: 16 post-training, 30 fine-tuning)

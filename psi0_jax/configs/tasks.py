@@ -16,7 +16,7 @@ import math
 
 from psi0_jax.configs.base import Registry, check
 from psi0_jax.configs.envs import G1RobotConfig
-from psi0_jax.layouts import HANDS as SIDES
+from psi0_jax.data.layouts import HANDS as SIDES
 
 
 def hand_parts() -> tuple[str, ...]:

@@ -33,7 +33,7 @@ import numpy as np
 from jaxtyping import Float
 
 from psi0_jax.data.episodes import EpisodeFormatError
-from psi0_jax.layouts import EGODEX48, FINGERTIPS, HANDS
+from psi0_jax.data.layouts import EGODEX48, FINGERTIPS, HANDS
 
 CAMERA_JOINT = "camera"
 # ARKit names of the fingertips, in the layout's FINGERTIPS order.

@@ -22,7 +22,7 @@ import math
 import numpy as np
 from jaxtyping import Float
 
-from psi0_jax.layouts import get_layout
+from psi0_jax.data.layouts import get_layout
 
 
 class EpisodeFormatError(ValueError):

@@ -43,11 +43,11 @@ from jaxtyping import Bool, Float, Int
 from psi0_jax.configs.base import ConfigError
 from psi0_jax.configs.system1 import DataConfig
 from psi0_jax.data.egodex import Episode, find_episode_files, read_episode
+from psi0_jax.data.layouts import MAX_ACTION_DIM, ActionLayout, get_layout
 from psi0_jax.data.lerobot import INFO_PATH, read_lerobot_dataset
 from psi0_jax.data.normalize import NormStats, StreamingStats, normalize
 from psi0_jax.data.synthetic_egodex import write_synthetic_dataset
 from psi0_jax.data.synthetic_g1 import write_synthetic_g1_dataset
-from psi0_jax.layouts import MAX_ACTION_DIM, ActionLayout, get_layout
 from psi0_jax.system2.scene_features import SceneProjection
 from psi0_jax.system2.text_features import FeatureSource
 

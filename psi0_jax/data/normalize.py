@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Float
 
-from psi0_jax.layouts import ActionLayout, get_layout
+from psi0_jax.data.layouts import ActionLayout, get_layout
 
 MODES = ("zscore", "quantile")
 EPS = 1e-6  # keeps constant dims (std 0, q01 == q99) from dividing by zero

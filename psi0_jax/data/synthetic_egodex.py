@@ -32,7 +32,7 @@ from psi0_jax.data.egodex import (
     fingertip_joint,
     wrist_joint,
 )
-from psi0_jax.layouts import FINGERTIPS, HANDS
+from psi0_jax.data.layouts import FINGERTIPS, HANDS
 
 FPS = 30.0
 MIN_TASK_SECONDS = 3.0

@@ -1,7 +1,7 @@
 """Synthetic g1_36 demonstrations written as a LeRobot dataset: a stand-in for humanoid data.
 
 Post-training and fine-tuning read joint-space LeRobot datasets. Until the scripted MJX expert's
-demonstrations (`psi0_jax.envs.expert`) are wired into the data sources, this generator gives
+demonstrations (`psi0_jax.envs.tasks.reach_expert`) are wired into the data sources, this generator gives
 every joint-space stage something to train and test on without a robot or a download.
 
 Each episode is one of a few tasks with its own motion (a wave, a reach, a grasp, walking, a
@@ -25,8 +25,8 @@ import numpy as np
 from jaxtyping import Float
 
 from psi0_jax.data.episodes import JointEpisode
+from psi0_jax.data.layouts import G1_36
 from psi0_jax.data.lerobot import write_lerobot_dataset
-from psi0_jax.layouts import G1_36
 
 FPS = 30.0
 TRACKING_RATE = 0.25  # fraction of the command error a PD-tracked joint closes per frame

@@ -42,12 +42,12 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int, Key
 
+from psi0_jax.data.layouts import G1_36
 from psi0_jax.data.normalize import normalize, unnormalize
 from psi0_jax.envs.base import State
 from psi0_jax.envs.tasks.common import LocoManipulationTask, LowerBodyPolicy
-from psi0_jax.eval.system1 import LoadedExpert
-from psi0_jax.layouts import G1_36
 from psi0_jax.pipeline.executors import ChunkExecutor
+from psi0_jax.system1.inference import LoadedExpert
 
 REQUIRED_LAYOUT = G1_36.name  # the task's action vector; System-1 must speak it
 

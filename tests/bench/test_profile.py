@@ -7,9 +7,9 @@ import pytest
 
 from psi0_jax.bench import profile
 from psi0_jax.configs import registry
-from psi0_jax.models.action_expert import ActionExpert
-from psi0_jax.train.state import create_train_state
-from psi0_jax.train.step import make_train_step
+from psi0_jax.system1.action_expert import ActionExpert
+from psi0_jax.system1.state import create_train_state
+from psi0_jax.system1.step import make_train_step
 
 
 @pytest.mark.parametrize("name, kind", [

@@ -16,7 +16,7 @@ import pytest
 
 from psi0_jax.bench import system0
 from psi0_jax.envs.wrappers import wrap_for_training
-from psi0_jax.rl.toy_envs import PointMassReach
+from psi0_jax.system0.toy_envs import PointMassReach
 
 ROW_KEYS = {"bench", "impl", "num_worlds", "steps_per_call", "substeps", "ctrl_dt", "sim_dt",
             "solver_iterations", "ls_iterations", "contacts", "first_call_s", "call_s",
@@ -126,7 +126,7 @@ def brax_ppo_row():
 
 def test_our_ppo_row_times_steady_state_apart_from_compile(our_ppo_row):
     assert_finite_ppo_row(our_ppo_row, system0.OURS)
-    assert our_ppo_row["trainer"] == "psi0_jax.rl.ppo.make_update_step"
+    assert our_ppo_row["trainer"] == "psi0_jax.system0.ppo.make_update_step"
     assert our_ppo_row["compiled_variants"] == 1  # timed calls reused the first compilation
     assert our_ppo_row["first_call_s"] > our_ppo_row["call_s"]  # the compile is not in call_s
 

@@ -3,10 +3,10 @@ import json
 
 import pytest
 
-from psi0_jax.cli import config_from_cli
 from psi0_jax.configs.base import ConfigError, from_dict, to_json
 from psi0_jax.configs.registry import TRAIN_CONFIGS, get_train_config
 from psi0_jax.configs.system1 import TrainConfig
+from psi0_jax.runs.cli import config_from_cli
 
 
 def test_every_registered_config_validates():

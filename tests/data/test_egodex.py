@@ -13,8 +13,8 @@ from psi0_jax.data.egodex import (
     find_episode_files,
     read_episode,
 )
+from psi0_jax.data.layouts import EGODEX48, FINGERTIPS, HANDS
 from psi0_jax.data.synthetic_egodex import TASK_NAMES, so3_exp, write_synthetic_dataset
-from psi0_jax.layouts import EGODEX48, FINGERTIPS, HANDS
 from tests.data.conftest import EPISODE_LEN, NUM_EPISODES
 
 

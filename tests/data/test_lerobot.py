@@ -12,6 +12,7 @@ import pytest
 
 from psi0_jax.data import lerobot
 from psi0_jax.data.episodes import EpisodeFormatError, JointEpisode
+from psi0_jax.data.layouts import EGODEX48, G1_36
 from psi0_jax.data.lerobot import (
     LeRobotFormatError,
     column_to_numpy,
@@ -21,7 +22,6 @@ from psi0_jax.data.lerobot import (
     write_lerobot_dataset,
 )
 from psi0_jax.data.lerobot import write as lerobot_write
-from psi0_jax.layouts import EGODEX48, G1_36
 
 LENGTHS = (7, 12, 1, 20, 9)
 INSTRUCTIONS = ("pick up the red cup", "wave", "pick up the red cup", "öffne die Tür", "wave")

@@ -11,6 +11,7 @@ import pytest
 from psi0_jax.configs.base import ConfigError
 from psi0_jax.configs.system1 import DataConfig
 from psi0_jax.data.egodex import read_episode
+from psi0_jax.data.layouts import EGODEX48, MAX_ACTION_DIM
 from psi0_jax.data.loader import (
     BATCH_KEYS,
     ChunkDataset,
@@ -19,7 +20,6 @@ from psi0_jax.data.loader import (
     resolve_data_root,
 )
 from psi0_jax.data.normalize import QUANTILE_CLIP, NormStats, normalize
-from psi0_jax.layouts import EGODEX48, MAX_ACTION_DIM
 from psi0_jax.system2.text_features import TextProjectionFeatures
 from tests.data.conftest import EPISODE_LEN, NUM_EPISODES
 

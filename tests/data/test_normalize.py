@@ -7,8 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from psi0_jax.data.layouts import EGODEX48, G1_36
 from psi0_jax.data.normalize import QUANTILE_CLIP, NormStats, StreamingStats, normalize, unnormalize
-from psi0_jax.layouts import EGODEX48, G1_36
 
 
 def _data(seed: int = 0) -> np.ndarray:

@@ -2,8 +2,8 @@ import mujoco
 import numpy as np
 import pytest
 
+from psi0_jax.data.layouts import G1_36
 from psi0_jax.envs.g1 import constants as c
-from psi0_jax.layouts import G1_36
 
 
 def test_group_sizes_and_disjointness():

@@ -27,13 +27,8 @@ from psi0_jax.configs.tasks import (
     PushTaskConfig,
     get_task_config,
 )
+from psi0_jax.data.layouts import G1_36, G1_UPPER_BODY
 from psi0_jax.envs.g1 import constants as c
-from psi0_jax.envs.push_expert import (
-    make_push_expert,
-    palm_waypoint,
-    standoff_reached,
-    walk_velocity,
-)
 from psi0_jax.envs.tasks import (
     PUSH_INSTRUCTION_TEMPLATES,
     PUSH_INSTRUCTIONS,
@@ -54,7 +49,12 @@ from psi0_jax.envs.tasks.push import (
     hand_box_pair_name,
     push_failure,
 )
-from psi0_jax.layouts import G1_36, G1_UPPER_BODY
+from psi0_jax.envs.tasks.push_expert import (
+    make_push_expert,
+    palm_waypoint,
+    standoff_reached,
+    walk_velocity,
+)
 
 NUM_WORLDS = 4
 EXPERT_STEPS = 130  # the expert succeeds within ~110 control steps (3.7 s) at the debug scale
@@ -474,7 +474,7 @@ def test_expert_pushes_the_box_onto_the_spot(expert_rollout, config):
 # ---------------------------------------------------------------------------- slow
 @pytest.mark.slow
 def test_demo_recorder_records_push_demonstrations(task, config):
-    from psi0_jax.envs.expert import demonstrations_to_episodes, record_demonstrations
+    from psi0_jax.envs.tasks.reach_expert import demonstrations_to_episodes, record_demonstrations
 
     demos = record_demonstrations(task, 4, EXPERT_STEPS, jax.random.PRNGKey(11))
     assert demos["states"].shape == (4, EXPERT_STEPS, G1_36.dim)

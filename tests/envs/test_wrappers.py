@@ -14,9 +14,9 @@ from brax.envs.wrappers import training as brax_training
 
 from psi0_jax.configs.envs import get_env_config
 from psi0_jax.envs.g1.randomize import RANDOMIZED_FIELDS, make_randomization_fn
-from psi0_jax.envs.locomotion import G1LocomotionEnv
 from psi0_jax.envs.wrappers import WORLD_MODEL, WorldModelWrapper, wrap_for_training
-from psi0_jax.rl.toy_envs import WorldParameterPointMass, randomize_max_accel
+from psi0_jax.system0.locomotion import G1LocomotionEnv
+from psi0_jax.system0.toy_envs import WorldParameterPointMass, randomize_max_accel
 
 
 class _CounterEnv(brax_base.Env):

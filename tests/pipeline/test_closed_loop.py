@@ -23,17 +23,17 @@ import pytest
 
 from psi0_jax.configs.registry import get_train_config
 from psi0_jax.configs.tasks import get_task_config
+from psi0_jax.data.layouts import G1_36, G1_UPPER_BODY
 from psi0_jax.data.lerobot import write_lerobot_dataset
-from psi0_jax.envs.expert import demonstrations_to_episodes
 from psi0_jax.envs.g1 import constants as c
 from psi0_jax.envs.tasks.reach import INSTRUCTIONS
-from psi0_jax.eval import pipeline as eval_pipeline
-from psi0_jax.eval.system1 import load_action_expert
-from psi0_jax.layouts import G1_36, G1_UPPER_BODY
+from psi0_jax.envs.tasks.reach_expert import demonstrations_to_episodes
+from psi0_jax.pipeline import evaluate as eval_pipeline
 from psi0_jax.pipeline.closed_loop import Pipeline, PipelineError
 from psi0_jax.pipeline.executors import ChunkExecutor, SynchronousExecutor, make_executor
-from psi0_jax.train.checkpoints import CheckpointError
-from psi0_jax.train.trainer import train
+from psi0_jax.runs.checkpoints import CheckpointError
+from psi0_jax.system1.inference import load_action_expert
+from psi0_jax.system1.trainer import train
 
 NUM_EPISODES = 2
 NUM_STEPS = 10

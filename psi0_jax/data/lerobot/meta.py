@@ -11,6 +11,7 @@ import math
 import os
 from typing import Any
 
+from psi0_jax.data.layouts import ACTION_LAYOUTS, ActionLayout, get_layout
 from psi0_jax.data.lerobot.schema import (
     ACTION_KEY,
     ENVIRONMENT_KEY,
@@ -21,7 +22,6 @@ from psi0_jax.data.lerobot.schema import (
     LeRobotFormatError,
     layout_feature_names,
 )
-from psi0_jax.layouts import ACTION_LAYOUTS, ActionLayout, get_layout
 
 
 def _environment_width(info: dict[str, Any], info_path: str) -> int:

@@ -19,6 +19,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from psi0_jax.data.episodes import JointEpisode
+from psi0_jax.data.layouts import ActionLayout
 from psi0_jax.data.lerobot.columns import column_to_numpy
 from psi0_jax.data.lerobot.meta import (
     _check_version,
@@ -40,7 +41,6 @@ from psi0_jax.data.lerobot.schema import (
     VECTOR_KEYS,
     LeRobotFormatError,
 )
-from psi0_jax.layouts import ActionLayout
 
 
 def read_lerobot_dataset(

@@ -8,7 +8,7 @@ from here; this one imports none of them.
 from __future__ import annotations
 
 from psi0_jax.data.episodes import EpisodeFormatError
-from psi0_jax.layouts import ActionLayout, get_layout
+from psi0_jax.data.layouts import ActionLayout, get_layout
 
 SUPPORTED_VERSIONS = ("v2.1", "v3.0")
 STATE_KEY = "observation.state"

@@ -11,6 +11,7 @@ from typing import Any
 import numpy as np
 from jaxtyping import Float
 
+from psi0_jax.data.layouts import ActionLayout
 from psi0_jax.data.lerobot.meta import (
     _check_version,
     _load_json,
@@ -27,7 +28,6 @@ from psi0_jax.data.lerobot.schema import (
     LeRobotFormatError,
 )
 from psi0_jax.data.normalize import NormStats, StreamingStats
-from psi0_jax.layouts import ActionLayout
 
 
 def dataset_stats(

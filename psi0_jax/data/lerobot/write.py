@@ -22,6 +22,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from psi0_jax.data.episodes import JointEpisode
+from psi0_jax.data.layouts import ActionLayout, get_layout
 from psi0_jax.data.lerobot.schema import (
     ACTION_KEY,
     ENVIRONMENT_KEY,
@@ -41,7 +42,6 @@ from psi0_jax.data.lerobot.schema import (
     VECTOR_KEYS,
     layout_feature_names,
 )
-from psi0_jax.layouts import ActionLayout, get_layout
 
 # Rough uncompressed bytes per frame beyond the two vectors (5 scalars + 2 list offsets).
 _SCALAR_BYTES_PER_FRAME = 5 * 8 + 2 * 4

@@ -13,7 +13,7 @@ from collections.abc import Sequence
 import mujoco
 import numpy as np
 
-from psi0_jax.layouts import G1_36
+from psi0_jax.data.layouts import G1_36
 
 SIDES = ("left", "right")
 

@@ -21,18 +21,18 @@ from jaxtyping import Array, Bool, Float, Int, Key
 from mujoco import mjx
 
 from psi0_jax.configs.tasks import G1TaskConfig
-from psi0_jax.envs import rewards as rw
+from psi0_jax.data.layouts import G1_36, G1_LOCOMOTION_COMMANDS, G1_UPPER_BODY
 from psi0_jax.envs.base import MjxEnv, State, physics_is_healthy, tree_where
 from psi0_jax.envs.g1 import constants as c
 from psi0_jax.envs.g1.model import default_qpos
-from psi0_jax.envs.locomotion import (
+from psi0_jax.system0 import rewards as rw
+from psi0_jax.system0.locomotion import (
     ACTOR_FRAME,
     COMMANDS,
     _roll_pitch_yaw,
     _rotation_z,
     _yaw_of,
 )
-from psi0_jax.layouts import G1_36, G1_LOCOMOTION_COMMANDS, G1_UPPER_BODY
 
 LowerBodyPolicy = Callable[[Mapping[str, Array], Float[Array, "8"]], Float[Array, "15"]]
 

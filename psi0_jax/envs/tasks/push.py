@@ -51,7 +51,6 @@ from mujoco import mjx
 from psi0_jax.configs.tasks import PushTaskConfig
 from psi0_jax.envs.g1 import constants as c
 from psi0_jax.envs.g1.model import build_g1_spec
-from psi0_jax.envs.locomotion import _rotation_z
 from psi0_jax.envs.tasks.common import (
     G1ManipulationTask,
     LowerBodyPolicy,
@@ -61,6 +60,7 @@ from psi0_jax.envs.tasks.common import (
     side_sign,
     yaw_quat,
 )
+from psi0_jax.system0.locomotion import _rotation_z
 
 # What this task adds to the G1 model, by name.
 TABLE_BODY = "push_table"  # mocap body: fixed in the world, placed per episode

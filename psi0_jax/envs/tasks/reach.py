@@ -34,7 +34,7 @@ Lower-body controller (`tasks.common`, shared by every G1 task). The default,
 stance alone falls forward within ~2 s); it ignores the commands, so the task runs without a
 trained System-0. A trained System-0 plugs in through `make_system0_policy`:
 
-    policy, params, assets = psi0_jax.rl.checkpoint.restore_policy(run_dir)
+    policy, params, assets = psi0_jax.system0.checkpoint.restore_policy(run_dir)
     task = ReachTask(config)                                # builds the model once
     task = task.with_lower_body_policy(make_system0_policy(task, policy, params, assets))
 
@@ -60,7 +60,6 @@ from mujoco import mjx
 from psi0_jax.configs.tasks import ReachTaskConfig
 from psi0_jax.envs.g1 import constants as c
 from psi0_jax.envs.g1.model import build_g1_spec
-from psi0_jax.envs.locomotion import _rotation_z
 from psi0_jax.envs.tasks.common import (  # noqa: F401  (re-exported: the reach API's home)
     ARM_JOINTS_BY_SIDE,
     HAND_JOINTS_BY_SIDE,
@@ -73,6 +72,7 @@ from psi0_jax.envs.tasks.common import (  # noqa: F401  (re-exported: the reach 
     side_instructions,
     side_sign,
 )
+from psi0_jax.system0.locomotion import _rotation_z
 
 # What this task adds to the G1 model, by name.
 TARGET_BODY = "reach_target"  # mocap body: the episode's target point

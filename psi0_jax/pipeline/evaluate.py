@@ -1,0 +1,412 @@
+"""Closed-loop evaluation of the three tiers on a reach task, from checkpoints alone.
+
+    python -m psi0_jax.pipeline.evaluate --system1 runs/posttrain_debug [--system0 runs/rl/debug]
+        [--task debug] [--episodes 64] [--seed 0] [--replan-every K] [--out-dir DIR]
+        [--executor sync|async|rtc] [--delay D] [--with-stance]
+    make eval CKPT=runs/posttrain_debug ARGS="--episodes 16"
+
+System-1 is rebuilt from its run directory (`load_action_expert`, which refuses a checkpoint of
+another action layout, e.g. the egodex48 pretraining one, naming both layouts) and System-0 from
+its own (`restore_policy` + `make_system0_policy`, which refuses a controller whose joints,
+rates, history, action scale or standing pose differ from the task's, naming the field). Without
+a System-0 the task's scripted stance holds the legs and ignores the 8 commands; the summary
+says so. Both refusals happen before any physics is compiled. `--with-stance` also runs the
+scripted stance on the same seeded episodes, in the same compiled program, into
+`<out-dir>_stance`: what System-0 adds to or takes from System-1's success, for one compile.
+
+`num_episodes` seeded episodes run in parallel in one jitted program (`Pipeline.rollout`), each
+for the task's `episode_length` control steps. `out_dir` receives:
+
+- `metrics.json`: `success_rate` with its Wilson 95% interval (`success_ci95`), `successes`;
+  `time_to_success_s` (median over successful episodes, seconds from the first action to the
+  step that completed the predicate; null without successes) and its mean; `fall_rate`;
+  `nonfinite_reset_rate`; `final_distance_m` (mean fingertip-to-target distance at the end) and
+  `min_distance_m` (mean over episodes of the closest approach); `action_jerk` (mean absolute
+  third difference of the 28 upper-body targets over time, divided by dt^3: rad/s^3);
+  `command_tracking_error/<dim>` (mean absolute error between each of the 8 commands and the
+  proprioception measured after the step, angles wrapped, over steps before a fall; with the
+  scripted stance this only measures how far standing still is from what System-1 asked);
+  `success_rate_by_hand/<side>`; and what ran (checkpoints, steps, executor, rates, wall time);
+- `pipeline.png`: success fraction against time (with the Wilson band), and every episode's
+  fingertip distance against time with the success radius;
+- `summary.txt`: the one-screen summary also printed to the terminal.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import time
+from collections.abc import Sequence
+from typing import Any
+
+import jax
+import numpy as np
+
+from psi0_jax.configs.tasks import get_task_config
+from psi0_jax.data.layouts import G1_LOCOMOTION_COMMANDS, G1_UPPER_BODY
+from psi0_jax.envs.g1 import constants as c
+from psi0_jax.envs.tasks import make_system0_policy, make_task
+from psi0_jax.pipeline.closed_loop import REQUIRED_LAYOUT, Pipeline
+from psi0_jax.pipeline.executors import EXECUTORS, make_executor
+from psi0_jax.runs.checkpoints import CheckpointError
+from psi0_jax.runs.cli import use_compilation_cache
+from psi0_jax.system0.evaluate import COMMAND_DIMS
+from psi0_jax.system1.inference import load_action_expert
+
+WILSON_Z = 1.959963984540054  # two-sided 95% normal quantile
+_ANGLE_COMMANDS = ("torso_roll", "torso_pitch", "torso_yaw", "target_yaw")
+STANCE_NOTE = "scripted stance (no System-0 given; the legs ignore the 8 commands)"
+
+
+@dataclasses.dataclass(frozen=True)
+class RunInfo:
+    """What ran, for the record and the summary."""
+
+    task: str
+    system1: str
+    system1_step: int
+    system0: str  # a run directory, or STANCE_NOTE
+    system0_step: int | None
+    replan_every: int
+    chunk_len: int
+    num_sample_steps: int
+    executor: str = "sync"  # chunk execution mode: sync, async or rtc (pipeline.executors)
+    delay: int = 0  # modelled System-1 inference latency, control steps (async, rtc)
+
+
+# ------------------------------------------------------------------------------------ metrics
+def wilson_interval(successes: int, trials: int, z: float = WILSON_Z) -> tuple[float, float]:
+    """Wilson score interval of a binomial proportion; (0, 1) with no trials.
+
+    Unlike the normal approximation it stays inside [0, 1] and is not empty at 0 or n
+    successes, which is where small evaluations often land.
+    """
+    if trials <= 0:
+        return 0.0, 1.0
+    p = successes / trials
+    denominator = 1.0 + z * z / trials
+    centre = (p + z * z / (2 * trials)) / denominator
+    half = z * math.sqrt(p * (1 - p) / trials + z * z / (4 * trials * trials)) / denominator
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def action_jerk(actions: np.ndarray, dt: float) -> float | None:
+    """Mean |third difference| of the upper-body targets over time / dt^3 (rad/s^3);
+    `actions` [E, T, 36]. None with fewer than 4 steps."""
+    upper = np.asarray(actions, np.float64)[:, :, G1_UPPER_BODY]
+    if upper.shape[1] < 4:
+        return None
+    return float(np.mean(np.abs(np.diff(upper, n=3, axis=1))) / dt ** 3)
+
+
+def _wrap(angle: np.ndarray) -> np.ndarray:
+    return (angle + np.pi) % (2 * np.pi) - np.pi
+
+
+def command_tracking_error(actions: np.ndarray, next_states: np.ndarray, fallen: np.ndarray
+                           ) -> dict[str, float | None]:
+    """Per command dim, mean |command - measured after the step| over upright steps."""
+    commanded = np.asarray(actions, np.float64)[..., G1_LOCOMOTION_COMMANDS]
+    measured = np.asarray(next_states, np.float64)[..., G1_LOCOMOTION_COMMANDS]
+    error = commanded - measured
+    upright = ~np.asarray(fallen, bool)
+    out: dict[str, float | None] = {}
+    for i, name in enumerate(COMMAND_DIMS):
+        e = _wrap(error[..., i]) if name in _ANGLE_COMMANDS else error[..., i]
+        out[name] = float(np.mean(np.abs(e[upright]))) if upright.any() else None
+    return out
+
+
+def summarize_rollout(records: dict[str, Any], control_dt: float) -> dict[str, Any]:
+    """The metrics of one `Pipeline.rollout` (host arrays or device arrays)."""
+    r = {k: np.asarray(v) for k, v in records.items()}
+    num_episodes, num_steps = r["success"].shape
+    diverged = r["nonfinite"].any(axis=1)
+    # The task latches success until a fall; a diverged world was reset mid-episode, so its
+    # latched flags describe a different episode: it counts as a failure.
+    succeeded = r["success"][:, -1] & ~diverged
+    fell = r["fallen"].any(axis=1)
+    first = np.argmax(r["success"], axis=1)
+    times = (first[succeeded] + 1) * control_dt
+    successes = int(succeeded.sum())
+    lo, hi = wilson_interval(successes, num_episodes)
+    by_hand = {}
+    for index, side in enumerate(c.SIDES):
+        mask = r["hand"] == index
+        by_hand[side] = float(succeeded[mask].mean()) if mask.any() else None
+    return {
+        "num_episodes": int(num_episodes),
+        "num_steps": int(num_steps),
+        "control_dt": float(control_dt),
+        "successes": successes,
+        "success_rate": successes / num_episodes,
+        "success_ci95": [lo, hi],
+        "time_to_success_s": float(np.median(times)) if successes else None,
+        "time_to_success_mean_s": float(np.mean(times)) if successes else None,
+        "fall_rate": float(fell.mean()),
+        "nonfinite_reset_rate": float(diverged.mean()),
+        "final_distance_m": float(np.mean(r["distance"][:, -1])),
+        "min_distance_m": float(np.mean(r["distance"].min(axis=1))),
+        "action_jerk": action_jerk(r["actions"], control_dt),
+        "command_tracking_error": command_tracking_error(r["actions"], r["next_states"],
+                                                         r["fallen"]),
+        "success_rate_by_hand": by_hand,
+        "success_per_episode": [bool(x) for x in succeeded],
+    }
+
+
+# ------------------------------------------------------------------------------------ outputs
+def plot_rollout(records: dict[str, Any], metrics: dict[str, Any], success_radius: float,
+                 path: str) -> str:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    success = np.asarray(records["success"], bool)
+    distance = np.asarray(records["distance"], np.float64)
+    dt = metrics["control_dt"]
+    time_s = (np.arange(success.shape[1]) + 1) * dt
+    # Fraction of episodes whose predicate has held by time t (latched until a fall).
+    fraction = np.maximum.accumulate(success, axis=1).mean(axis=0)
+    band = np.array([wilson_interval(int(round(f * success.shape[0])), success.shape[0])
+                     for f in fraction])
+    fig, (ax_success, ax_distance) = plt.subplots(1, 2, figsize=(11, 4))
+    ax_success.plot(time_s, fraction, color="tab:green")
+    ax_success.fill_between(time_s, band[:, 0], band[:, 1], color="tab:green", alpha=0.2,
+                            label="Wilson 95%")
+    ax_success.set(xlabel="time (s)", ylabel="success fraction", ylim=(-0.02, 1.02),
+                   title=f"success {metrics['success_rate']:.0%} of {metrics['num_episodes']}")
+    ax_success.legend(loc="upper left")
+    for episode, ok in enumerate(metrics["success_per_episode"]):
+        ax_distance.plot(time_s, distance[episode], lw=0.8, alpha=0.7,
+                         color="tab:green" if ok else "tab:red")
+    ax_distance.axhline(success_radius, ls="--", color="k", lw=1, label="success radius")
+    ax_distance.set(xlabel="time (s)", ylabel="fingertip to target (m)",
+                    title="fingertip distance (green: success)")
+    ax_distance.legend(loc="upper right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def _fmt(value: float | None, spec: str, unit: str = "") -> str:
+    return "n/a" if value is None else f"{value:{spec}}{unit}"
+
+
+def format_summary(metrics: dict[str, Any], info: RunInfo, success_radius: float) -> str:
+    m = metrics
+    lo, hi = m["success_ci95"]
+    horizon_s = m["num_steps"] * m["control_dt"]
+    system0 = (info.system0 if info.system0_step is None
+               else f"{info.system0} (step {info.system0_step})")
+    tracking = "  ".join(f"{name} {_fmt(value, '.3f')}"
+                         for name, value in m["command_tracking_error"].items())
+    lines = [
+        f"psi0_jax closed-loop eval: task {info.task!r}, {m['num_episodes']} episodes x "
+        f"{m['num_steps']} steps ({horizon_s:.1f} s at {1 / m['control_dt']:.0f} Hz)",
+        f"  System-1  {info.system1} (step {info.system1_step}, {REQUIRED_LAYOUT}, chunk "
+        f"{info.chunk_len}, {info.executor} executor, replan every {info.replan_every}"
+        + (f", delay {info.delay}" if info.executor != "sync" else "")
+        + f", {info.num_sample_steps} flow steps)",
+        f"  System-0  {system0}",
+        f"  success          {m['successes']}/{m['num_episodes']} = {m['success_rate']:.1%}  "
+        f"(95% Wilson CI {lo:.1%} - {hi:.1%})",
+        "  by hand          " + "  ".join(f"{side} {_fmt(v, '.1%')}"
+                                           for side, v in m["success_rate_by_hand"].items()),
+        f"  time to success  median {_fmt(m['time_to_success_s'], '.2f', ' s')}, mean "
+        f"{_fmt(m['time_to_success_mean_s'], '.2f', ' s')}",
+        f"  falls            {m['fall_rate']:.1%}   diverged physics {m['nonfinite_reset_rate']:.1%}",
+        f"  distance         final {m['final_distance_m']:.3f} m, closest {m['min_distance_m']:.3f}"
+        f" m (success radius {success_radius:.3f} m)",
+        f"  action jerk      {_fmt(m['action_jerk'], '.3g', ' rad/s^3')} (upper-body targets)",
+        f"  command error    {tracking}",
+    ]
+    if "wall_seconds" in m:
+        shared = m.get("lower_bodies_in_program", 1)
+        lines.append(f"  wall             {m['wall_seconds']:.1f} s (compile included"
+                     + (f"; one program for {shared} lower bodies)" if shared > 1 else ")"))
+    return "\n".join(lines)
+
+
+def write_rollout_video(pipeline: Pipeline, qpos: np.ndarray, path: str) -> str | None:
+    """Episode 0 drawn by MuJoCo's renderer on the CPU; None (and a note) where no off-screen
+    GL context exists, so a headless machine still gets its metrics."""
+    from psi0_jax.envs import render as rendering
+
+    model, _, camera = rendering.view_of(pipeline.task)
+    try:
+        frames = rendering.render_frames(model, qpos, width=320, height=240, camera=camera)
+        return rendering.write_mp4(path, frames, fps=1.0 / pipeline.control_dt)
+    except rendering.RenderError as error:
+        print(f"[psi0_jax.pipeline] no video: {error}", flush=True)
+        return None
+
+
+def _write_outputs(pipeline: Pipeline, info: RunInfo, records: dict[str, Any], wall: float,
+                   seed: int, out_dir: str, quiet: bool, render: bool) -> dict[str, Any]:
+    """metrics.json, pipeline.png, summary.txt and (with `render`) rollout.mp4 of episode 0."""
+    task_config = pipeline.task.config
+    metrics = summarize_rollout(records, pipeline.control_dt)
+    metrics.update(seed=int(seed), wall_seconds=wall, run=dataclasses.asdict(info),
+                   lower_bodies_in_program=pipeline.num_lower_bodies,
+                   success_radius_m=float(task_config.success_radius),
+                   success_hold_steps=int(task_config.success_hold_steps))
+    os.makedirs(out_dir, exist_ok=True)
+    with open(os.path.join(out_dir, "metrics.json"), "w") as f:
+        json.dump(metrics, f, indent=2)
+    plot_rollout(records, metrics, task_config.success_radius,
+                 os.path.join(out_dir, "pipeline.png"))
+    written = ["metrics.json", "pipeline.png", "summary.txt"]
+    if render and write_rollout_video(pipeline, np.asarray(records["episode0_qpos"]),
+                                      os.path.join(out_dir, "rollout.mp4")):
+        written.append("rollout.mp4")
+    summary = format_summary(metrics, info, task_config.success_radius)
+    summary += f"\n  written          {out_dir}/{{{', '.join(written)}}}"
+    with open(os.path.join(out_dir, "summary.txt"), "w") as f:
+        f.write(summary + "\n")
+    if not quiet:
+        print(summary)
+    return metrics
+
+
+def evaluate_each(pipeline: Pipeline, infos: Sequence[RunInfo], num_episodes: int, seed: int,
+                  out_dirs: Sequence[str], num_steps: int | None = None, quiet: bool = False,
+                  render: bool = True) -> list[dict[str, Any]]:
+    """Roll `pipeline` out once (`Pipeline.rollout_each`) and write each lower body's outputs
+    (`evaluate`'s files) into its own `out_dirs` entry; `infos` describe them in order."""
+    if not len(infos) == len(out_dirs) == pipeline.num_lower_bodies:
+        raise ValueError(f"{len(infos)} run infos and {len(out_dirs)} output folders for a "
+                         f"pipeline of {pipeline.num_lower_bodies} lower bodies")
+    num_steps = pipeline.task.config.episode_length if num_steps is None else int(num_steps)
+    start = time.perf_counter()
+    blocks = jax.device_get(pipeline.rollout_each(jax.random.PRNGKey(seed), num_episodes,
+                                                  num_steps))
+    wall = time.perf_counter() - start
+    return [_write_outputs(pipeline, info, records, wall, seed, out_dir, quiet, render)
+            for info, records, out_dir in zip(infos, blocks, out_dirs, strict=True)]
+
+
+def evaluate(pipeline: Pipeline, info: RunInfo, num_episodes: int, seed: int, out_dir: str,
+             num_steps: int | None = None, quiet: bool = False, render: bool = True
+             ) -> dict[str, Any]:
+    """Roll `pipeline` out, write metrics.json, pipeline.png, summary.txt and (with `render`)
+    rollout.mp4 of episode 0 into `out_dir`."""
+    return evaluate_each(pipeline, [info], num_episodes, seed, [out_dir], num_steps, quiet,
+                         render)[0]
+
+
+def default_out_dir(system1_path: str, task_config_name: str) -> str:
+    """<System-1 run dir>/eval_pipeline/<task>."""
+    run_dir = os.path.normpath(system1_path)
+    if os.path.basename(run_dir) == "checkpoints":  # given the checkpoints folder itself
+        run_dir = os.path.dirname(run_dir)
+    return os.path.join(run_dir, "eval_pipeline", task_config_name)
+
+
+def evaluate_pipeline(system1_path: str, system0_path: str | None, task_config_name: str = "debug",
+                      num_episodes: int = 64, seed: int = 0, out_dir: str | None = None,
+                      replan_every: int | None = None, num_steps: int | None = None,
+                      quiet: bool = False, render: bool = True, executor: str = "sync",
+                      delay: int | None = None) -> dict[str, Any]:
+    """Rebuild System-1 (and System-0, or the scripted stance when `system0_path` is None) from
+    their checkpoints, run the task's episodes in parallel and write the outputs (module doc).
+    `out_dir` defaults to <system1_path>/eval_pipeline/<task>; `replan_every` to half a chunk;
+    `executor` picks the chunk execution mode (`pipeline.executors`: "sync", "async", "rtc"),
+    whose modelled inference latency `delay` (control steps) defaults to 0 for "sync" and to
+    half the replan period for the others."""
+    if out_dir is None:
+        out_dir = default_out_dir(system1_path, task_config_name)
+    return evaluate_lower_bodies(system1_path, [system0_path], [out_dir], task_config_name,
+                                 num_episodes, seed, replan_every, num_steps, quiet, render,
+                                 executor, delay)[0]
+
+
+def evaluate_lower_bodies(system1_path: str, system0_paths: Sequence[str | None],
+                          out_dirs: Sequence[str], task_config_name: str = "debug",
+                          num_episodes: int = 64, seed: int = 0, replan_every: int | None = None,
+                          num_steps: int | None = None, quiet: bool = False, render: bool = True,
+                          executor: str = "sync", delay: int | None = None
+                          ) -> list[dict[str, Any]]:
+    """`evaluate_pipeline` for several lower bodies at once (System-0 run directories, None for
+    the scripted stance), each writing into its `out_dirs` entry: one compiled program runs the
+    same seeded episodes under each (`Pipeline.rollout_each`)."""
+    if len(system0_paths) != len(out_dirs) or not out_dirs:
+        raise ValueError(f"{len(system0_paths)} lower bodies and {len(out_dirs)} output "
+                         "folders: give one folder per lower body")
+    # Checkpoints first: a mismatch is refused before any MJX model is built or compiled.
+    system1 = load_action_expert(system1_path, expected_layout=REQUIRED_LAYOUT)
+    # Half a chunk: each replan sees a fresh state while the chunk still overlaps the last one.
+    replan = max(1, system1.chunk_len // 2) if replan_every is None else int(replan_every)
+    if delay is None:
+        delay = 0 if executor == "sync" else replan // 2
+    chunk_executor = make_executor(executor, replan, int(delay))
+    chunk_executor.validate(system1.chunk_len)  # before any physics is compiled
+    from psi0_jax.system0.checkpoint import restore_policy
+
+    system0s = [None if path is None else restore_policy(path) for path in system0_paths]
+    task_config = get_task_config(task_config_name).task
+    task = make_task(task_config)
+    lower_bodies = [None if system0 is None else make_system0_policy(task, *system0)
+                    for system0 in system0s]
+    pipeline = Pipeline(task, system1, chunk_executor, lower_bodies)
+    infos = [RunInfo(
+        task=task_config_name, system1=system1_path, system1_step=system1.step,
+        system0=STANCE_NOTE if system0 is None else path,
+        system0_step=None if system0 is None else int(system0[2]["checkpoint_step"]),
+        replan_every=replan, chunk_len=system1.chunk_len,
+        num_sample_steps=pipeline.num_sample_steps, executor=executor, delay=int(delay))
+        for path, system0 in zip(system0_paths, system0s, strict=True)]
+    return evaluate_each(pipeline, infos, num_episodes, seed, out_dirs, num_steps, quiet, render)
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(prog="python -m psi0_jax.pipeline.evaluate",
+                                     description="Closed-loop System-1 + System-0 evaluation")
+    parser.add_argument("--system1", required=True, help="System-1 run dir (g1_36 checkpoint)")
+    parser.add_argument("--system0", default=None,
+                        help="System-0 run dir; omitted: the task's scripted stance")
+    parser.add_argument("--task", default="debug", help="task config name (debug, reach)")
+    parser.add_argument("--episodes", type=int, default=64, help="parallel seeded episodes")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--steps", type=int, default=None,
+                        help="control steps per episode (default: the task's episode_length)")
+    parser.add_argument("--replan-every", type=int, default=None,
+                        help="control steps between System-1 samples (default: chunk_len // 2)")
+    parser.add_argument("--executor", default="sync", choices=tuple(EXECUTORS),
+                        help="chunk execution: sync (wait for each chunk), async (inference "
+                             "takes --delay steps, the old chunk plays on), rtc (async with "
+                             "real-time chunking inpainting)")
+    parser.add_argument("--delay", type=int, default=None,
+                        help="inference latency in control steps for async/rtc (default: "
+                             "replan_every // 2); must be < replan_every")
+    parser.add_argument("--out-dir", default=None,
+                        help="default: <system1>/eval_pipeline/<task>")
+    parser.add_argument("--with-stance", action="store_true",
+                        help="also run the scripted stance on the same episodes, in the same "
+                             "program, into <out-dir>_stance (needs --system0)")
+    parser.add_argument("--no-render", action="store_true", help="skip rollout.mp4")
+    args = parser.parse_args(argv)
+    if args.with_stance and args.system0 is None:
+        parser.error("--with-stance compares the scripted stance with a --system0 run; give one")
+    use_compilation_cache()
+    out_dir = args.out_dir or default_out_dir(args.system1, args.task)
+    system0s, out_dirs = [args.system0], [out_dir]
+    if args.with_stance:
+        system0s, out_dirs = [args.system0, None], [out_dir, out_dir.rstrip("/") + "_stance"]
+    try:
+        evaluate_lower_bodies(args.system1, system0s, out_dirs, args.task, args.episodes,
+                              args.seed, args.replan_every, args.steps,
+                              render=not args.no_render, executor=args.executor,
+                              delay=args.delay)
+    except (CheckpointError, ValueError, KeyError) as error:
+        raise SystemExit(f"error: {error}") from None
+
+
+if __name__ == "__main__":
+    main()

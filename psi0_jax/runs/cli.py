@@ -1,0 +1,72 @@
+"""Command-line config selection shared by every entry point:
+
+    python -m psi0_jax.system1.pretrain --config debug --num-steps 50 --optim.learning-rate 3e-4
+
+`--config NAME` picks a registry entry ("did you mean" on a typo); every other flag overrides a
+field of it (tyro turns the dataclass tree into flags).
+
+`use_compilation_cache()` gives the training, recording and evaluation commands a persistent
+XLA compilation cache, so that running a command again skips most of its compiles (module
+comments below say where it lives and how to turn it off). Benchmarks never call it: the
+compile times they report are real ones.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from collections.abc import Sequence
+from typing import TypeVar
+
+import tyro
+
+from psi0_jax.configs.base import Registry
+
+C = TypeVar("C")
+
+# Where the commands keep compiled XLA programs between runs. About half of a CPU run's time
+# is compilation (275 of 578 s in one `make demo` on 2 cores, docs/benchmarks.md), and the
+# programs are the same from one run to the next. A path in PSI0_JAX_COMPILATION_CACHE moves the cache,
+# "off" disables it; JAX's own JAX_COMPILATION_CACHE_DIR (or a cache a caller already set, as
+# the test suite does) takes precedence. Entries are keyed on the program and the XLA version
+# and flags, so a hit is the executable XLA would have built again.
+CACHE_ENV = "PSI0_JAX_COMPILATION_CACHE"
+CACHE_MAX_BYTES = 4 * 2**30  # least recently used entries go beyond this
+
+
+def default_cache_dir() -> str:
+    root = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(root, "psi0_jax", "jax_compilation")
+
+
+def use_compilation_cache() -> str | None:
+    """Point JAX at the persistent compilation cache unless one is set or it is disabled;
+    returns the directory in use (None: no persistent cache)."""
+    import jax
+
+    current = jax.config.jax_compilation_cache_dir
+    if current:
+        return current
+    setting = os.environ.get(CACHE_ENV, "").strip()
+    if setting.lower() in ("off", "0", "false", "no"):
+        return None
+    path = os.path.abspath(os.path.expanduser(setting or default_cache_dir()))
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_compilation_cache_max_size", CACHE_MAX_BYTES)
+    return path
+
+
+def config_from_cli(
+    registry: Registry[C], default: str, argv: Sequence[str] | None = None, prog: str | None = None
+) -> C:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    chooser = argparse.ArgumentParser(add_help=False)
+    chooser.add_argument("--config", default=default)
+    chosen, rest = chooser.parse_known_args(argv)
+    try:
+        base = registry.get(chosen.config)
+    except KeyError as error:
+        raise SystemExit(f"error: {error.args[0]}") from None
+    description = f"Config {chosen.config!r} (choose with --config; known: {', '.join(registry.names())})"
+    return tyro.cli(type(base), default=base, args=rest, prog=prog, description=description)

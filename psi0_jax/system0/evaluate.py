@@ -1,0 +1,426 @@
+"""Evaluation of System-0 policies: seeded parallel episodes, tracking errors, `eval.json`, video.
+
+`python -m psi0_jax.system0.evaluate --run-dir runs/rl/debug` (`make eval-rl CONFIG=debug`) loads the
+newest checkpoint of a run from its directory alone, rebuilds the env from the saved config,
+evaluates the deterministic policy and renders one rollout into the run directory.
+
+`evaluate(env, policy_fn, num_episodes, seed)` runs `num_episodes` worlds in one jitted
+`lax.scan` (vmapped over worlds; no auto-reset: each world plays exactly one episode, which ends
+at the first `done` or at the time limit). The returned dict (and `eval.json`) holds:
+
+- `num_episodes`, `episode_length` (the time limit), `seed`;
+- `episode/return_mean`, `episode/return_std`, `episode/length_mean` (steps, the ending step
+  included), `episode/fall_rate` (fraction of episodes that ended before the time limit: for the
+  G1 a fall), `episode/nonfinite_reset_rate` (episodes ended by a diverged physics state);
+- `reward/<name>`: each reward term's mean per step while alive;
+- `metric/<name>`: the env's other per-step metrics, likewise (the point mass's `distance`);
+- G1 locomotion only, for each of the 8 commands in g1_36 order (`torso_roll`, `torso_pitch`,
+  `torso_yaw`, `base_height`, `vx`, `vy`, `yaw_rate`, `target_yaw`):
+  `tracking_error/<dim>` (mean absolute error, in the command's unit) and `tracking_rmse/<dim>`,
+  over alive steps, comparing the command in force during a step with what was measured after
+  it, in the frames the env rewards (velocities in the pelvis heading frame, torso angles
+  relative to it). The target-yaw error only counts heading-mode steps (elsewhere the target
+  follows the robot); `tracking/heading_mode_fraction` says how many there were. NaN (null in
+  JSON) where no step qualified;
+- G1 locomotion only, where the falls happen, each against how common that moment is among
+  alive steps: `fall/count`, `fall/step_median`, `fall/within_1s_of_push_fraction` (falls whose
+  last push came at most 1 s before) against `steps/within_1s_of_push_fraction`, and
+  `fall/while_standing_fraction` (falls under a standing command) against
+  `steps/standing_fraction`. A fall fraction well above its step fraction names the cause.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import tyro
+from brax.envs.base import Env
+from jaxtyping import Array, Float
+
+from psi0_jax.configs.rl import RLConfig
+from psi0_jax.envs.render import RenderError
+from psi0_jax.runs.checkpoints import CheckpointError
+from psi0_jax.runs.cli import use_compilation_cache
+from psi0_jax.system0.checkpoint import config_from_assets, load_policy, restore_policy
+
+__all__ = ["COMMAND_DIMS", "evaluate", "evaluate_run", "load_policy", "restore_policy",
+           "write_eval"]
+
+PolicyFn = Callable[[Any], Array]
+
+# Sub-dimension names of each field of the System-0 command layout.
+_COMMAND_FIELD_DIMS = {
+    "torso_rpy": ("torso_roll", "torso_pitch", "torso_yaw"),
+    "base_height": ("base_height",),
+    "base_velocity": ("vx", "vy", "yaw_rate"),
+    "target_yaw": ("target_yaw",),
+}
+_ANGLE_DIMS = ("torso_roll", "torso_pitch", "torso_yaw", "target_yaw")
+PUSH_WINDOW_S = 1.0  # a fall this soon after a push counts as one after a push
+
+
+def _command_dims() -> tuple[str, ...]:
+    from psi0_jax.system0.locomotion import COMMANDS
+
+    names: list[str] = []
+    for field, width in COMMANDS.fields:
+        dims = _COMMAND_FIELD_DIMS.get(field)
+        if dims is None or len(dims) != width:
+            raise KeyError(f"command layout field {field!r} (width {width}) has no evaluation "
+                           "names; add it to _COMMAND_FIELD_DIMS")
+        names.extend(dims)
+    return tuple(names)
+
+
+COMMAND_DIMS = ("torso_roll", "torso_pitch", "torso_yaw", "base_height", "vx", "vy", "yaw_rate",
+                "target_yaw")
+
+
+# ----------------------------------------------------------------------------------------------
+# G1 command tracking
+# ----------------------------------------------------------------------------------------------
+
+
+def _rotation_z(yaw: Float[Array, ""]) -> Float[Array, "3 3"]:
+    cos, sin = jnp.cos(yaw), jnp.sin(yaw)
+    zero, one = jnp.zeros_like(yaw), jnp.ones_like(yaw)
+    return jnp.array([[cos, -sin, zero], [sin, cos, zero], [zero, zero, one]])
+
+
+def _roll_pitch_yaw(rotation: Float[Array, "3 3"]) -> Float[Array, "3"]:
+    """Z-Y-X Euler angles of a rotation matrix, as (roll, pitch, yaw)."""
+    roll = jnp.arctan2(rotation[2, 1], rotation[2, 2])
+    pitch = -jnp.arcsin(jnp.clip(rotation[2, 0], -1.0, 1.0))
+    yaw = jnp.arctan2(rotation[1, 0], rotation[0, 0])
+    return jnp.stack([roll, pitch, yaw])
+
+
+def _wrap(angle: Array) -> Array:
+    return jnp.arctan2(jnp.sin(angle), jnp.cos(angle))
+
+
+@dataclasses.dataclass(frozen=True)
+class G1CommandTracker:
+    """Measures, for one world, the 8 commanded quantities in the command layout's order.
+
+    Addresses come from joint and body names (the constants module), never from the env's
+    private fields, so this stays right when the env's internals move.
+    """
+
+    pelvis: int
+    torso: int
+    root_qpos: int
+    root_qvel: int
+    angle_mask: np.ndarray  # [8] True where the dimension is an angle (errors wrap)
+
+    @classmethod
+    def for_env(cls, env: Any) -> G1CommandTracker:
+        from psi0_jax.envs.g1 import constants as c
+
+        m = env.mj_model
+        dims = _command_dims()
+        if dims != COMMAND_DIMS:
+            raise KeyError(f"command layout order {dims} differs from {COMMAND_DIMS}")
+        return cls(
+            pelvis=int(c.body_ids(m, [c.PELVIS_BODY])[0]),
+            torso=int(c.body_ids(m, [c.TORSO_BODY])[0]),
+            root_qpos=int(c.joint_indices(m, [c.ROOT_JOINT], "qpos")[0]),
+            root_qvel=int(c.joint_indices(m, [c.ROOT_JOINT], "qvel")[0]),
+            angle_mask=np.array([d in _ANGLE_DIMS for d in dims]),
+        )
+
+    def measure(self, data: Any) -> Float[Array, "8"]:
+        # reshape: mjx.Data holds [nbody, 3, 3] rotations, mujoco.MjData flat [nbody, 9].
+        pelvis_rot = jnp.reshape(data.xmat[self.pelvis], (3, 3))
+        torso_rot = jnp.reshape(data.xmat[self.torso], (3, 3))
+        yaw = jnp.arctan2(pelvis_rot[1, 0], pelvis_rot[0, 0])
+        heading_rot = _rotation_z(yaw)
+        # Free joint: linear velocity in the world frame, angular velocity in the body frame.
+        velocity = heading_rot.T @ data.qvel[self.root_qvel:self.root_qvel + 3]
+        yaw_rate = (pelvis_rot @ data.qvel[self.root_qvel + 3:self.root_qvel + 6])[2]
+        torso_rpy = _roll_pitch_yaw(heading_rot.T @ torso_rot)
+        height = data.qpos[self.root_qpos + 2]
+        return jnp.concatenate([torso_rpy, height[None], velocity[:2], yaw_rate[None],
+                                yaw[None]])
+
+    def error(self, command: Float[Array, "8"], data: Any) -> Float[Array, "8"]:
+        """measured - commanded; angle differences wrapped into [-pi, pi]."""
+        difference = self.measure(data) - command
+        return jnp.where(self.angle_mask, _wrap(difference), difference)
+
+
+# ----------------------------------------------------------------------------------------------
+# Evaluation
+# ----------------------------------------------------------------------------------------------
+
+
+def _is_g1_locomotion(env: Env) -> bool:
+    from psi0_jax.system0.locomotion import G1LocomotionEnv
+
+    return isinstance(env, G1LocomotionEnv)
+
+
+def default_episode_length(env: Env) -> int:
+    config = getattr(env, "config", None)
+    if config is not None and hasattr(config, "episode_length"):
+        return int(config.episode_length)
+    raise ValueError(f"{type(env).__name__} has no config.episode_length; pass episode_length")
+
+
+def make_rollout(env: Env, apply_fn: Callable[[Any, Any], Array], episode_length: int,
+                 to_qpos: Callable[[Any], Array] | None = None
+                 ) -> Callable[[Any, Array], dict[str, Array]]:
+    """A jitted `run(params, reset_keys [N, 2]) -> records [T, N]`: one episode per key, each
+    world alive until its first `done`, actions `apply_fn(params, batched obs)`. The policy's
+    parameters are an argument, so evaluating a policy as it trains compiles once. With
+    `to_qpos` (pipeline state -> joint positions), `records["qpos"]` [T + 1, nq] also holds the
+    first world's trajectory, reset state included."""
+    tracker = G1CommandTracker.for_env(env) if _is_g1_locomotion(env) else None
+    reset = jax.vmap(env.reset)
+    step = jax.vmap(env.step)
+
+    @jax.jit
+    def run(params: Any, reset_keys: Array) -> dict[str, Array]:
+        state = reset(reset_keys)
+
+        def body(carry, _):
+            state, alive, since_push = carry
+            next_state = step(state, apply_fn(params, state.obs))
+            record = {
+                "alive": alive,  # before this step: it counts toward the episode
+                "reward": next_state.reward,
+                "done": next_state.done,
+                "metrics": next_state.metrics,
+            }
+            if tracker is not None:
+                # The command in force during the step, against what the step produced.
+                record["command_error"] = jax.vmap(tracker.error)(
+                    state.info["command"], next_state.pipeline_state)
+                record["heading_mode"] = state.info["heading_mode"]
+                record["moving"] = jax.vmap(env.is_moving_command)(state.info["command"])
+                # Seconds from the latest push (made at the start of a step) to this step's end.
+                since_push = jnp.where(jax.vmap(env.push_due)(state.info), 0.0,
+                                       since_push) + env.dt
+                record["since_push"] = since_push
+            if to_qpos is not None:
+                record["qpos"] = to_qpos(jax.tree.map(lambda x: x[0], next_state.pipeline_state))
+            return (next_state, alive & (next_state.done == 0), since_push), record
+
+        alive = jnp.ones(reset_keys.shape[0], dtype=bool)
+        since_push = jnp.full(reset_keys.shape[0], jnp.inf)
+        _, records = jax.lax.scan(body, (state, alive, since_push), None, length=episode_length)
+        if to_qpos is not None:
+            first = to_qpos(jax.tree.map(lambda x: x[0], state.pipeline_state))
+            records["qpos"] = jnp.concatenate([first[None], records["qpos"]])
+        return records
+
+    return run
+
+
+def rollout_episodes(env: Env, policy_fn: PolicyFn, num_episodes: int, episode_length: int,
+                     seed: int, to_qpos: Callable[[Any], Array] | None = None) -> dict[str, Any]:
+    """Per-step records [T, N] of `num_episodes` seeded episodes (host arrays; see
+    `make_rollout`, whose `qpos` record lets the video reuse this compiled rollout)."""
+    run = make_rollout(env, lambda _, obs: policy_fn(obs), episode_length, to_qpos)
+    records = run(None, jax.random.split(jax.random.PRNGKey(seed), num_episodes))
+    return jax.tree.map(np.asarray, jax.device_get(records))
+
+
+def _masked_mean(values: np.ndarray, mask: np.ndarray) -> float:
+    count = mask.sum()
+    return float((values * mask).sum() / count) if count > 0 else math.nan
+
+
+def summarize_episodes(records: dict[str, Any], episode_length: int, seed: int
+                       ) -> dict[str, float]:
+    alive = records["alive"].astype(np.float64)  # [T, N]
+    num_episodes = alive.shape[1]
+    ended = (records["done"] > 0) & (alive > 0)
+    terminated = ended.any(axis=0)
+    metrics = records["metrics"]
+    nonfinite = np.zeros_like(terminated)
+    if "nonfinite_resets" in metrics:
+        nonfinite = ((metrics["nonfinite_resets"] > 0) & ended).any(axis=0)
+    returns = (records["reward"] * alive).sum(axis=0)
+    results: dict[str, float] = {
+        "num_episodes": num_episodes,
+        "episode_length": episode_length,
+        "seed": seed,
+        "episode/return_mean": float(returns.mean()),
+        "episode/return_std": float(returns.std()),
+        "episode/length_mean": float(alive.sum(axis=0).mean()),
+        "episode/fall_rate": float((terminated & ~nonfinite).mean()),
+        "episode/nonfinite_reset_rate": float(nonfinite.mean()),
+    }
+    for name, values in sorted(metrics.items()):
+        if name == "nonfinite_resets":
+            continue
+        key = name if name.startswith("reward/") else f"metric/{name}"
+        results[key] = _masked_mean(values, alive)
+    if "command_error" in records:
+        error = records["command_error"]  # [T, N, 8]
+        heading = records["heading_mode"] > 0
+        for i, dim in enumerate(COMMAND_DIMS):
+            mask = alive * heading if dim == "target_yaw" else alive
+            results[f"tracking_error/{dim}"] = _masked_mean(np.abs(error[..., i]), mask)
+            mean_square = _masked_mean(error[..., i] ** 2, mask)
+            results[f"tracking_rmse/{dim}"] = math.sqrt(mean_square) if mean_square >= 0 \
+                else math.nan
+        results["tracking/heading_mode_fraction"] = _masked_mean(heading, alive)
+    if "since_push" in records:
+        results.update(_where_falls_happen(records, alive, ended, terminated & ~nonfinite))
+    return results
+
+
+def _where_falls_happen(records: dict[str, Any], alive: np.ndarray, ended: np.ndarray,
+                        fell: np.ndarray) -> dict[str, float]:
+    """The `fall/` and `steps/` keys of the module docstring: each fall's moment (its push
+    history and command) against the share of alive steps with the same property."""
+    fall_step = np.argmax(ended, axis=0)[fell]  # first ending step of each fallen episode
+    fallen = np.flatnonzero(fell)
+    after_push = records["since_push"] <= PUSH_WINDOW_S  # [T, N]
+    standing = records["moving"] == 0
+    count = len(fallen)
+    share = lambda flags: float(flags[fall_step, fallen].mean()) if count else math.nan
+    return {
+        "fall/count": count,
+        "fall/step_median": float(np.median(fall_step)) if count else math.nan,
+        "fall/within_1s_of_push_fraction": share(after_push),
+        "fall/while_standing_fraction": share(standing),
+        "steps/within_1s_of_push_fraction": _masked_mean(after_push, alive),
+        "steps/standing_fraction": _masked_mean(standing, alive),
+    }
+
+
+def evaluate(env: Env, policy_fn: PolicyFn, num_episodes: int, seed: int,
+             episode_length: int | None = None) -> dict[str, float]:
+    """Run `num_episodes` seeded episodes of the raw env under `policy_fn` (batched obs in,
+    batched actions out) and summarise them; the keys are listed in this module's docstring."""
+    if num_episodes < 1:
+        raise ValueError(f"num_episodes must be >= 1, got {num_episodes}")
+    episode_length = default_episode_length(env) if episode_length is None else episode_length
+    records = rollout_episodes(env, policy_fn, num_episodes, episode_length, seed)
+    return summarize_episodes(records, episode_length, seed)
+
+
+def write_eval(path: str, results: dict[str, Any]) -> str:
+    """JSON with NaN written as null (strict JSON readers reject NaN)."""
+    clean = {k: (None if isinstance(v, float) and not math.isfinite(v) else v)
+             for k, v in results.items()}
+    tmp_path = path + ".partial"
+    with open(tmp_path, "w") as f:
+        json.dump(clean, f, indent=2, sort_keys=True)
+    os.replace(tmp_path, path)
+    return path
+
+
+def undisturbed(config: RLConfig) -> RLConfig:
+    """The G1 run's config without the per-step disturbances of training (pushes, observation
+    noise, action latency): the conditions of a robot standing in a quiet lab."""
+    if config.env_name != "g1_locomotion":
+        raise ValueError(f"only the G1 has disturbances to switch off, not {config.env_name!r}")
+    quiet = dataclasses.replace(config.g1.randomization, push_velocity=0.0, obs_noise_level=0.0,
+                                action_delay_steps=0)
+    return dataclasses.replace(config, g1=dataclasses.replace(config.g1, randomization=quiet))
+
+
+def evaluate_run(run_dir: str, env: Env | None = None, step: int | None = None,
+                 num_episodes: int | None = None, seed: int | None = None,
+                 render: bool | None = None, nominal: bool = False) -> tuple[str, str | None]:
+    """Evaluate a run's checkpoint (newest by default) and render one rollout; unset arguments
+    come from the run's saved `evaluation` config. `nominal` switches the training disturbances
+    off (see `undisturbed`) and writes `eval_nominal.json` instead of `eval.json`.
+    Returns (eval json path, video path|None)."""
+    policy_fn, assets = load_policy(run_dir, step)
+    config = config_from_assets(assets, run_dir)
+    settings = config.evaluation
+    if nominal:
+        if env is not None:
+            raise ValueError("pass either env or nominal=True: a given env keeps its disturbances")
+        config = undisturbed(config)
+    if env is None:
+        from psi0_jax.system0.train import make_env
+
+        env = make_env(config)
+    num_episodes = settings.num_episodes if num_episodes is None else num_episodes
+    seed = settings.seed if seed is None else seed
+    render = settings.render if render is None else render
+    episode_length = settings.episode_length or config.env_episode_length
+    view = None
+    if render:
+        from psi0_jax.envs import render as rendering
+
+        view = rendering.view_of(env)
+    # The video shows the first evaluation episode when it is long enough: one compile, not two
+    # (an MJX rollout compiles for tens of seconds).
+    reuse = view is not None and settings.video_steps <= episode_length
+    records = rollout_episodes(env, policy_fn, num_episodes, episode_length, seed,
+                               to_qpos=view[1] if reuse else None)
+    results = summarize_episodes(records, episode_length, seed)
+    results["checkpoint_update"] = assets["checkpoint_step"]
+    results["env_name"] = assets["env_name"]
+    results["disturbances"] = "none" if nominal else "training"
+    name = "eval_nominal" if nominal else "eval"
+    eval_path = write_eval(os.path.join(run_dir, f"{name}.json"), results)
+    print(f"[psi0_jax.system0] update {assets['checkpoint_step']}: return "
+          f"{results['episode/return_mean']:.3f}, fall rate {results['episode/fall_rate']:.2f}, "
+          f"length {results['episode/length_mean']:.1f} -> {eval_path}", flush=True)
+    if results.get("fall/count"):
+        print(f"[psi0_jax.system0] {results['fall/count']} falls: "
+              f"{results['fall/within_1s_of_push_fraction']:.0%} within 1 s of a push "
+              f"({results['steps/within_1s_of_push_fraction']:.0%} of steps), "
+              f"{results['fall/while_standing_fraction']:.0%} while standing "
+              f"({results['steps/standing_fraction']:.0%} of steps)", flush=True)
+    video_path = None
+    if view is not None:
+        path = os.path.join(run_dir, "rollout_nominal.mp4" if nominal else "rollout.mp4")
+        size = {"width": settings.video_width, "height": settings.video_height}
+        if reuse:
+            model, _, camera = view
+            frames = rendering.render_frames(model, records["qpos"][:settings.video_steps + 1],
+                                             camera=camera, **size)
+            video_path = rendering.write_mp4(path, frames, fps=1.0 / float(env.dt))
+        else:
+            video_path = rendering.render_policy_video(env, policy_fn, path, seed=seed,
+                                                       num_steps=settings.video_steps, **size)
+        print(f"[psi0_jax.system0] video -> {video_path}", flush=True)
+    return eval_path, video_path
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalArgs:
+    """Evaluate a System-0 run directory."""
+
+    run_dir: str = ""  # the run to evaluate; "" = runs/rl/<config>
+    config: str = "debug"  # registry name whose default run directory to use when run_dir is ""
+    step: int | None = None  # checkpoint update to load; None = the newest
+    num_episodes: int | None = None  # None = the run's evaluation.num_episodes
+    seed: int | None = None  # None = the run's evaluation.seed
+    render: bool | None = None  # None = the run's evaluation.render
+    nominal: bool = False  # no pushes, observation noise or action latency; writes eval_nominal.json
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = tyro.cli(EvalArgs, args=argv, prog="python -m psi0_jax.system0.evaluate")
+    run_dir = args.run_dir or f"runs/rl/{args.config}"
+    if not os.path.isdir(run_dir):
+        raise SystemExit(f"error: no run directory {run_dir}; train it first "
+                         f"(make rl CONFIG={args.config}) or pass --run-dir")
+    use_compilation_cache()
+    try:
+        evaluate_run(run_dir, step=args.step, num_episodes=args.num_episodes, seed=args.seed,
+                     render=args.render, nominal=args.nominal)
+    except (CheckpointError, RenderError, ValueError) as error:
+        raise SystemExit(f"error: {error}") from None
+
+
+if __name__ == "__main__":
+    main()

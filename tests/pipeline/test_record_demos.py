@@ -1,0 +1,94 @@
+"""`make demos` (the demo's stage 3): expert episodes recorded in MJX become a LeRobot dataset
+that reads back exactly, with a record of what was recorded; bad requests fail before the
+(minutes-long) rollout and never touch an existing dataset."""
+
+import dataclasses
+import json
+import os
+
+import numpy as np
+import pytest
+
+from psi0_jax.configs.tasks import get_task_config
+from psi0_jax.data.lerobot import read_lerobot_dataset
+from psi0_jax.pipeline import record_demos
+
+# Eight worlds per rollout, the debug recording's own batch: the program the reach-task tests
+# compile for their shared demonstrations (tests/conftest.py), which the session's compilation
+# cache then serves. 10 episodes take two rollouts of it, the second cut to 2 episodes.
+BATCH_EPISODES = get_task_config("debug").recording.num_episodes
+NUM_EPISODES = BATCH_EPISODES + 2
+
+
+def _config(num_episodes: int = NUM_EPISODES):
+    entry = get_task_config("debug")
+    return dataclasses.replace(entry, recording=dataclasses.replace(
+        entry.recording, num_episodes=num_episodes))
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    out = str(tmp_path_factory.mktemp("demos") / "reach")
+    return record_demos.record_dataset(_config(), out, seed=3, batch_episodes=BATCH_EPISODES)
+
+
+def test_dataset_reads_back_the_kept_episodes(recorded):
+    assert recorded.num_recorded == NUM_EPISODES
+    assert 1 <= recorded.num_kept <= NUM_EPISODES
+    assert recorded.success_rate == pytest.approx(recorded.num_kept / NUM_EPISODES)
+    episodes = read_lerobot_dataset(recorded.root, expected_layout="g1_36")
+    assert len(episodes) == recorded.num_kept
+    assert sum(len(e.actions) for e in episodes) == recorded.frames
+    for episode in episodes:
+        assert episode.states.shape == episode.actions.shape == (len(episode.actions), 36)
+        assert np.all(np.isfinite(episode.states)) and np.all(np.isfinite(episode.actions))
+        assert ("left" in episode.instruction) != ("right" in episode.instruction)
+        assert episode.fps == 30.0
+    # Each rollout drew its own worlds: no two kept episodes start from the same state.
+    starts = {tuple(np.round(e.states[0], 5)) for e in episodes}
+    assert len(starts) == len(episodes)
+
+
+def test_recording_record_says_what_was_recorded(recorded):
+    record = json.load(open(os.path.join(recorded.root, record_demos.RECORD_FILE)))
+    assert record["task"] == "debug" and record["seed"] == 3 and record["version"] == "v3.0"
+    assert record["num_kept"] == recorded.num_kept and record["frames"] == recorded.frames
+
+
+def test_an_existing_dataset_is_kept_without_overwrite(recorded):
+    before = sorted(os.listdir(recorded.root))
+    with pytest.raises(FileExistsError, match="--overwrite"):
+        record_demos.record_dataset(_config(), recorded.root)
+    assert sorted(os.listdir(recorded.root)) == before
+
+
+@pytest.mark.parametrize(("kwargs", "message"), [
+    ({"version": "v1.6"}, "--version"),
+    ({"batch_episodes": 0}, "batch_episodes"),
+])
+def test_bad_arguments_are_refused_before_the_rollout(tmp_path, kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        record_demos.record_dataset(_config(), str(tmp_path / "out"), **kwargs)
+    assert not (tmp_path / "out").exists()
+
+
+def test_cli_refuses_an_occupied_folder_with_one_line(tmp_path):
+    (tmp_path / "taken").mkdir()
+    (tmp_path / "taken" / "file").write_text("keep me")
+    with pytest.raises(SystemExit, match="not empty"):
+        record_demos.main(["--task", "debug", "--out", str(tmp_path / "taken")])
+    assert (tmp_path / "taken" / "file").read_text() == "keep me"
+
+
+def test_scene_state_is_recorded_per_frame(recorded):
+    """observation.environment_state holds the target in the robot frame, named per dim."""
+    from psi0_jax.data.lerobot import environment_state_names
+
+    assert environment_state_names(recorded.root) == ["target_x", "target_y", "target_z"]
+    for episode in read_lerobot_dataset(recorded.root):
+        scene = episode.environment_state
+        assert scene.shape == (episode.num_frames, 3) and np.isfinite(scene).all()
+        # In front of the robot, on the side of the hand the instruction names.
+        assert (scene[:, 0] > 0.05).all()
+        side = 1.0 if "left" in episode.instruction else -1.0
+        assert (side * scene[0, 1] > 0).all()

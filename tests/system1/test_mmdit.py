@@ -1,0 +1,361 @@
+"""MM-DiT action expert: shapes, numerics, adaLN-Zero, masking, RoPE, presets and FLOPs."""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from psi0_jax.configs.base import ConfigError
+from psi0_jax.configs.system1 import FlowConfig
+from psi0_jax.system1.action_expert import ActionExpert
+from psi0_jax.system1.mmdit import (
+    MMDiT,
+    count_params,
+    forward_flops_per_sample,
+    get_model_preset,
+    init_params,
+    pair_stream_params,
+    stack_block_params,
+    unpair_stream_params,
+    unstack_block_params,
+)
+
+TINY = get_model_preset("tiny")
+BATCH = 2
+NUM_CONTEXT = 8
+NUM_VALID_CONTEXT = 5  # the last NUM_CONTEXT - NUM_VALID_CONTEXT context tokens are padding
+CHUNK = 16
+
+
+@functools.cache
+def jitted_apply(config):
+    model = MMDiT(config)
+    return jax.jit(lambda params, inputs: model.apply({"params": params}, **inputs))
+
+
+def make_inputs(config, chunk_len=CHUNK, seed=0):
+    keys = jax.random.split(jax.random.key(seed), 4)
+    mask = jnp.arange(NUM_CONTEXT) < NUM_VALID_CONTEXT
+    return {
+        "context_tokens": jax.random.normal(keys[0], (BATCH, NUM_CONTEXT, config.context_dim)),
+        "context_mask": jnp.broadcast_to(mask, (BATCH, NUM_CONTEXT)),
+        "proprio": jax.random.normal(keys[1], (BATCH, config.proprio_dim)),
+        "noisy_actions": jax.random.normal(keys[2], (BATCH, chunk_len, config.action_dim)),
+        "flow_time": jax.random.uniform(keys[3], (BATCH,)),
+    }
+
+
+@pytest.fixture(scope="module")
+def tiny_params():
+    return init_params(TINY, jax.random.key(0), CHUNK, NUM_CONTEXT)
+
+
+@pytest.fixture(scope="module")
+def perturbed_params(tiny_params):
+    """Init params plus noise, so that zero-initialised gates and outputs are live."""
+    leaves, treedef = jax.tree_util.tree_flatten(tiny_params)
+    keys = jax.random.split(jax.random.key(1), len(leaves))
+    noisy = [leaf + 0.05 * jax.random.normal(k, leaf.shape, leaf.dtype)
+             for leaf, k in zip(leaves, keys, strict=True)]
+    return jax.tree_util.tree_unflatten(treedef, noisy)
+
+
+@pytest.fixture(scope="module")
+def inputs():
+    return make_inputs(TINY)
+
+
+@pytest.fixture(scope="module")
+def perturbed_output(perturbed_params, inputs):
+    return np.asarray(jitted_apply(TINY)(perturbed_params, inputs))
+
+
+def test_output_shape_and_dtypes(tiny_params, perturbed_params, inputs, perturbed_output):
+    assert perturbed_output.shape == (BATCH, CHUNK, TINY.action_dim)
+    assert perturbed_output.dtype == np.float32
+    assert np.isfinite(perturbed_output).all()
+    assert {leaf.dtype for leaf in jax.tree_util.tree_leaves(tiny_params)} == {np.dtype("float32")}
+
+    bf16 = dataclasses.replace(TINY, dtype="bfloat16")
+    bf16_shapes = jax.eval_shape(lambda k: init_params(bf16, k, CHUNK, NUM_CONTEXT),
+                                 jax.random.key(0))
+    assert {leaf.dtype for leaf in jax.tree_util.tree_leaves(bf16_shapes)} == {np.dtype("float32")}
+    assert jax.tree_util.tree_structure(bf16_shapes) == jax.tree_util.tree_structure(tiny_params)
+
+    bf16_output = np.asarray(jitted_apply(bf16)(perturbed_params, inputs))
+    assert bf16_output.shape == perturbed_output.shape
+    assert bf16_output.dtype == np.float32
+    # Same weights, lower-precision compute: close to the float32 answer, not identical.
+    scale = np.abs(perturbed_output).max()
+    assert np.abs(bf16_output - perturbed_output).max() < 0.05 * scale
+    assert not np.array_equal(bf16_output, perturbed_output)
+
+
+def test_zero_init_gives_zero_velocity(tiny_params, inputs, perturbed_output):
+    velocity = np.asarray(jitted_apply(TINY)(tiny_params, inputs))
+    assert np.all(velocity == 0.0)
+    assert np.abs(perturbed_output).max() > 1e-3
+
+
+def test_context_mask_hides_padding_tokens(perturbed_params, inputs, perturbed_output):
+    apply = jitted_apply(TINY)
+    tokens = inputs["context_tokens"]
+    changed_padding = tokens.at[:, NUM_CONTEXT - 1].add(10.0)
+    output = apply(perturbed_params, {**inputs, "context_tokens": changed_padding})
+    np.testing.assert_allclose(output, perturbed_output, rtol=0, atol=1e-6)
+
+    changed_real = tokens.at[:, 0].add(10.0)
+    output = apply(perturbed_params, {**inputs, "context_tokens": changed_real})
+    assert np.abs(np.asarray(output) - perturbed_output).max() > 1e-3
+
+    # Proprio and action tokens stay valid keys, so a fully padded context is still finite.
+    no_context = {**inputs, "context_mask": jnp.zeros_like(inputs["context_mask"])}
+    assert np.isfinite(np.asarray(apply(perturbed_params, no_context))).all()
+
+
+def test_rope_makes_action_order_matter(perturbed_params, inputs, perturbed_output):
+    apply = jitted_apply(TINY)
+    perm = np.random.default_rng(0).permutation(CHUNK)
+    permuted = {**inputs, "noisy_actions": inputs["noisy_actions"][:, perm]}
+    output = np.asarray(apply(perturbed_params, permuted))
+    # Without positions, attention would be permutation-equivariant: output == old output[perm].
+    assert np.abs(output - perturbed_output[:, perm]).max() > 1e-3
+
+
+def test_context_order_does_not_matter(perturbed_params, inputs, perturbed_output):
+    # Context tokens are unrotated (all at RoPE position 0): reordering them, mask included,
+    # leaves the velocity unchanged up to float summation order.
+    perm = np.random.default_rng(1).permutation(NUM_CONTEXT)
+    permuted = {**inputs, "context_tokens": inputs["context_tokens"][:, perm],
+                "context_mask": inputs["context_mask"][:, perm]}
+    output = np.asarray(jitted_apply(TINY)(perturbed_params, permuted))
+    np.testing.assert_allclose(output, perturbed_output, rtol=0, atol=1e-5)
+
+
+def test_chunk_lengths(perturbed_params):
+    short = make_inputs(TINY, chunk_len=5)
+    output = np.asarray(jitted_apply(TINY)(perturbed_params, short))
+    assert output.shape == (BATCH, 5, TINY.action_dim)
+    assert np.isfinite(output).all()
+
+    too_long = make_inputs(TINY, chunk_len=TINY.max_action_len + 1)
+    with pytest.raises(ValueError, match="max_action_len"):
+        MMDiT(TINY).apply({"params": perturbed_params}, **too_long)
+
+
+def test_wrong_input_width_names_the_input(perturbed_params, inputs):
+    bad = {**inputs, "proprio": jnp.zeros((BATCH, TINY.proprio_dim + 1))}
+    with pytest.raises(ValueError, match="proprio"):
+        MMDiT(TINY).apply({"params": perturbed_params}, **bad)
+
+
+def test_remat_gives_the_same_gradients(perturbed_params, inputs):
+    def loss(params, config):
+        return jnp.mean(MMDiT(config).apply({"params": params}, **inputs) ** 2)
+
+    grads = jax.jit(jax.grad(loss), static_argnums=1)
+    plain = grads(perturbed_params, TINY)
+    remat = grads(perturbed_params, dataclasses.replace(TINY, remat=True))
+    for a, b in zip(jax.tree_util.tree_leaves(plain), jax.tree_util.tree_leaves(remat),
+                    strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7)
+    assert all(np.isfinite(g).all() for g in jax.tree_util.tree_leaves(plain))
+
+
+@pytest.mark.skipif(jax.default_backend() == "gpu", reason="checks the CPU error path")
+def test_cudnn_off_gpu_is_a_clear_error(perturbed_params, inputs):
+    cudnn = dataclasses.replace(TINY, attention_impl="cudnn", dtype="bfloat16")
+    with pytest.raises(ConfigError, match="attention_impl='xla'"):
+        MMDiT(cudnn).apply({"params": perturbed_params}, **inputs)
+
+
+def test_psi0_preset_size():
+    config = get_model_preset("psi0")
+    config.validate()
+    shapes = jax.eval_shape(lambda k: init_params(config, k, 30, 64), jax.random.key(0))
+    num_params = count_params(shapes)
+    print(f"psi0 preset: width={config.width} depth={config.depth} heads={config.num_heads} "
+          f"params={num_params:,}")
+    assert 450e6 <= num_params <= 550e6
+    assert config.dtype == "bfloat16" and config.param_dtype == "float32"
+
+
+def test_forward_flops(tiny_params, inputs):
+    flops = forward_flops_per_sample(TINY, CHUNK, NUM_CONTEXT)
+    num_tokens = NUM_CONTEXT + 1 + CHUNK
+    # Each token passes only through its own stream's weights (about half of a block's), and a
+    # third of those are adaLN modulation applied once per sample, so ~1/3 of 2 * params * tokens.
+    ratio = flops / (2 * count_params(tiny_params) * num_tokens)
+    assert 0.25 < ratio < 1.0, ratio
+
+    # XLA's own count adds elementwise work (norms, GELU, softmax) on top of the matmuls.
+    compiled = jax.jit(lambda p, x: MMDiT(TINY).apply({"params": p}, **x)).lower(
+        tiny_params, inputs).compile()
+    cost = compiled.cost_analysis()
+    cost = cost[0] if isinstance(cost, list) else cost
+    if not cost or "flops" not in cost:
+        pytest.skip("backend reports no cost analysis")
+    assert 0.95 < cost["flops"] / (BATCH * flops) < 1.25
+
+
+def test_unknown_preset_suggests_a_name():
+    with pytest.raises(KeyError, match="psi0"):
+        get_model_preset("psi")
+
+
+def test_padded_joint_attention_equals_unpadded():
+    # The padding cuDNN needs (odd lengths, as with 30 actions + 64 context + 1 proprio token)
+    # must not change the result: padded keys are masked, padded queries dropped.
+    from psi0_jax.system1.mmdit import joint_attention
+
+    keys_rng = jax.random.split(jax.random.key(0), 3)
+    q = jax.random.normal(keys_rng[0], (2, 31, 4, 16))
+    k = jax.random.normal(keys_rng[1], (2, 95, 4, 16))
+    v = jax.random.normal(keys_rng[2], (2, 95, 4, 16))
+    mask = jnp.arange(95)[None, :] < jnp.array([[95], [70]])
+    plain = joint_attention(q, k, v, mask, "xla", pad_multiple=1)
+    padded = joint_attention(q, k, v, mask, "xla", pad_multiple=8)
+    assert padded.shape == plain.shape == (2, 31, 4, 16)
+    np.testing.assert_allclose(np.asarray(padded), np.asarray(plain), rtol=1e-5, atol=1e-6)
+
+
+# ------------------------------------------------------------------ scanned blocks (scan_layers)
+def perturb(params, seed=1):
+    leaves, treedef = jax.tree_util.tree_flatten(params)
+    keys = jax.random.split(jax.random.key(seed), len(leaves))
+    return jax.tree_util.tree_unflatten(treedef, [
+        leaf + 0.05 * jax.random.normal(k, leaf.shape, leaf.dtype)
+        for leaf, k in zip(leaves, keys, strict=True)])
+
+
+@functools.cache
+def unrolled_and_scanned(depth):
+    """(unrolled config, scanned config, perturbed unrolled params, the same stacked)."""
+    unrolled = dataclasses.replace(TINY, depth=depth)
+    scanned = dataclasses.replace(unrolled, scan_layers=True)
+    params = perturb(init_params(unrolled, jax.random.key(0), CHUNK, NUM_CONTEXT))
+    return unrolled, scanned, params, stack_block_params(params, depth)
+
+
+@pytest.mark.parametrize("depth", [2, 3])
+def test_scanned_blocks_compute_the_unrolled_velocity(depth, inputs):
+    unrolled, scanned, params, stacked = unrolled_and_scanned(depth)
+    assert not bool(inputs["context_mask"].all())  # some context tokens are padding
+    expected = np.asarray(jitted_apply(unrolled)(params, inputs))
+    got = np.asarray(jitted_apply(scanned)(stacked, inputs))
+    assert np.abs(expected).max() > 1e-3
+    np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("depth", [2, 3])
+def test_stack_and_unstack_block_params_are_inverse(depth):
+    _, scanned, params, stacked = unrolled_and_scanned(depth)
+    round_trip = unstack_block_params(stacked, depth)
+    assert jax.tree_util.tree_structure(round_trip) == jax.tree_util.tree_structure(params)
+    for a, b in zip(jax.tree_util.tree_leaves(round_trip), jax.tree_util.tree_leaves(params),
+                    strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+    # A fresh scanned init has the converted layout: one stacked block plus the last one.
+    fresh = init_params(scanned, jax.random.key(0), CHUNK, NUM_CONTEXT)
+    assert set(fresh) == {"blocks", f"block_{depth - 1}", "flow_time_embed", "context_in",
+                          "proprio_in", "action_in", "final_layer"}
+    assert jax.tree_util.tree_structure(fresh) == jax.tree_util.tree_structure(stacked)
+    stacked_leaves = jax.tree_util.tree_leaves(fresh["blocks"])
+    assert stacked_leaves and all(leaf.shape[0] == depth - 1 for leaf in stacked_leaves)
+    assert jax.tree.map(lambda x: x.shape[1:], fresh["blocks"]["block"]) == jax.tree.map(
+        lambda x: x.shape, params["block_0"])
+    # The stacked layers were drawn from split keys, not as copies of one layer.
+    if depth > 2:
+        kernel = np.asarray(fresh["blocks"]["block"]["action"]["query_key_value"]["kernel"])
+        assert not np.array_equal(kernel[0], kernel[1])
+
+    assert count_params(fresh) == count_params(params) == count_params(stacked)
+    # FLOPs depend on the config's shape only, not on how the weights are laid out.
+    assert forward_flops_per_sample(scanned, CHUNK, NUM_CONTEXT) == forward_flops_per_sample(
+        dataclasses.replace(scanned, scan_layers=False), CHUNK, NUM_CONTEXT)
+
+
+@pytest.mark.parametrize(("depth", "remat", "unroll_stacked"),
+                         [(3, False, False), (3, True, False), (3, False, True)])
+def test_scanned_blocks_give_the_unrolled_gradients(depth, remat, unroll_stacked):
+    # unroll_stacked: the same stacked weights, run unrolled inside the loss; its gradient must
+    # come back stacked, as the optimizer holds them.
+    unrolled, scanned, params, stacked = unrolled_and_scanned(depth)
+    scanned = dataclasses.replace(scanned, remat=remat, unroll_stacked=unroll_stacked)
+    keys = jax.random.split(jax.random.key(7), 3)
+    inputs = make_inputs(TINY, seed=3)
+    batch = {"context_tokens": inputs["context_tokens"], "context_mask": inputs["context_mask"],
+             "proprio": inputs["proprio"],
+             "actions": jax.random.normal(keys[0], (BATCH, CHUNK, TINY.action_dim)),
+             # A narrow layout in one row, so padded action dims are in play too.
+             "action_mask": jnp.arange(TINY.action_dim)[None, :] < jnp.array(
+                 [[30], [TINY.action_dim]])}
+
+    def grads(config, p):
+        expert = ActionExpert(config, FlowConfig())
+        return jax.jit(jax.grad(lambda q: expert.loss(q, batch, keys[1])[0]))(p)
+
+    expected = stack_block_params(grads(unrolled, params), depth)
+    got = grads(scanned, stacked)
+    assert jax.tree_util.tree_structure(got) == jax.tree_util.tree_structure(expected)
+    for (path, a), b in zip(jax.tree_util.tree_leaves_with_path(got),
+                            jax.tree_util.tree_leaves(expected), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-5,
+                                   err_msg=jax.tree_util.keystr(path))
+    assert max(float(jnp.abs(g).max()) for g in jax.tree_util.tree_leaves(got["blocks"])) > 1e-4
+
+
+def test_scan_layers_needs_two_blocks():
+    config = dataclasses.replace(TINY, depth=1, scan_layers=True)
+    with pytest.raises(ConfigError, match="model.scan_layers"):
+        config.validate()
+    with pytest.raises(ConfigError, match="model.scan_layers"):
+        init_params(config, jax.random.key(0), CHUNK, NUM_CONTEXT)
+    dataclasses.replace(config, scan_layers=False).validate()  # one unrolled block is fine
+
+
+def test_unroll_stacked_needs_stacked_weights():
+    with pytest.raises(ConfigError, match="model.unroll_stacked"):
+        dataclasses.replace(TINY, unroll_stacked=True).validate()
+    dataclasses.replace(TINY, depth=2, scan_layers=True, unroll_stacked=True).validate()
+
+
+# ------------------------------------------------------------------ paired streams (sampling)
+@functools.cache
+def paired_apply(config):
+    model = MMDiT(config)
+    return jax.jit(lambda params, inputs: model.apply({"params": params}, **inputs,
+                                                      paired_streams=True))
+
+
+# Chunk 16 is longer than the 9 context tokens (context padded), chunk 4 shorter (actions padded).
+@pytest.mark.parametrize("chunk_len", [16, 4])
+def test_paired_streams_compute_the_unrolled_velocity(chunk_len):
+    config = dataclasses.replace(TINY, depth=3)
+    params = perturb(init_params(config, jax.random.key(0), CHUNK, NUM_CONTEXT))
+    paired = pair_stream_params(params, config.depth)
+    assert set(paired["block_0"]) == {"streams"} and set(paired["block_2"]) == {"context", "action"}
+    inputs = make_inputs(config, chunk_len=chunk_len, seed=4)
+    expected = np.asarray(jitted_apply(config)(params, inputs))
+    got = np.asarray(paired_apply(config)(paired, inputs))
+    assert np.abs(expected).max() > 1e-3
+    np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-5)
+
+    round_trip = unpair_stream_params(paired, config.depth)
+    assert jax.tree_util.tree_structure(round_trip) == jax.tree_util.tree_structure(params)
+    for a, b in zip(jax.tree_util.tree_leaves(round_trip), jax.tree_util.tree_leaves(params),
+                    strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_paired_streams_refuse_unconverted_params(tiny_params, inputs):
+    with pytest.raises(ConfigError, match="pair_stream_params"):
+        MMDiT(TINY).apply({"params": tiny_params}, **inputs, paired_streams=True)
+    with pytest.raises(KeyError, match="block_0 .. block_2"):
+        pair_stream_params(tiny_params, depth=3)
