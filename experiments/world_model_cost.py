@@ -23,13 +23,13 @@ from brax.envs.wrappers import training as brax_training
 
 from psi0_jax.configs.rl import get_rl_config
 from psi0_jax.envs.wrappers import FreshAutoResetWrapper, WorldModelWrapper
-from psi0_jax.system0 import train as rl_train
+from psi0_jax.system0.environments import make_env, make_randomization
 
 
 def stacks(config_name: str, keys: jax.Array) -> dict[str, FreshAutoResetWrapper]:
     config = get_rl_config(config_name)
-    env = rl_train.make_env(config)
-    randomize = rl_train.make_randomization(config)
+    env = make_env(config)
+    randomize = make_randomization(config)
     if randomize is None:
         raise SystemExit(f"config {config_name!r} does not randomise the model")
     model_keys = jax.vmap(jax.random.split)(keys)[:, 0]  # what WorldModelWrapper draws from

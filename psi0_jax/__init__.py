@@ -1,15 +1,17 @@
-"""psi0_jax: a three-tier humanoid loco-manipulation system trained end to end in JAX/MJX."""
+"""psi0_jax: a three-tier humanoid loco-manipulation system trained end to end in JAX/MJX.
 
-import os
+Importing the package sets nothing in the process: entry points call
+`psi0_jax.runs.cli.configure_process()` before their first JAX computation.
 
-# XLA's CPU thread pool is sized from PJRT_NPROC when jax creates its CPU client (by default one
-# thread per core). MJX factors mass matrices and Newton Hessians with jaxlib's batched LAPACK
-# Cholesky, which hands batch tasks to that same pool and blocks its thread until they finish;
-# with 2 threads both can end up blocked so, and a G1 rollout of 32 or more worlds hangs for
-# good (docs/ppo_vs_brax.md, "A hang on 2-core CPUs"). At least 8 threads leave others free to
-# run the tasks; machines with more cores keep one per core. Set here, on import, because every
-# entry point imports the package before its first jax computation; an explicit PJRT_NPROC wins.
-MIN_CPU_POOL_THREADS = 8
-os.environ.setdefault("PJRT_NPROC", str(max(MIN_CPU_POOL_THREADS, os.cpu_count() or 1)))
+MuJoCo's MJX is imported here once, with its standard output captured: mujoco-mjx 3.17 prints
+"Failed to import warp" lines from its optional Warp backend on import, which concern no user
+of the JAX backend. Every later `from mujoco import mjx` (ours, brax's) finds it imported.
+"""
+
+import contextlib
+import io
+
+with contextlib.redirect_stdout(io.StringIO()):
+    import mujoco.mjx  # noqa: F401
 
 __version__ = "0.1.0"

@@ -11,11 +11,15 @@ from __future__ import annotations
 
 import os
 
-import jax
-import pytest
-from jax.experimental.compilation_cache import compilation_cache
+from psi0_jax.runs.cli import configure_process
 
-from psi0_jax.configs.tasks import get_task_config
+configure_process()  # before any test's first JAX computation, as every entry point does
+
+import jax  # noqa: E402
+import pytest  # noqa: E402
+from jax.experimental.compilation_cache import compilation_cache  # noqa: E402
+
+from psi0_jax.configs.tasks import get_task_config  # noqa: E402
 
 # The shared reach demonstrations are one batch of the debug recording (8 episodes of 60
 # control steps): the very program `record_demos` compiles for the debug task.

@@ -10,6 +10,7 @@ The benchmarks take different flags, so running all of them takes none.
 import argparse
 
 from psi0_jax.bench import pipeline, system0, system1
+from psi0_jax.runs.cli import run_main
 
 BENCHES = {"system1": system1.main, "system0": system0.main, "pipeline": pipeline.main}
 
@@ -31,4 +32,4 @@ def main(argv: list[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run_main(main)

@@ -69,6 +69,7 @@ from psi0_jax.data.normalize import NormStats
 from psi0_jax.envs.tasks import G1ManipulationTask, LowerBodyPolicy, make_system0_policy, make_task
 from psi0_jax.pipeline.closed_loop import Pipeline
 from psi0_jax.pipeline.executors import SynchronousExecutor
+from psi0_jax.runs.cli import run_main
 from psi0_jax.system0.checkpoint import make_assets, make_policy, networks_from_assets, obs_spec_from_shapes
 from psi0_jax.system0.locomotion import G1LocomotionEnv
 from psi0_jax.system1.action_expert import ActionExpert
@@ -363,4 +364,4 @@ def main(argv: list[str] | None = None) -> list[dict]:
 
 
 if __name__ == "__main__":
-    main()
+    run_main(main)

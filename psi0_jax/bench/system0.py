@@ -75,7 +75,10 @@ from psi0_jax.bench.common import device_name, print_table, time_calls, write_re
 from psi0_jax.configs.envs import get_env_config
 from psi0_jax.configs.ppo import PPOConfig
 from psi0_jax.envs.g1.model import g1_assets_dir
+from psi0_jax.runs.cli import run_main
+from psi0_jax.system0.brax_compat import ensure_brax_compat
 from psi0_jax.system0.locomotion import G1LocomotionEnv
+from psi0_jax.system0.ppo import make_init, make_update_step
 
 OURS = "psi0_jax"
 PLAYGROUND = "playground"
@@ -324,8 +327,6 @@ class PPOShape:
 
 def bench_our_ppo(target: EnvUnderTest, shape: PPOShape, repeats: int,
                   seed: int = 0) -> dict[str, Any]:
-    from psi0_jax.system0.ppo import make_init, make_update_step
-
     config = PPOConfig(num_envs=shape.num_envs, unroll_length=shape.unroll_length,
                        episode_length=shape.episode_length, update_epochs=shape.update_epochs,
                        num_minibatches=shape.num_minibatches, actor_hidden_sizes=shape.hidden_sizes,
@@ -358,7 +359,6 @@ def bench_playground_ppo(target: EnvUnderTest, shape: PPOShape, repeats: int,
     from brax.training.agents.ppo import networks as ppo_networks
     from brax.training.agents.ppo import train as brax_ppo
 
-    from psi0_jax.system0.brax_compat import ensure_brax_compat
 
     if wrap_env_fn is None:
         from mujoco_playground import wrapper
@@ -571,4 +571,4 @@ def main(argv: list[str] | None = None) -> list[dict]:
 
 
 if __name__ == "__main__":
-    main()
+    run_main(main)

@@ -20,6 +20,7 @@ import jax.numpy as jnp
 from psi0_jax.bench.common import device_name, device_peaks, print_table, time_calls, write_results
 from psi0_jax.bench.profile import print_profile, profile_calls
 from psi0_jax.configs.system1 import FlowConfig, OptimizerConfig
+from psi0_jax.runs.cli import run_main
 from psi0_jax.runs.optimizer import make_optimizer
 from psi0_jax.system1 import flow
 from psi0_jax.system1.action_expert import ActionExpert
@@ -234,4 +235,4 @@ def main(argv: list[str] | None = None) -> list[dict]:
 
 
 if __name__ == "__main__":
-    main()
+    run_main(main)

@@ -15,13 +15,12 @@ from psi0_jax.configs.system1 import (
     OptimizerConfig,
     TrainConfig,
 )
+from psi0_jax.system1.mmdit import get_model_preset
 
 TRAIN_CONFIGS: Registry[TrainConfig] = Registry("train")
 
 
 def _model(preset: str, **overrides):
-    from psi0_jax.system1.mmdit import get_model_preset
-
     return dataclasses.replace(get_model_preset(preset), **overrides)
 
 

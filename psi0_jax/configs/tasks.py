@@ -17,13 +17,12 @@ import math
 from psi0_jax.configs.base import Registry, check
 from psi0_jax.configs.envs import G1RobotConfig
 from psi0_jax.data.layouts import HANDS as SIDES
+from psi0_jax.envs.g1 import constants as g1
 
 
 def hand_parts() -> tuple[str, ...]:
     """The Dex3-1 joint parts ("thumb_0", ..., "index_1"), read off the G1 constants module
     (imported here, not at the top, so configs stay importable without MuJoCo)."""
-    from psi0_jax.envs.g1 import constants as g1
-
     return tuple(name.removeprefix("left_hand_").removesuffix("_joint")
                  for name in g1.LEFT_HAND_JOINTS)
 

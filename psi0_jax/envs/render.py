@@ -25,9 +25,13 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 from brax.envs.base import Env
 from jaxtyping import Array, Float, UInt8
+
+from psi0_jax.envs.g1 import constants as c
+from psi0_jax.system0.toy_envs import PointMassReach
 
 PolicyFn = Callable[[Any], Array]
 
@@ -63,7 +67,6 @@ def _headless_context_class() -> type | None:
 def make_renderer(mj_model: Any, width: int, height: int) -> Any:
     """A `mujoco.Renderer` with a context that works here; the model's offscreen buffer is
     enlarged on a copy when the frame asks for more than it has."""
-    import mujoco
     from mujoco.rendering.classic import gl_context
 
     model = mj_model
@@ -125,8 +128,6 @@ def _swap_attribute(owner: Any, name: str, value: Any):
 
 def point_mass_model(arena: float = 2.0):
     """Floor, the mass and its goal; qpos = (x, y, goal x, goal y)."""
-    import mujoco
-
     xml = f"""
 <mujoco model="point_mass_view">
   <visual><headlight ambient=".5 .5 .5"/></visual>
@@ -150,15 +151,12 @@ def point_mass_model(arena: float = 2.0):
 
 def view_of(env: Env) -> tuple[Any, Callable[[Any], Array], dict[str, Any]]:
     """(model to draw, pipeline_state -> qpos, camera settings) for an env."""
-    from psi0_jax.system0.toy_envs import PointMassReach
-
     if isinstance(env, PointMassReach):
         camera = {"lookat": (0.0, 0.0, 0.0), "distance": 2.6 * env.arena, "elevation": -90.0,
                   "azimuth": 90.0}
         return (point_mass_model(env.arena),
                 lambda p: jnp.concatenate([p.pos, p.goal]), camera)
     if hasattr(env, "mj_model"):  # an MJX env: its pipeline state is an mjx.Data
-        from psi0_jax.envs.g1 import constants as c
 
         camera: dict[str, Any] = {"distance": 2.8, "elevation": -20.0, "azimuth": 135.0}
         with contextlib.suppress(KeyError):  # follow the pelvis when the model has one
@@ -197,8 +195,6 @@ def render_frames(mj_model: Any, qpos: Float[np.ndarray, "T nq"], width: int, he
     """Draw each row of `qpos` (positions only; velocities are zero, which the picture ignores).
     `shadows_and_reflections=None` keeps them on a hardware context and drops them on a
     software one (see `_SOFTWARE_RASTERISERS`)."""
-    import mujoco
-
     if qpos.ndim != 2 or qpos.shape[1] != mj_model.nq:
         raise RenderError(f"qpos has shape {qpos.shape}, expected [T, nq={mj_model.nq}]")
     renderer, model = make_renderer(mj_model, width, height)

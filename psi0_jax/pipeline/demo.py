@@ -39,9 +39,14 @@ import jax
 import numpy as np
 
 from psi0_jax.configs.registry import TRAIN_CONFIGS
+from psi0_jax.configs.rl import get_rl_config
 from psi0_jax.configs.system1 import TrainConfig
+from psi0_jax.configs.tasks import get_task_config
 from psi0_jax.data.layouts import EGODEX48, FINGERTIPS, HANDS
-from psi0_jax.runs.cli import use_compilation_cache
+from psi0_jax.pipeline.evaluate import evaluate_lower_bodies
+from psi0_jax.pipeline.record_demos import record_dataset
+from psi0_jax.runs.cli import run_main, use_compilation_cache
+from psi0_jax.system0.train import train as train_rl
 from psi0_jax.system1.inference import LoadedExpert, load_action_expert
 from psi0_jax.system1.trainer import build_dataset, train
 
@@ -95,9 +100,6 @@ class DemoPlan:
 
 
 def run_system0(plan: DemoPlan, task_config: Any) -> dict[str, Any]:
-    from psi0_jax.configs.rl import get_rl_config
-    from psi0_jax.system0.train import train as train_rl
-
     config = get_rl_config(plan.rl_config)
     # The closed loop plugs this policy into the reach task, which stacks its own number of
     # System-0 observation frames: train with that history so the checkpoint fits the task.
@@ -196,8 +198,6 @@ def run_pretrain(plan: DemoPlan) -> dict[str, Any]:
 
 
 def run_demos(plan: DemoPlan, task_config_entry: Any) -> dict[str, Any]:
-    from psi0_jax.pipeline.record_demos import record_dataset
-
     config = dataclasses.replace(task_config_entry, recording=dataclasses.replace(
         task_config_entry.recording, num_episodes=plan.demo_episodes))
     result = record_dataset(config, plan.run_dir("demos"), seed=0, overwrite=True,
@@ -229,8 +229,6 @@ def run_joint_space(plan: DemoPlan, stage: str, init_from: str) -> dict[str, Any
 
 
 def run_closed_loop(plan: DemoPlan) -> dict[str, Any]:
-    from psi0_jax.pipeline.evaluate import evaluate_lower_bodies
-
     system1 = plan.run_dir("finetune")
     # The three tiers and the scripted stance on the same episodes, in one compiled program.
     modes = [("three_tiers", plan.run_dir("system0")), ("stance", None)]
@@ -264,8 +262,6 @@ def run_closed_loop(plan: DemoPlan) -> dict[str, Any]:
 
 
 def run(plan: DemoPlan) -> dict[str, Any]:
-    from psi0_jax.configs.tasks import get_task_config
-
     plan.validate()
     task_entry = get_task_config(plan.task)
     stages = [s for s in STAGES if s in plan.stages]
@@ -376,4 +372,4 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 
 
 if __name__ == "__main__":
-    main()
+    run_main(main)

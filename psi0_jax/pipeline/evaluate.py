@@ -48,12 +48,15 @@ import numpy as np
 
 from psi0_jax.configs.tasks import get_task_config
 from psi0_jax.data.layouts import G1_LOCOMOTION_COMMANDS, G1_UPPER_BODY
+from psi0_jax.envs import render as rendering
 from psi0_jax.envs.g1 import constants as c
+from psi0_jax.envs.g1.interface import wrap_angle
 from psi0_jax.envs.tasks import make_system0_policy, make_task
 from psi0_jax.pipeline.closed_loop import REQUIRED_LAYOUT, Pipeline
 from psi0_jax.pipeline.executors import EXECUTORS, make_executor
 from psi0_jax.runs.checkpoints import CheckpointError
-from psi0_jax.runs.cli import use_compilation_cache
+from psi0_jax.runs.cli import run_main, use_compilation_cache
+from psi0_jax.system0.checkpoint import restore_policy
 from psi0_jax.system0.evaluate import COMMAND_DIMS
 from psi0_jax.system1.inference import load_action_expert
 
@@ -103,10 +106,6 @@ def action_jerk(actions: np.ndarray, dt: float) -> float | None:
     return float(np.mean(np.abs(np.diff(upper, n=3, axis=1))) / dt ** 3)
 
 
-def _wrap(angle: np.ndarray) -> np.ndarray:
-    return (angle + np.pi) % (2 * np.pi) - np.pi
-
-
 def command_tracking_error(actions: np.ndarray, next_states: np.ndarray, fallen: np.ndarray
                            ) -> dict[str, float | None]:
     """Per command dim, mean |command - measured after the step| over upright steps."""
@@ -116,7 +115,7 @@ def command_tracking_error(actions: np.ndarray, next_states: np.ndarray, fallen:
     upright = ~np.asarray(fallen, bool)
     out: dict[str, float | None] = {}
     for i, name in enumerate(COMMAND_DIMS):
-        e = _wrap(error[..., i]) if name in _ANGLE_COMMANDS else error[..., i]
+        e = np.asarray(wrap_angle(error[..., i])) if name in _ANGLE_COMMANDS else error[..., i]
         out[name] = float(np.mean(np.abs(e[upright]))) if upright.any() else None
     return out
 
@@ -237,8 +236,6 @@ def format_summary(metrics: dict[str, Any], info: RunInfo, success_radius: float
 def write_rollout_video(pipeline: Pipeline, qpos: np.ndarray, path: str) -> str | None:
     """Episode 0 drawn by MuJoCo's renderer on the CPU; None (and a note) where no off-screen
     GL context exists, so a headless machine still gets its metrics."""
-    from psi0_jax.envs import render as rendering
-
     model, _, camera = rendering.view_of(pipeline.task)
     try:
         frames = rendering.render_frames(model, qpos, width=320, height=240, camera=camera)
@@ -347,7 +344,6 @@ def evaluate_lower_bodies(system1_path: str, system0_paths: Sequence[str | None]
         delay = 0 if executor == "sync" else replan // 2
     chunk_executor = make_executor(executor, replan, int(delay))
     chunk_executor.validate(system1.chunk_len)  # before any physics is compiled
-    from psi0_jax.system0.checkpoint import restore_policy
 
     system0s = [None if path is None else restore_policy(path) for path in system0_paths]
     task_config = get_task_config(task_config_name).task
@@ -409,4 +405,4 @@ def main(argv: list[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run_main(main)

@@ -31,7 +31,14 @@ import numpy as np
 
 from psi0_jax.configs.tasks import TASK_CONFIGS, PushDemoConfig, ReachDemoConfig
 from psi0_jax.data.lerobot import SUPPORTED_VERSIONS, write_lerobot_dataset
-from psi0_jax.runs.cli import use_compilation_cache
+from psi0_jax.envs.tasks import make_system0_policy, make_task
+from psi0_jax.envs.tasks.reach_expert import (
+    demonstrations_to_episodes,
+    make_task_expert,
+    record_demonstrations,
+)
+from psi0_jax.runs.cli import run_main, use_compilation_cache
+from psi0_jax.system0.checkpoint import restore_policy
 
 RECORD_FILE = "recording.json"
 
@@ -53,13 +60,6 @@ def record_dataset(config: ReachDemoConfig | PushDemoConfig, out: str, seed: int
     """Record `config.recording.num_episodes` expert episodes, `batch_episodes` worlds per
     jitted rollout, and write the kept ones to `out`. `system0` is a System-0 run directory
     whose policy executes the expert's locomotion commands (None: the scripted stance)."""
-    from psi0_jax.envs.tasks import make_system0_policy, make_task
-    from psi0_jax.envs.tasks.reach_expert import (
-        demonstrations_to_episodes,
-        make_task_expert,
-        record_demonstrations,
-    )
-
     config.validate()
     if batch_episodes < 1:
         raise ValueError(f"batch_episodes must be >= 1, got {batch_episodes}")
@@ -71,8 +71,6 @@ def record_dataset(config: ReachDemoConfig | PushDemoConfig, out: str, seed: int
     start = time.perf_counter()
     task = make_task(config)
     if system0 is not None:
-        from psi0_jax.system0.checkpoint import restore_policy
-
         policy, params, assets = restore_policy(system0)
         task = task.with_lower_body_policy(make_system0_policy(task, policy, params, assets))
     recording = config.recording
@@ -147,4 +145,4 @@ def main(argv: list[str] | None = None) -> RecordingResult:
 
 
 if __name__ == "__main__":
-    main()
+    run_main(main)

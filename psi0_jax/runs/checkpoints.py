@@ -29,8 +29,9 @@ from psi0_jax.system2.scene_features import SceneProjection
 ITEMS = ("train_state", "params", "assets")
 
 
-class CheckpointError(RuntimeError):
-    """A checkpoint is missing, incomplete, or does not match what the caller expects."""
+class CheckpointError(ValueError):
+    """A checkpoint is missing, incomplete, or does not match what the caller expects (a bad
+    input, like a broken data file: the commands report it in one line)."""
 
 
 class Checkpointer:

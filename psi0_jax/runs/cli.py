@@ -5,6 +5,11 @@
 `--config NAME` picks a registry entry ("did you mean" on a typo); every other flag overrides a
 field of it (tyro turns the dataclass tree into flags).
 
+`run_main(main)` is how every entry point starts: `configure_process()` (before the first JAX
+computation), then `main()`, with the errors a user can fix (a config value out of range, a
+broken data file, a mismatched checkpoint, a run directory that exists) ending in one
+`error: ...` line and exit status 2 instead of a traceback (`PSI0_JAX_TRACEBACK=1` shows it).
+
 `use_compilation_cache()` gives the training, recording and evaluation commands a persistent
 XLA compilation cache, so that running a command again skips most of its compiles (module
 comments below say where it lives and how to turn it off). Benchmarks never call it: the
@@ -14,11 +19,13 @@ compile times they report are real ones.
 from __future__ import annotations
 
 import argparse
+import logging
 import os
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import TypeVar
 
+import jax
 import tyro
 
 from psi0_jax.configs.base import Registry
@@ -43,8 +50,6 @@ def default_cache_dir() -> str:
 def use_compilation_cache() -> str | None:
     """Point JAX at the persistent compilation cache unless one is set or it is disabled;
     returns the directory in use (None: no persistent cache)."""
-    import jax
-
     current = jax.config.jax_compilation_cache_dir
     if current:
         return current
@@ -70,3 +75,45 @@ def config_from_cli(
         raise SystemExit(f"error: {error.args[0]}") from None
     description = f"Config {chosen.config!r} (choose with --config; known: {', '.join(registry.names())})"
     return tyro.cli(type(base), default=base, args=rest, prog=prog, description=description)
+
+
+# XLA's CPU thread pool is sized from PJRT_NPROC when jax creates its CPU client (by default one
+# thread per core). MJX factors mass matrices and Newton Hessians with jaxlib's batched LAPACK
+# Cholesky, which hands batch tasks to that same pool and blocks its thread until they finish;
+# with 2 threads both can end up blocked so, and a G1 rollout of 32 or more worlds hangs for
+# good (docs/ppo_vs_brax.md, "A hang on 2-core CPUs"). At least 8 threads leave others free to
+# run the tasks; machines with more cores keep one per core. An explicit PJRT_NPROC wins.
+MIN_CPU_POOL_THREADS = 8
+TRACEBACK_ENV = "PSI0_JAX_TRACEBACK"
+# What a user can mend from the message alone: configs (ConfigError is a ValueError), data
+# files (EpisodeFormatError and its kin), checkpoints (CheckpointError), run directories and
+# paths (FileExistsError, FileNotFoundError), registry names (KeyError), a diverged run.
+USER_ERRORS: tuple[type[BaseException], ...] = (ValueError, KeyError, FileExistsError,
+                                                 FileNotFoundError, FloatingPointError)
+
+
+def configure_process() -> None:
+    """Process-wide settings every entry point (and the test suite) makes before JAX's first
+    computation: the CPU thread pool (above) and absl's log level, so that orbax's warnings
+    about options it ignores on a read-only restore stay out of a user's terminal."""
+    os.environ.setdefault("PJRT_NPROC", str(max(MIN_CPU_POOL_THREADS, os.cpu_count() or 1)))
+    logging.getLogger("absl").setLevel(logging.ERROR)
+
+
+def error_message(error: BaseException) -> str:
+    """The one line a user sees for `error` (a KeyError's message without its quotes)."""
+    if isinstance(error, KeyError) and error.args:
+        return str(error.args[0])
+    return str(error) or type(error).__name__
+
+
+def run_main(main: Callable[[], object]) -> None:
+    """Run an entry point's `main` as a command: configured process, one-line user errors."""
+    configure_process()
+    try:
+        main()
+    except USER_ERRORS as error:
+        if os.environ.get(TRACEBACK_ENV):
+            raise
+        print(f"error: {error_message(error)}", file=sys.stderr, flush=True)
+        raise SystemExit(2) from None

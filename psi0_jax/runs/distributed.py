@@ -22,6 +22,7 @@ from collections.abc import Callable
 from typing import TypeVar
 
 import jax
+from jax.experimental import multihost_utils
 
 ADDRESS_VAR = "PSI0_COORDINATOR_ADDRESS"
 NUM_PROCESSES_VAR = "PSI0_NUM_PROCESSES"
@@ -96,8 +97,6 @@ def is_primary() -> bool:
 def barrier(name: str) -> None:
     """Every process waits here until all have arrived; free with one process."""
     if jax.process_count() > 1:
-        from jax.experimental import multihost_utils
-
         multihost_utils.sync_global_devices(name)
 
 

@@ -36,6 +36,10 @@ from jaxtyping import Array
 
 from psi0_jax.configs.base import from_dict, to_dict
 from psi0_jax.configs.rl import RLConfig
+from psi0_jax.envs.g1 import constants as c
+from psi0_jax.envs.g1.interface import COMMANDS
+from psi0_jax.envs.g1.model import default_qpos
+from psi0_jax.envs.g1.randomize import CONFIG_FIELDS
 from psi0_jax.envs.wrappers import WORLD_MODEL, carries_world_models
 from psi0_jax.runs.checkpoints import Checkpointer, CheckpointError, checkpoint_dir_of
 from psi0_jax.system0.networks import ActorCritic, Observation, PolicyParams, make_actor_critic
@@ -74,10 +78,6 @@ def obs_spec_from_shapes(shapes: Mapping[str, Any] | list[int]) -> Observation:
 
 def _g1_assets(env: Any) -> dict[str, Any]:
     """What turns a G1 action into joint targets, by joint name (never by index)."""
-    from psi0_jax.envs.g1 import constants as c
-    from psi0_jax.envs.g1.model import default_qpos
-    from psi0_jax.system0.locomotion import COMMANDS
-
     config = env.config
     qpos0 = default_qpos(env.mj_model, config.robot)
     qpos_index = c.joint_indices(env.mj_model, c.LOWER_BODY_JOINTS, "qpos")
@@ -151,7 +151,6 @@ def model_draw_changes(saved: Mapping[str, Any], wanted: Mapping[str, Any]) -> l
     saved `saved` (both assets): models restored from that checkpoint are then not this run's."""
     if saved.get("env_name") != "g1_locomotion" or wanted.get("env_name") != "g1_locomotion":
         return []  # the toy envs' randomisation has no settings
-    from psi0_jax.envs.g1.randomize import CONFIG_FIELDS
 
     ranges = [assets["config"]["g1"]["randomization"] for assets in (saved, wanted)]
     return [f"g1.randomization.{name}: checkpoint has {ranges[0].get(name)!r}, this run has "

@@ -46,10 +46,15 @@ from brax.envs.base import Env
 from jaxtyping import Array, Float
 
 from psi0_jax.configs.rl import RLConfig
+from psi0_jax.envs import render as rendering
+from psi0_jax.envs.g1 import constants as c
+from psi0_jax.envs.g1.interface import COMMANDS, roll_pitch_yaw, rotation_z, wrap_angle
 from psi0_jax.envs.render import RenderError
 from psi0_jax.runs.checkpoints import CheckpointError
-from psi0_jax.runs.cli import use_compilation_cache
+from psi0_jax.runs.cli import run_main, use_compilation_cache
 from psi0_jax.system0.checkpoint import config_from_assets, load_policy, restore_policy
+from psi0_jax.system0.environments import make_env
+from psi0_jax.system0.locomotion import G1LocomotionEnv
 
 __all__ = ["COMMAND_DIMS", "evaluate", "evaluate_run", "load_policy", "restore_policy",
            "write_eval"]
@@ -68,8 +73,6 @@ PUSH_WINDOW_S = 1.0  # a fall this soon after a push counts as one after a push
 
 
 def _command_dims() -> tuple[str, ...]:
-    from psi0_jax.system0.locomotion import COMMANDS
-
     names: list[str] = []
     for field, width in COMMANDS.fields:
         dims = _COMMAND_FIELD_DIMS.get(field)
@@ -89,24 +92,6 @@ COMMAND_DIMS = ("torso_roll", "torso_pitch", "torso_yaw", "base_height", "vx", "
 # ----------------------------------------------------------------------------------------------
 
 
-def _rotation_z(yaw: Float[Array, ""]) -> Float[Array, "3 3"]:
-    cos, sin = jnp.cos(yaw), jnp.sin(yaw)
-    zero, one = jnp.zeros_like(yaw), jnp.ones_like(yaw)
-    return jnp.array([[cos, -sin, zero], [sin, cos, zero], [zero, zero, one]])
-
-
-def _roll_pitch_yaw(rotation: Float[Array, "3 3"]) -> Float[Array, "3"]:
-    """Z-Y-X Euler angles of a rotation matrix, as (roll, pitch, yaw)."""
-    roll = jnp.arctan2(rotation[2, 1], rotation[2, 2])
-    pitch = -jnp.arcsin(jnp.clip(rotation[2, 0], -1.0, 1.0))
-    yaw = jnp.arctan2(rotation[1, 0], rotation[0, 0])
-    return jnp.stack([roll, pitch, yaw])
-
-
-def _wrap(angle: Array) -> Array:
-    return jnp.arctan2(jnp.sin(angle), jnp.cos(angle))
-
-
 @dataclasses.dataclass(frozen=True)
 class G1CommandTracker:
     """Measures, for one world, the 8 commanded quantities in the command layout's order.
@@ -123,8 +108,6 @@ class G1CommandTracker:
 
     @classmethod
     def for_env(cls, env: Any) -> G1CommandTracker:
-        from psi0_jax.envs.g1 import constants as c
-
         m = env.mj_model
         dims = _command_dims()
         if dims != COMMAND_DIMS:
@@ -142,11 +125,11 @@ class G1CommandTracker:
         pelvis_rot = jnp.reshape(data.xmat[self.pelvis], (3, 3))
         torso_rot = jnp.reshape(data.xmat[self.torso], (3, 3))
         yaw = jnp.arctan2(pelvis_rot[1, 0], pelvis_rot[0, 0])
-        heading_rot = _rotation_z(yaw)
+        heading_rot = rotation_z(yaw)
         # Free joint: linear velocity in the world frame, angular velocity in the body frame.
         velocity = heading_rot.T @ data.qvel[self.root_qvel:self.root_qvel + 3]
         yaw_rate = (pelvis_rot @ data.qvel[self.root_qvel + 3:self.root_qvel + 6])[2]
-        torso_rpy = _roll_pitch_yaw(heading_rot.T @ torso_rot)
+        torso_rpy = roll_pitch_yaw(heading_rot.T @ torso_rot)
         height = data.qpos[self.root_qpos + 2]
         return jnp.concatenate([torso_rpy, height[None], velocity[:2], yaw_rate[None],
                                 yaw[None]])
@@ -154,7 +137,7 @@ class G1CommandTracker:
     def error(self, command: Float[Array, "8"], data: Any) -> Float[Array, "8"]:
         """measured - commanded; angle differences wrapped into [-pi, pi]."""
         difference = self.measure(data) - command
-        return jnp.where(self.angle_mask, _wrap(difference), difference)
+        return jnp.where(self.angle_mask, wrap_angle(difference), difference)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -163,8 +146,6 @@ class G1CommandTracker:
 
 
 def _is_g1_locomotion(env: Env) -> bool:
-    from psi0_jax.system0.locomotion import G1LocomotionEnv
-
     return isinstance(env, G1LocomotionEnv)
 
 
@@ -347,8 +328,6 @@ def evaluate_run(run_dir: str, env: Env | None = None, step: int | None = None,
             raise ValueError("pass either env or nominal=True: a given env keeps its disturbances")
         config = undisturbed(config)
     if env is None:
-        from psi0_jax.system0.train import make_env
-
         env = make_env(config)
     num_episodes = settings.num_episodes if num_episodes is None else num_episodes
     seed = settings.seed if seed is None else seed
@@ -356,8 +335,6 @@ def evaluate_run(run_dir: str, env: Env | None = None, step: int | None = None,
     episode_length = settings.episode_length or config.env_episode_length
     view = None
     if render:
-        from psi0_jax.envs import render as rendering
-
         view = rendering.view_of(env)
     # The video shows the first evaluation episode when it is long enough: one compile, not two
     # (an MJX rollout compiles for tens of seconds).
@@ -423,4 +400,4 @@ def main(argv: list[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run_main(main)

@@ -19,6 +19,7 @@ import tempfile
 import tyro
 
 from psi0_jax.runs.checkpoints import Checkpointer, CheckpointError, checkpoint_dir_of
+from psi0_jax.runs.cli import run_main
 from psi0_jax.system0.checkpoint import restore_policy
 
 POLICY_ITEMS = ("params", "assets")
@@ -75,4 +76,4 @@ def main(argv: list[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run_main(main)

@@ -29,33 +29,21 @@ from jaxtyping import Array, Bool, Float, Key
 from mujoco import mjx
 
 from psi0_jax.configs.envs import G1LocomotionConfig
-from psi0_jax.data.layouts import G1_36, ActionLayout
+from psi0_jax.data.layouts import ActionLayout
 from psi0_jax.envs.base import MjxEnv, State, physics_is_healthy, tree_where
 from psi0_jax.envs.g1 import constants as c
+from psi0_jax.envs.g1.interface import (
+    ACTOR_FRAME,
+    COMMANDS,
+    actor_frame,
+    roll_pitch_yaw,
+    rotation_z,
+    wrap_angle,
+    yaw_of,
+)
 from psi0_jax.envs.g1.model import build_g1_model, default_qpos
 from psi0_jax.system0 import rewards as rw
 
-# The 8 commands, in g1_36's order (its fields after the 28 upper-body joints).
-COMMANDS = ActionLayout(
-    "g1_locomotion_commands",
-    tuple(field for field in G1_36.fields
-          if field[0] in ("torso_rpy", "base_height", "base_velocity", "target_yaw")),
-)
-assert COMMANDS.dim == G1_36.slice("target_yaw").stop - G1_36.slice("torso_rpy").start
-
-# Blocks of one actor frame, in order: (name, width).
-ACTOR_FRAME = ActionLayout(
-    "g1_locomotion_actor_frame",
-    (
-        ("gravity", 3),  # unit gravity in the pelvis frame
-        ("angular_velocity", 3),  # pelvis, body frame, rad/s
-        ("joint_pos", len(c.LOWER_BODY_JOINTS)),  # relative to the default pose
-        ("joint_vel", len(c.LOWER_BODY_JOINTS)),
-        ("last_action", len(c.LOWER_BODY_JOINTS)),
-        ("commands", COMMANDS.dim),  # target yaw replaced by the heading error
-        ("upper_body_pos", len(c.UPPER_BODY_JOINTS_G1_36)),  # g1_36 order, relative to default
-    ),
-)
 # What the critic sees beyond the clean actor frame.
 PRIVILEGED_EXTRAS = ActionLayout(
     "g1_locomotion_privileged_extras",
@@ -73,23 +61,6 @@ PRIVILEGED_EXTRAS = ActionLayout(
 )
 
 _GRAVITY = 9.81
-
-
-def _rotation_z(yaw: Float[Array, ""]) -> Float[Array, "3 3"]:
-    cos, sin = jnp.cos(yaw), jnp.sin(yaw)
-    zero, one = jnp.zeros_like(yaw), jnp.ones_like(yaw)
-    return jnp.array([[cos, -sin, zero], [sin, cos, zero], [zero, zero, one]])
-
-
-def _yaw_of(rotation: Float[Array, "3 3"]) -> Float[Array, ""]:
-    return jnp.arctan2(rotation[1, 0], rotation[0, 0])
-
-
-def _roll_pitch_yaw(rotation: Float[Array, "3 3"]) -> Float[Array, "3"]:
-    """Z-Y-X Euler angles (yaw, then pitch, then roll), returned as (roll, pitch, yaw)."""
-    roll = jnp.arctan2(rotation[2, 1], rotation[2, 2])
-    pitch = -jnp.arcsin(jnp.clip(rotation[2, 0], -1.0, 1.0))
-    return jnp.stack([roll, pitch, _yaw_of(rotation)])
 
 
 class G1LocomotionEnv(MjxEnv):
@@ -186,7 +157,7 @@ class G1LocomotionEnv(MjxEnv):
         command = command.at[COMMANDS.slice("base_height")].set(uniform(keys[9], cfg.base_height))
         command = command.at[COMMANDS.slice("base_velocity")].set(
             jnp.stack([vx, vy, yaw_rate]) * moving)
-        command = command.at[COMMANDS.slice("target_yaw")].set(rw.wrap_angle(target_yaw))
+        command = command.at[COMMANDS.slice("target_yaw")].set(wrap_angle(target_yaw))
         return command, heading.astype(jnp.float32)
 
     def _follow_heading(self, command: Float[Array, "8"], heading: Float[Array, ""],
@@ -195,12 +166,12 @@ class G1LocomotionEnv(MjxEnv):
         target yaw follows the robot, so its error (what the actor sees) stays zero."""
         cfg = self.config.commands
         target = command[COMMANDS.slice("target_yaw")][0]
-        steer = jnp.clip(cfg.heading_gain * rw.wrap_angle(target - yaw), *cfg.yaw_rate)
+        steer = jnp.clip(cfg.heading_gain * wrap_angle(target - yaw), *cfg.yaw_rate)
         rate_index = COMMANDS.slice("base_velocity").start + 2
         rate = jnp.where(heading > 0, steer, command[rate_index])
         command = command.at[rate_index].set(rate)
         target = jnp.where(heading > 0, target, yaw)
-        return command.at[COMMANDS.slice("target_yaw")].set(rw.wrap_angle(target))
+        return command.at[COMMANDS.slice("target_yaw")].set(wrap_angle(target))
 
     def _sample_upper_body(self, rng: Key[Array, ""]) -> dict[str, Float[Array, "28 k"]]:
         cfg = self.config.upper_body
@@ -322,15 +293,15 @@ class G1LocomotionEnv(MjxEnv):
         # Everything measured after the step, with the command that was in force during it.
         pelvis_rot = data.xmat[self._pelvis]
         gravity = -pelvis_rot[2]
-        yaw = _yaw_of(pelvis_rot)
-        heading_rot = _rotation_z(yaw)
+        yaw = yaw_of(pelvis_rot)
+        heading_rot = rotation_z(yaw)
         qvel = data.qvel
         velocity_world = qvel[self._addr.root_qvel:self._addr.root_qvel + 3]
         angular_body = qvel[self._addr.root_qvel + 3:self._addr.root_qvel + 6]
         velocity_heading = heading_rot.T @ velocity_world
         yaw_rate = (pelvis_rot @ angular_body)[2]
         height = data.qpos[self._addr.root_qpos + 2]
-        torso_rpy = _roll_pitch_yaw(heading_rot.T @ data.xmat[self._torso])
+        torso_rpy = roll_pitch_yaw(heading_rot.T @ data.xmat[self._torso])
         contact, _ = self._foot_contacts(data)
         air_time, first_contact, touchdown_air = rw.update_air_time(
             info["feet_air_time"], contact, info["last_contact"], self.dt)
@@ -428,21 +399,9 @@ class G1LocomotionEnv(MjxEnv):
                  ) -> tuple[Float[Array, " frame"], Float[Array, " critic"]]:
         """(noisy actor frame, privileged critic vector), both free of NaN."""
         pelvis_rot = data.xmat[self._pelvis]
-        yaw = _yaw_of(pelvis_rot)
-        command = info["command"]
-        heading_error = rw.wrap_angle(command[COMMANDS.slice("target_yaw")] - yaw)
-        command_obs = command.at[COMMANDS.slice("target_yaw")].set(heading_error)
         qvel = data.qvel
-        frame = jnp.concatenate([
-            -pelvis_rot[2],
-            qvel[self._addr.root_qvel + 3:self._addr.root_qvel + 6],
-            data.qpos[self._addr.lower_qpos] - self._default_lower,
-            qvel[self._addr.lower_qvel],
-            info["last_action"],
-            command_obs,
-            data.qpos[self._addr.upper_qpos] - self._default_upper,
-        ])
-        frame = jnp.nan_to_num(frame)
+        frame = actor_frame(data, self._addr, self._pelvis, self._default_lower,
+                            self._default_upper, info["command"], info["last_action"])
         noise = jax.random.uniform(rng, frame.shape, minval=-1.0, maxval=1.0) * self._obs_noise
         contact, force = self._foot_contacts(data)
         sys = self.sys

@@ -10,6 +10,8 @@ from __future__ import annotations
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from psi0_jax.envs.g1.interface import wrap_angle
+
 REWARD_NAMES = (
     "tracking_lin_vel",
     "tracking_yaw_rate",
@@ -23,11 +25,6 @@ REWARD_NAMES = (
     "joint_limit",
     "termination",
 )
-
-
-def wrap_angle(angle: Float[Array, "*b"]) -> Float[Array, "*b"]:
-    """Map angles into [-pi, pi), so a yaw error of 2*pi - 0.1 counts as -0.1."""
-    return jnp.mod(angle + jnp.pi, 2 * jnp.pi) - jnp.pi
 
 
 def tracking_lin_vel(command_xy: Float[Array, "*b 2"], velocity_xy: Float[Array, "*b 2"],

@@ -40,11 +40,12 @@ from psi0_jax.configs.base import ConfigError, to_dict
 from psi0_jax.configs.rl import RLConfig
 from psi0_jax.configs.sweep import SWEEP_CONFIGS, SweepConfig
 from psi0_jax.runs.checkpoints import Checkpointer
-from psi0_jax.runs.cli import config_from_cli, use_compilation_cache
+from psi0_jax.runs.cli import config_from_cli, run_main, use_compilation_cache
 from psi0_jax.runs.run_dir import RunDirExistsError, prepare_run_dir
 from psi0_jax.system0 import checkpoint as rl_checkpoint
 from psi0_jax.system0 import ppo
-from psi0_jax.system0.train import first_nonfinite_update, make_env, make_randomization, summarize_window
+from psi0_jax.system0.environments import make_env, make_randomization
+from psi0_jax.system0.train import first_nonfinite_update, summarize_window
 
 MEMBER_AXIS = "members"  # the device-mesh axis members are split over
 
@@ -299,4 +300,4 @@ def main(argv: list[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run_main(main)

@@ -38,11 +38,13 @@ from psi0_jax.configs.rl import RL_CONFIGS, RLConfig
 from psi0_jax.envs.wrappers import WORLD_MODEL, carries_world_models
 from psi0_jax.runs import distributed
 from psi0_jax.runs.checkpoints import Checkpointer, CheckpointError
-from psi0_jax.runs.cli import config_from_cli, use_compilation_cache
+from psi0_jax.runs.cli import config_from_cli, run_main, use_compilation_cache
 from psi0_jax.runs.metrics import MetricsWriter, read_metrics
 from psi0_jax.runs.run_dir import NonFiniteError, RunDirExistsError, prepare_run_dir
 from psi0_jax.system0 import checkpoint as rl_checkpoint
 from psi0_jax.system0 import ppo
+from psi0_jax.system0.environments import make_env, make_randomization
+from psi0_jax.system0.evaluate import evaluate_run
 
 # Metrics whose window value is a per-episode average, weighted by how many episodes finished.
 _EPISODE_KEYS = ("episode/return", "episode/length", "episode/truncated_fraction")
@@ -65,26 +67,6 @@ class RLRunResult:
 # ----------------------------------------------------------------------------------------------
 # Building blocks
 # ----------------------------------------------------------------------------------------------
-
-
-def make_env(config: RLConfig) -> Env:
-    """The raw, unbatched environment a config names (PPO adds vmap, time limit, auto-reset)."""
-    if config.env_name == "g1_locomotion":
-        from psi0_jax.system0.locomotion import G1LocomotionEnv
-
-        return G1LocomotionEnv(config.g1)
-    from psi0_jax.system0.toy_envs import PointMassReach
-
-    return PointMassReach(**dataclasses.asdict(config.point_mass))
-
-
-def make_randomization(config: RLConfig) -> ppo.RandomizationFn | None:
-    """Per-world model randomisation for PPO's vmapped worlds (brax's convention), or None."""
-    if config.env_name != "g1_locomotion" or not config.domain_randomization:
-        return None
-    from psi0_jax.envs.g1.randomize import make_randomization_fn
-
-    return make_randomization_fn(config.g1.randomization)
 
 
 def first_nonfinite_update(metrics: dict[str, np.ndarray]) -> int | None:
@@ -307,8 +289,6 @@ def train(config: RLConfig, env: Env | None = None) -> RLRunResult:
 
     eval_path = video_path = None
     if config.evaluation.at_end:
-        from psi0_jax.system0.evaluate import evaluate_run
-
         eval_path, video_path = evaluate_run(run_dir, env=env)
     return RLRunResult(run_dir, ckpt.directory, writer.path, plot_path, done, last_return,
                        eval_path, video_path)
@@ -341,4 +321,4 @@ def main(argv: list[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run_main(main)

@@ -6,6 +6,7 @@ layout-specific projections re-initialised); `--init-from ''` trains from scratc
 
 from __future__ import annotations
 
+from psi0_jax.runs.cli import run_main
 from psi0_jax.system1.trainer import train_from_cli
 
 
@@ -14,4 +15,4 @@ def main(argv: list[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run_main(main)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from psi0_jax.runs.cli import run_main
 from psi0_jax.system1.trainer import train_from_cli
 
 
@@ -10,4 +11,4 @@ def main(argv: list[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run_main(main)

@@ -28,6 +28,7 @@ from psi0_jax.configs.tasks import (
 from psi0_jax.data.episodes import JointEpisode
 from psi0_jax.data.layouts import G1_36, G1_LOCOMOTION_COMMANDS, G1_UPPER_BODY
 from psi0_jax.envs.g1 import constants as c
+from psi0_jax.envs.g1.interface import ACTOR_FRAME
 from psi0_jax.envs.tasks import (
     INSTRUCTION_TEMPLATES,
     INSTRUCTIONS,
@@ -36,7 +37,6 @@ from psi0_jax.envs.tasks import (
     reach_predicate,
 )
 from psi0_jax.envs.tasks.reach_expert import demonstrations_to_episodes, pointing_pose
-from psi0_jax.system0.locomotion import ACTOR_FRAME
 
 NUM_WORLDS = 2
 # The shared demonstrations are one batch of the debug recording; the expert succeeds within

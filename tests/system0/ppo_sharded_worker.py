@@ -22,9 +22,6 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 from jax.sharding import PartitionSpec  # noqa: E402
-from psi0_jax.system0 import checkpoint as rl_checkpoint  # noqa: E402
-from psi0_jax.system0 import ppo  # noqa: E402
-from psi0_jax.system0 import train as rl_train  # noqa: E402
 
 from psi0_jax.configs.base import ConfigError  # noqa: E402
 from psi0_jax.configs.ppo import PPOConfig  # noqa: E402
@@ -32,6 +29,10 @@ from psi0_jax.configs.rl import EvalConfig, RLConfig  # noqa: E402
 from psi0_jax.envs.wrappers import WORLD_MODEL  # noqa: E402
 from psi0_jax.runs.checkpoints import Checkpointer  # noqa: E402
 from psi0_jax.runs.metrics import read_metrics  # noqa: E402
+from psi0_jax.system0 import checkpoint as rl_checkpoint  # noqa: E402
+from psi0_jax.system0 import ppo  # noqa: E402
+from psi0_jax.system0 import train as rl_train  # noqa: E402
+from psi0_jax.system0.environments import make_env  # noqa: E402
 from psi0_jax.system0.toy_envs import (  # noqa: E402
     WorldParameterPointMass,
     randomize_max_accel,
@@ -103,7 +104,7 @@ def main():
                          evaluation=EvalConfig(at_end=False), run_dir=run_dir,
                          updates_per_call=1, log_every=1, checkpoint_every=2,
                          tensorboard=False, time_limit_s=1e-6)
-    env = rl_train.make_env(rl_config)
+    env = make_env(rl_config)
     state, metrics = ppo.make_train(env, CONFIG)(jax.random.PRNGKey(SEED))
     metrics = ppo.metrics_to_numpy(metrics)
     facts["reference_metrics"] = [

@@ -18,10 +18,11 @@ from brax.envs.wrappers import training
 from psi0_jax.configs.envs import get_env_config
 from psi0_jax.envs.base import MjxEnv
 from psi0_jax.envs.g1 import constants as c
+from psi0_jax.envs.g1.interface import ACTOR_FRAME, COMMANDS
 from psi0_jax.envs.g1.randomize import CONFIG_FIELDS as RANDOMIZATION_CONFIG_FIELDS
 from psi0_jax.envs.g1.randomize import RANDOMIZED_FIELDS, make_randomization_fn, randomize
 from psi0_jax.system0 import rewards as rw
-from psi0_jax.system0.locomotion import ACTOR_FRAME, COMMANDS, PRIVILEGED_EXTRAS, G1LocomotionEnv
+from psi0_jax.system0.locomotion import PRIVILEGED_EXTRAS, G1LocomotionEnv
 
 NUM_WORLDS = 2
 

@@ -6,6 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from psi0_jax.envs.g1.interface import wrap_angle
 from psi0_jax.system0 import rewards as rw
 
 
@@ -27,7 +28,7 @@ def test_torso_orientation_wraps_angles():
     value = rw.tracking_torso_orientation(jnp.array([0.1, 0.0, math.pi - 0.1]),
                                           jnp.array([0.0, 0.0, -math.pi + 0.1]), 0.1)
     assert value == pytest.approx(math.exp(-0.5), rel=1e-5)
-    assert rw.wrap_angle(jnp.array(3 * math.pi / 2)) == pytest.approx(-math.pi / 2)
+    assert wrap_angle(jnp.array(3 * math.pi / 2)) == pytest.approx(-math.pi / 2)
 
 
 def test_air_time_clock_and_reward():

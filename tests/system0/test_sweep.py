@@ -20,7 +20,7 @@ from psi0_jax.runs.cli import config_from_cli
 from psi0_jax.runs.run_dir import RunDirExistsError
 from psi0_jax.system0 import checkpoint as rl_checkpoint
 from psi0_jax.system0 import ppo, sweep
-from psi0_jax.system0.train import make_env
+from psi0_jax.system0.environments import make_env
 
 LEARNING_RATES = ("1e-3", "3e-2")
 # The point mass at a size that compiles and runs in seconds; the same flags drive the CLI in

@@ -24,7 +24,7 @@ from psi0_jax.data.lerobot.schema import (
 )
 
 
-def _environment_width(info: dict[str, Any], info_path: str) -> int:
+def environment_width(info: dict[str, Any], info_path: str) -> int:
     """Width S of the optional scene-state vectors (0 when the dataset records none)."""
     features = info.get("features")
     feature = features.get(ENVIRONMENT_KEY) if isinstance(features, dict) else None
@@ -38,7 +38,7 @@ def _environment_width(info: dict[str, Any], info_path: str) -> int:
     return shape[0]
 
 
-def _read_info(root: str) -> tuple[dict[str, Any], str]:
+def read_info(root: str) -> tuple[dict[str, Any], str]:
     path = os.path.join(root, INFO_PATH)
     if not os.path.isfile(path):
         raise LeRobotFormatError(
@@ -46,13 +46,13 @@ def _read_info(root: str) -> tuple[dict[str, Any], str]:
             f"a LeRobot info file, but it is missing (is {root!r} a dataset root, and was its "
             f"write completed?)",
         )
-    info = _load_json(path, "info")
+    info = load_json(path, "info")
     if not isinstance(info, dict):
         raise LeRobotFormatError(path, INFO_PATH, f"a JSON object, got {type(info).__name__}")
     return info, path
 
 
-def _load_json(path: str, field: str) -> Any:
+def load_json(path: str, field: str) -> Any:
     try:
         with open(path, encoding="utf-8") as f:
             return json.load(f)
@@ -60,7 +60,7 @@ def _load_json(path: str, field: str) -> Any:
         raise LeRobotFormatError(path, field, f"valid JSON ({err})") from err
 
 
-def _check_version(info: dict[str, Any], info_path: str) -> str:
+def check_version(info: dict[str, Any], info_path: str) -> str:
     version = info.get("codebase_version")
     if version not in SUPPORTED_VERSIONS:
         raise LeRobotFormatError(
@@ -71,7 +71,7 @@ def _check_version(info: dict[str, Any], info_path: str) -> str:
     return version
 
 
-def _read_fps(info: dict[str, Any], info_path: str) -> float:
+def read_fps(info: dict[str, Any], info_path: str) -> float:
     fps = info.get("fps")
     if isinstance(fps, bool) or not isinstance(fps, (int, float)) or not (
         math.isfinite(fps) and fps > 0
@@ -80,7 +80,7 @@ def _read_fps(info: dict[str, Any], info_path: str) -> float:
     return float(fps)
 
 
-def _names_list(names: Any) -> list[str] | None:
+def names_list(names: Any) -> list[str] | None:
     # LeRobot stores either a flat list or a one-key dict such as {"motors": [...]}.
     if isinstance(names, dict) and len(names) == 1:
         names = next(iter(names.values()))
@@ -89,7 +89,7 @@ def _names_list(names: Any) -> list[str] | None:
     return None
 
 
-def _resolve_layout(
+def resolve_layout(
     info: dict[str, Any], info_path: str, expected: str | None
 ) -> ActionLayout:
     features = info.get("features")
@@ -107,7 +107,7 @@ def _resolve_layout(
         if not (isinstance(shape, list) and len(shape) == 1 and isinstance(shape[0], int)):
             raise LeRobotFormatError(info_path, f"features.{key}.shape",
                                      f"a one-element list [D], got {shape!r}")
-        described[key] = (shape[0], _names_list(feature.get("names")), feature.get("layout"))
+        described[key] = (shape[0], names_list(feature.get("names")), feature.get("layout"))
     widths = {key: width for key, (width, _, _) in described.items()}
     if widths[STATE_KEY] != widths[ACTION_KEY]:
         raise LeRobotFormatError(
@@ -168,7 +168,7 @@ def _resolve_layout(
     return layout
 
 
-def _read_jsonl(path: str) -> list[dict[str, Any]]:
+def read_jsonl(path: str) -> list[dict[str, Any]]:
     rows = []
     try:
         with open(path, encoding="utf-8") as f:

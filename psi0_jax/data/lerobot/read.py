@@ -22,13 +22,13 @@ from psi0_jax.data.episodes import JointEpisode
 from psi0_jax.data.layouts import ActionLayout
 from psi0_jax.data.lerobot.columns import column_to_numpy
 from psi0_jax.data.lerobot.meta import (
-    _check_version,
-    _environment_width,
-    _names_list,
-    _read_fps,
-    _read_info,
-    _read_jsonl,
-    _resolve_layout,
+    check_version,
+    environment_width,
+    names_list,
+    read_fps,
+    read_info,
+    read_jsonl,
+    resolve_layout,
 )
 from psi0_jax.data.lerobot.schema import (
     ACTION_KEY,
@@ -54,11 +54,11 @@ def read_lerobot_dataset(
     parquet file, with `#episode_index=<e>` for v3.0's shared files.
     """
     root = os.fspath(root)
-    info, info_path = _read_info(root)
-    version = _check_version(info, info_path)
-    fps = _read_fps(info, info_path)
-    layout = _resolve_layout(info, info_path, expected_layout)
-    scene_dim = _environment_width(info, info_path)
+    info, info_path = read_info(root)
+    version = check_version(info, info_path)
+    fps = read_fps(info, info_path)
+    layout = resolve_layout(info, info_path, expected_layout)
+    scene_dim = environment_width(info, info_path)
     if version == "v2.1":
         return _read_v21(root, info, info_path, layout, fps, scene_dim)
     return _read_v3(root, layout, fps, scene_dim)
@@ -67,10 +67,10 @@ def read_lerobot_dataset(
 def environment_state_names(root: str | os.PathLike) -> list[str] | None:
     """The per-dim names of a dataset's `observation.environment_state` (None if unnamed or
     absent)."""
-    info, info_path = _read_info(os.fspath(root))
-    if not _environment_width(info, info_path):
+    info, info_path = read_info(os.fspath(root))
+    if not environment_width(info, info_path):
         return None
-    return _names_list(info["features"][ENVIRONMENT_KEY].get("names"))
+    return names_list(info["features"][ENVIRONMENT_KEY].get("names"))
 
 
 def _read_parquet(path: str, wanted: Sequence[str]) -> pa.Table:
@@ -190,7 +190,7 @@ def _read_v21(root: str, info: dict[str, Any], info_path: str, layout: ActionLay
     tasks_path = os.path.join(root, V21_TASKS_PATH)
     by_index = {}
     if os.path.isfile(tasks_path):
-        for row in _read_jsonl(tasks_path):
+        for row in read_jsonl(tasks_path):
             index = _int_field(tasks_path, row, "task_index", "every line")
             if not isinstance(row.get("task"), str):
                 raise LeRobotFormatError(tasks_path, "task", f"a string for task {index}")
@@ -201,7 +201,7 @@ def _read_v21(root: str, info: dict[str, Any], info_path: str, layout: ActionLay
     if not os.path.isfile(episodes_path):
         raise LeRobotFormatError(episodes_path, V21_EPISODES_PATH,
                                  "the episode list of a v2.1 dataset, but it is missing")
-    rows = _read_jsonl(episodes_path)
+    rows = read_jsonl(episodes_path)
     if not rows:
         raise LeRobotFormatError(episodes_path, "episode_index", "at least one episode, got none")
     template = info.get("data_path", V21_DATA_PATH)

@@ -13,11 +13,11 @@ from jaxtyping import Float
 
 from psi0_jax.data.layouts import ActionLayout
 from psi0_jax.data.lerobot.meta import (
-    _check_version,
-    _load_json,
-    _read_info,
-    _read_jsonl,
-    _resolve_layout,
+    check_version,
+    load_json,
+    read_info,
+    read_jsonl,
+    resolve_layout,
 )
 from psi0_jax.data.lerobot.read import read_lerobot_dataset
 from psi0_jax.data.lerobot.schema import (
@@ -43,15 +43,15 @@ def dataset_stats(
     if feature not in VECTOR_KEYS:
         raise ValueError(f"dataset_stats: feature must be one of {VECTOR_KEYS}, got {feature!r}")
     root = os.fspath(root)
-    info, info_path = _read_info(root)
-    version = _check_version(info, info_path)
-    layout = _resolve_layout(info, info_path, expected_layout)
+    info, info_path = read_info(root)
+    version = check_version(info, info_path)
+    layout = resolve_layout(info, info_path, expected_layout)
 
     found: dict[str, np.ndarray] = {}
     source = ""
     stats_path = os.path.join(root, STATS_PATH)
     if os.path.isfile(stats_path):
-        stats_file = _load_json(stats_path, "stats")
+        stats_file = load_json(stats_path, "stats")
         entry = stats_file.get(feature) if isinstance(stats_file, dict) else None
         if isinstance(entry, dict):
             source = stats_path
@@ -92,7 +92,7 @@ def _stat_vector(path: str, field: str, value: Any, dim: int) -> Float[np.ndarra
 def _pool_episode_stats(path: str, feature: str, dim: int) -> tuple[np.ndarray, np.ndarray]:
     """Dataset mean and std from per-episode (mean, std, count): the exact pooled moments."""
     counts, means, variances = [], [], []
-    for number, row in enumerate(_read_jsonl(path), 1):
+    for number, row in enumerate(read_jsonl(path), 1):
         entry = (row.get("stats") or {}).get(feature)
         if not isinstance(entry, dict):
             raise LeRobotFormatError(path, f"line {number}: stats.{feature}",

@@ -24,15 +24,15 @@ from psi0_jax.configs.tasks import G1TaskConfig
 from psi0_jax.data.layouts import G1_36, G1_LOCOMOTION_COMMANDS, G1_UPPER_BODY
 from psi0_jax.envs.base import MjxEnv, State, physics_is_healthy, tree_where
 from psi0_jax.envs.g1 import constants as c
-from psi0_jax.envs.g1.model import default_qpos
-from psi0_jax.system0 import rewards as rw
-from psi0_jax.system0.locomotion import (
+from psi0_jax.envs.g1.interface import (
     ACTOR_FRAME,
     COMMANDS,
-    _roll_pitch_yaw,
-    _rotation_z,
-    _yaw_of,
+    actor_frame,
+    roll_pitch_yaw,
+    rotation_z,
+    yaw_of,
 )
+from psi0_jax.envs.g1.model import default_qpos
 
 LowerBodyPolicy = Callable[[Mapping[str, Array], Float[Array, "8"]], Float[Array, "15"]]
 
@@ -243,8 +243,8 @@ class G1ManipulationTask(MjxEnv):
 
     # ---------------------------------------------------------------- sensing
     def _heading(self, data: mjx.Data) -> tuple[Float[Array, ""], Float[Array, "3 3"]]:
-        yaw = _yaw_of(data.xmat[self._pelvis])
-        return yaw, _rotation_z(yaw)
+        yaw = yaw_of(data.xmat[self._pelvis])
+        return yaw, rotation_z(yaw)
 
     def pelvis_pos(self, data: mjx.Data) -> Float[Array, "3"]:
         return data.qpos[self._addr.root_qpos:self._addr.root_qpos + 3]
@@ -264,7 +264,7 @@ class G1ManipulationTask(MjxEnv):
         state = jnp.zeros(G1_36.dim)
         state = state.at[G1_UPPER_BODY].set(data.qpos[self._addr.upper_qpos])
         state = state.at[G1_36.slice("torso_rpy")].set(
-            _roll_pitch_yaw(heading.T @ data.xmat[self._torso]))
+            roll_pitch_yaw(heading.T @ data.xmat[self._torso]))
         state = state.at[G1_36.slice("base_height")].set(data.qpos[self._addr.root_qpos + 2])
         state = state.at[G1_36.slice("base_velocity")].set(
             jnp.stack([velocity[0], velocity[1], yaw_rate]))
@@ -273,21 +273,9 @@ class G1ManipulationTask(MjxEnv):
 
     def _system0_frame(self, data: mjx.Data, command: Float[Array, "8"],
                        last_action: Float[Array, "15"]) -> Float[Array, " frame"]:
-        """One System-0 actor frame, as `G1LocomotionEnv._observe` builds it (without noise)."""
-        pelvis_rot = data.xmat[self._pelvis]
-        yaw = _yaw_of(pelvis_rot)
-        heading_error = rw.wrap_angle(command[COMMANDS.slice("target_yaw")] - yaw)
-        qvel = data.qvel
-        frame = jnp.concatenate([
-            -pelvis_rot[2],
-            qvel[self._addr.root_qvel + 3:self._addr.root_qvel + 6],
-            data.qpos[self._addr.lower_qpos] - self.default_lower,
-            qvel[self._addr.lower_qvel],
-            last_action,
-            command.at[COMMANDS.slice("target_yaw")].set(heading_error),
-            data.qpos[self._addr.upper_qpos] - self.default_upper,
-        ])
-        return jnp.nan_to_num(frame)
+        """One System-0 actor frame (the interface's, without noise)."""
+        return actor_frame(data, self._addr, self._pelvis, self.default_lower, self.default_upper,
+                           command, last_action)
 
     def _system0_obs(self, data: mjx.Data, history: Float[Array, " hf"]) -> dict[str, Array]:
         """What the lower-body controller sees: System-0's stacked actor frames ("state") and,

@@ -50,6 +50,7 @@ from mujoco import mjx
 
 from psi0_jax.configs.tasks import PushTaskConfig
 from psi0_jax.envs.g1 import constants as c
+from psi0_jax.envs.g1.interface import rotation_z
 from psi0_jax.envs.g1.model import build_g1_spec
 from psi0_jax.envs.tasks.common import (
     G1ManipulationTask,
@@ -60,7 +61,6 @@ from psi0_jax.envs.tasks.common import (
     side_sign,
     yaw_quat,
 )
-from psi0_jax.system0.locomotion import _rotation_z
 
 # What this task adds to the G1 model, by name.
 TABLE_BODY = "push_table"  # mocap body: fixed in the world, placed per episode
@@ -212,9 +212,9 @@ class PushTask(G1ManipulationTask):
         def uniform(key, bounds):
             return jax.random.uniform(key, (), minval=bounds[0], maxval=bounds[1])
 
-        start_rot = _rotation_z(start_yaw)[:2, :2]
+        start_rot = rotation_z(start_yaw)[:2, :2]
         table_yaw = start_yaw + uniform(keys[0], cfg.table_yaw)
-        table_rot = _rotation_z(table_yaw)[:2, :2]  # columns: away from the robot, along
+        table_rot = rotation_z(table_yaw)[:2, :2]  # columns: away from the robot, along
         near_edge = start_xy + start_rot @ jnp.stack([uniform(keys[1], cfg.table_distance),
                                                        uniform(keys[2], cfg.table_lateral)])
         table_xy = near_edge + table_rot @ jnp.array([cfg.table_depth / 2, 0.0])

@@ -37,17 +37,16 @@ from psi0_jax.configs.base import check
 from psi0_jax.configs.tasks import PushExpertConfig
 from psi0_jax.data.layouts import G1_36
 from psi0_jax.envs.base import State
+from psi0_jax.envs.g1.interface import COMMANDS, rotation_z, wrap_angle
 from psi0_jax.envs.tasks.arm_ik import ArmIK, ExpertPolicy, curl_pose, g1_36_action
 from psi0_jax.envs.tasks.push import PushTask
-from psi0_jax.system0.locomotion import COMMANDS, _rotation_z
-from psi0_jax.system0.rewards import wrap_angle
 
 
 def walk_velocity(pelvis_xy: Float[Array, "2"], yaw: Float[Array, ""],
                   standoff: Float[Array, "3"], config: PushExpertConfig) -> Float[Array, "3"]:
     """(vx, vy, yaw rate) commands toward the stand-off pose (x, y, yaw; world): the position
     error in the heading frame and the wrapped heading error, each times its gain, clipped."""
-    error = _rotation_z(yaw)[:2, :2].T @ (standoff[:2] - pelvis_xy)
+    error = rotation_z(yaw)[:2, :2].T @ (standoff[:2] - pelvis_xy)
     yaw_error = wrap_angle(standoff[2] - yaw)
     return jnp.stack([
         jnp.clip(config.walk_position_gain * error[0], -config.max_forward_speed,

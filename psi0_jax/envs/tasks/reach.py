@@ -59,6 +59,7 @@ from mujoco import mjx
 
 from psi0_jax.configs.tasks import ReachTaskConfig
 from psi0_jax.envs.g1 import constants as c
+from psi0_jax.envs.g1.interface import rotation_z
 from psi0_jax.envs.g1.model import build_g1_spec
 from psi0_jax.envs.tasks.common import (  # noqa: F401  (re-exported: the reach API's home)
     ARM_JOINTS_BY_SIDE,
@@ -72,7 +73,6 @@ from psi0_jax.envs.tasks.common import (  # noqa: F401  (re-exported: the reach 
     side_instructions,
     side_sign,
 )
-from psi0_jax.system0.locomotion import _rotation_z
 
 # What this task adds to the G1 model, by name.
 TARGET_BODY = "reach_target"  # mocap body: the episode's target point
@@ -181,7 +181,7 @@ class ReachTask(G1ManipulationTask):
         hi = jnp.array([cfg.target_forward[1], cfg.target_outward[1], cfg.target_height[1]])
         local = jax.random.uniform(k_target, (3,), minval=lo, maxval=hi)
         local = local.at[1].multiply(side_sign(hand))
-        target_world = qpos[self._addr.root_qpos:self._addr.root_qpos + 3] + _rotation_z(yaw) @ local
+        target_world = qpos[self._addr.root_qpos:self._addr.root_qpos + 3] + rotation_z(yaw) @ local
 
         mocap = jnp.asarray(self.mocap_pos0).at[self._target_mocap].set(target_world)
         data = self._start_data(qpos, upper, mocap_pos=mocap)
