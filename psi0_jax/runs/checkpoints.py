@@ -4,9 +4,7 @@
 - `params`: the EMA weights alone, what inference loads;
 - `assets`: JSON with the resolved config, normalisation statistics and action layout, so that
   evaluation rebuilds the model from the checkpoint directory alone. `norm_stats` normalises
-  the states (proprio) and `action_norm_stats` the actions; they are equal for task-space data,
-  and assets written before joint-space training have `norm_stats` alone, which then serves
-  both (see `stats_from_assets`).
+  the states (proprio) and `action_norm_stats` the actions (equal for task-space data).
 
 Orbax writes each step into a temporary folder and renames it when complete, so a kill in the
 middle of a save leaves the previous checkpoint as the newest one that restores.
@@ -166,13 +164,13 @@ def check_layout_matches(assets: dict[str, Any], expected_layout: str, source: s
 
 
 def stats_from_assets(assets: dict[str, Any], source: str) -> tuple[NormStats, NormStats]:
-    """(state_stats, action_stats) of a checkpoint; single-stats assets give the same twice."""
-    if "norm_stats" not in assets:
-        raise CheckpointError(f"{source}: assets item has no 'norm_stats' entry")
+    """(state_stats, action_stats) of a checkpoint."""
+    for field in ("norm_stats", "action_norm_stats"):
+        if field not in assets:
+            raise CheckpointError(f"{source}: assets item has no {field!r} entry")
     try:
         state = NormStats.from_json_dict(assets["norm_stats"])
-        action = (NormStats.from_json_dict(assets["action_norm_stats"])
-                  if "action_norm_stats" in assets else state)
+        action = NormStats.from_json_dict(assets["action_norm_stats"])
     except ValueError as err:
         raise CheckpointError(f"{source}: unreadable normalisation statistics: {err}") from err
     return state, action

@@ -5,11 +5,9 @@ holds, for every saved update, three items:
 
 - `train_state`: the whole `ppo.TrainState` (params, optimiser moments, observation statistics,
   every world's env state and the run key), so a resumed run continues exactly where it stopped;
-  its traced hyperparameters' names are listed in the assets (`hparams_fields`), so that a
-  checkpoint from before a hyperparameter became traced still restores, taking the new one
-  from its config; with domain randomisation each world's model rides in its env state
-  (`info["world_model"]`), and a checkpoint from before that restores its learner into new
-  episodes;
+  its traced hyperparameters' names are listed in the assets (`hparams_fields`), and a
+  checkpoint whose list differs from this code's is refused by name; with domain
+  randomisation each world's model rides in its env state (`info["world_model"]`);
 - `params`: the deployment `PolicyParams` (actor weights + the actor input's mean/std);
 - `assets`: JSON with the resolved `RLConfig`, the env's name, observation shapes, action size
   and, for the G1, the controlled joints in action order with their default pose and the action
@@ -49,11 +47,8 @@ ASSETS_FORMAT = "psi0_jax.system0.v1"  # bump when the assets' meaning changes
 
 Policy = Callable[[PolicyParams, Observation], Array]
 
-# The traced hyperparameters in the saved tree. Checkpoints whose assets do not list them hold
-# the seven that came first (desired_kl came later).
+# The traced hyperparameters in the saved tree, recorded in the assets.
 HPARAMS_FIELDS = tuple(f.name for f in dataclasses.fields(PPOHParams))
-_FIRST_HPARAMS_FIELDS = ("learning_rate", "clip_eps", "entropy_coef", "value_coef", "gamma",
-                         "gae_lambda", "reward_scaling")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -198,9 +193,8 @@ def save_checkpoint(ckpt: Checkpointer, update: int, train_state: Any, policy_pa
 
 
 def worlds_saved(assets: Mapping[str, Any]) -> bool:
-    """Whether a checkpoint's train state holds the worlds (checkpoints from before the choice
-    existed always did)."""
-    return bool(assets.get("worlds_saved", True))
+    """Whether a checkpoint's train state holds the worlds (False: the learner alone)."""
+    return bool(assets["worlds_saved"])
 
 
 def _target_for_saved_worlds(directory: str, abstract_state: Any, assets: Mapping[str, Any],
@@ -209,7 +203,7 @@ def _target_for_saved_worlds(directory: str, abstract_state: Any, assets: Mappin
     """The restore target for what the checkpoint holds of the worlds, and whether its worlds
     are this program's (False: the caller supplies `fresh_worlds()`)."""
     with_worlds = worlds_saved(assets)
-    saved_models = bool(assets.get("world_models_in_state", False))  # absent: saved before
+    saved_models = bool(assets["world_models_in_state"])
     wanted_models = carries_world_models(abstract_state.env_state)
     if with_worlds and saved_models and not wanted_models:
         raise CheckpointError(f"{directory}: the checkpoint's worlds carry randomised models "
@@ -238,11 +232,11 @@ def _target_for_saved_worlds(directory: str, abstract_state: Any, assets: Mappin
                       + "; ".join(models_changed) + "); restoring the learner into new worlds "
                       "drawn under this run's settings", stacklevel=3)
         return abstract_state, False  # the saved worlds are read, then replaced
-    # Saved without randomisation, or while the models were constants of the program: the
-    # worlds lack the models this program carries in them, so only the learner carries over.
+    # Saved without randomisation: the worlds lack the models this program carries in them,
+    # so only the learner carries over.
     warnings.warn(f"{directory}: the checkpoint's worlds carry no randomised models (saved "
-                  "without domain randomisation, or before the worlds carried them); restoring "
-                  "the learner into new episodes", stacklevel=3)
+                  "without domain randomisation); restoring the learner into new episodes",
+                  stacklevel=3)
     info = abstract_state.env_state.info
     return abstract_state.replace(env_state=abstract_state.env_state.replace(
         info={key: value for key, value in info.items() if key != WORLD_MODEL})), False
@@ -254,28 +248,18 @@ def restore_train_state(ckpt: Checkpointer, abstract_state: Any, step: int | Non
                         models_changed: Sequence[str] = ()) -> Any:
     """The train state onto `abstract_state` (ShapeDtypeStructs with shardings). For a
     checkpoint saved without its worlds, or whose worlds lack the randomised models this
-    program carries in them (saved before they did), or whose models were drawn under other
+    program carries in them (saved without randomisation), or whose models were drawn under other
     settings (`models_changed`, from `model_draw_changes`), `fresh_worlds()` must supply their
     env state. `assets` are that checkpoint's, where the caller has read them already."""
     assets = ckpt.restore_assets(step) if assets is None else assets
     abstract_state, worlds_restored = _target_for_saved_worlds(
         ckpt.directory, abstract_state, assets, fresh_worlds, models_changed)
-    # A checkpoint from before some hyperparameter was traced: restore the ones it has, take
-    # the others from its config.
-    saved_fields = tuple(assets.get("hparams_fields", _FIRST_HPARAMS_FIELDS))
-    full_hparams = abstract_state.hparams
-    added = [f.name for f in dataclasses.fields(full_hparams) if f.name not in saved_fields]
-    if added:
-        abstract_state = abstract_state.replace(
-            hparams={name: getattr(full_hparams, name) for name in saved_fields})
+    saved_fields = tuple(assets["hparams_fields"])
+    if saved_fields != HPARAMS_FIELDS:
+        raise CheckpointError(f"{ckpt.directory}: assets field hparams_fields is "
+                              f"{list(saved_fields)}, expected {list(HPARAMS_FIELDS)}")
     stored = ckpt.restore_train_state(_without_empty_arrays(abstract_state), step)
     state = _with_empty_arrays(stored, abstract_state)
-    if added:
-        defaults = type(full_hparams).from_config(config_from_assets(assets, ckpt.directory).ppo)
-        state = state.replace(hparams=type(full_hparams)(**state.hparams, **{
-            name: jax.device_put(getattr(defaults, name),
-                                 getattr(getattr(full_hparams, name), "sharding", None))
-            for name in added}))
     return state if worlds_restored else state.replace(env_state=fresh_worlds())
 
 

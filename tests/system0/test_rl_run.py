@@ -212,47 +212,6 @@ def test_resume_takes_the_new_configs_hyperparameters(full_run, tmp_path):
     assert float(state.hparams.learning_rate) == pytest.approx(1e-3)
 
 
-def test_a_checkpoint_from_before_desired_kl_was_traced_restores_and_resumes(full_run, tmp_path):
-    """Checkpoints written while PPOHParams had seven fields (no `desired_kl`, no
-    `hparams_fields` in the assets) restore the seven and take desired_kl from their config."""
-    _, result = full_run
-    assert tuple(f.name for f in dataclasses.fields(ppo.PPOHParams)) == rl_checkpoint.HPARAMS_FIELDS
-    config = small_config(str(tmp_path / "before"))
-    program = ppo.make_program(PointMassReach(), config.ppo)
-    abstract = rl_train._abstract_on_device(jax.eval_shape(program.init, jax.random.PRNGKey(0)))
-    ckpt = Checkpointer(os.path.join(result.run_dir, "checkpoints"), read_only=True)
-    current = rl_checkpoint.restore_train_state(ckpt, abstract)
-    assets = ckpt.restore_assets()
-    ckpt.close()
-    assert assets["hparams_fields"] == list(rl_checkpoint.HPARAMS_FIELDS)
-
-    # Write the old layout: seven hyperparameters, assets without the list, desired_kl 0.02.
-    old_ppo = dataclasses.replace(config.ppo, desired_kl=0.02)
-    old_assets = {k: v for k, v in assets.items() if k != "hparams_fields"}
-    old_assets["config"] = to_dict(dataclasses.replace(config, ppo=old_ppo))
-    seven = {name: getattr(current.hparams, name) for name in rl_checkpoint.HPARAMS_FIELDS[:7]}
-    os.makedirs(config.run_dir)
-    ckpt = Checkpointer(os.path.join(config.run_dir, "checkpoints"))
-    rl_checkpoint.save_checkpoint(ckpt, NUM_UPDATES, current.replace(hparams=seven),
-                                  program.policy_params(current), old_assets)
-    restored = rl_checkpoint.restore_train_state(ckpt, abstract)
-    ckpt.close()
-    assert float(restored.hparams.desired_kl) == pytest.approx(0.02)
-    for name, value in seven.items():
-        assert float(getattr(restored.hparams, name)) == pytest.approx(float(value)), name
-    for a, b in zip(jax.tree.leaves(restored.params), jax.tree.leaves(current.params), strict=True):
-        np.testing.assert_array_equal(a, b)
-
-    # And a run resumes from it, the new config's desired_kl in force.
-    resumed = with_updates(dataclasses.replace(config, ppo=old_ppo), NUM_UPDATES + 2, resume=True)
-    rl_train.train(resumed)
-    assert sorted(_records(config.run_dir)) == [NUM_UPDATES + 2]
-    ckpt = Checkpointer(os.path.join(config.run_dir, "checkpoints"), read_only=True)
-    assert ckpt.restore_assets()["hparams_fields"] == list(rl_checkpoint.HPARAMS_FIELDS)
-    assert int(rl_checkpoint.restore_train_state(ckpt, abstract).update_step) == NUM_UPDATES + 2
-    ckpt.close()
-
-
 def test_learner_only_checkpoint_resumes_into_fresh_episodes(full_run, tmp_path):
     _, result = full_run
     run_dir = str(tmp_path / "learner_only")
@@ -265,7 +224,7 @@ def test_learner_only_checkpoint_resumes_into_fresh_episodes(full_run, tmp_path)
         rl_checkpoint.restore_train_state(ckpt, abstract)
     ckpt.close()
     assert assets["worlds_saved"] is False
-    assert not rl_checkpoint.worlds_saved(assets) and rl_checkpoint.worlds_saved({})
+    assert not rl_checkpoint.worlds_saved(assets)
     # The learner after update 2 is the uninterrupted run's: same seed, same first two updates.
     _, params_two, _ = rl_checkpoint.restore_policy(run_dir)
     _, params_full, _ = rl_checkpoint.restore_policy(result.run_dir, step=2)
