@@ -210,10 +210,13 @@ def test_layout_and_model_mismatches_are_refused(chain, tmp_path):
         inside.validate()
 
 
-def test_single_stats_assets_still_load():
+def test_assets_without_both_statistics_are_refused_by_name():
     stats = {"layout": "", "dim": 2, "mean": [0.0, 1.0], "std": [1.0, 2.0],
              "q01": [-1.0, -1.0], "q99": [1.0, 3.0]}
-    state, action = checkpoints.stats_from_assets({"norm_stats": stats}, "old")
-    assert state is action
+    state, action = checkpoints.stats_from_assets(
+        {"norm_stats": stats, "action_norm_stats": stats}, "run")
+    np.testing.assert_allclose(action.std, [1.0, 2.0])
+    with pytest.raises(checkpoints.CheckpointError, match="action_norm_stats"):
+        checkpoints.stats_from_assets({"norm_stats": stats}, "run")
     with pytest.raises(checkpoints.CheckpointError, match="norm_stats"):
-        checkpoints.stats_from_assets({}, "old")
+        checkpoints.stats_from_assets({}, "run")
