@@ -39,6 +39,7 @@ from psi0_jax.envs.wrappers import WORLD_MODEL, carries_world_models
 from psi0_jax.runs import distributed
 from psi0_jax.runs.checkpoints import Checkpointer, CheckpointError
 from psi0_jax.runs.cli import config_from_cli, run_main, use_compilation_cache
+from psi0_jax.runs.loop import LoopPlan, run_host_loop
 from psi0_jax.runs.metrics import MetricsWriter, read_metrics
 from psi0_jax.runs.run_dir import NonFiniteError, RunDirExistsError, prepare_run_dir
 from psi0_jax.system0 import checkpoint as rl_checkpoint
@@ -229,56 +230,53 @@ def train(config: RLConfig, env: Env | None = None) -> RLRunResult:
     print(f"[psi0_jax.system0] {config.name}: env {config.env_name}, {cfg.num_envs} worlds{devices} "
           f"x {cfg.unroll_length} steps, updates {start}->{cfg.num_updates}, run dir {run_dir}",
           flush=True)
-    window: list[dict[str, np.ndarray]] = []
     last_return = math.nan
-    run_start = time.perf_counter()
-    window_start = run_start
     done = start
+
+    def advance(length: int) -> dict[str, np.ndarray]:
+        nonlocal state, done
+        state, metrics = step_fn(length)(state)
+        host = ppo.metrics_to_numpy(metrics)  # waits for the chunk
+        bad = first_nonfinite_update(host)
+        if bad is not None:
+            last = ckpt.latest_step()
+            raise NonFiniteError(
+                f"non-finite loss or gradient norm at update {done + bad + 1}; stopped "
+                f"without saving it. Last good checkpoint: "
+                f"{'none' if last is None else f'update {last}'} in {ckpt.directory}")
+        done += length
+        return host
+
+    def log(update: int, window: list[dict[str, np.ndarray]], seconds: float) -> None:
+        nonlocal last_return
+        record = summarize_window(window)
+        updates_in_window = sum(len(r["loss/total"]) for r in window)
+        record["time/wall_seconds"] = wall_offset + time.perf_counter() - run_start
+        # Includes compilation in the first window; later windows are steady state.
+        record["time/env_steps_per_second"] = (
+            updates_in_window * cfg.env_steps_per_update / seconds)
+        writer.write(update, record)
+        last_return = record.get("episode/return", last_return)
+        shown = "n/a" if math.isnan(last_return) else f"{last_return:.3f}"
+        print(f"[psi0_jax.system0] update {update}/{cfg.num_updates}  env steps "
+              f"{int(record['env_steps']):,}  return {shown}  loss "
+              f"{record['loss/total']:.4f}  {record['time/env_steps_per_second']:,.0f} "
+              "steps/s", flush=True)
+
+    # A wall-clock budget ends the run at a chunk boundary, saved and evaluated like a finished
+    # one (and resumable with --resume).
+    plan = LoopPlan(start=start, total=cfg.num_updates, log_every=config.log_every,
+                    checkpoint_every=config.checkpoint_every,
+                    steps_per_call=config.updates_per_call, time_limit_s=config.time_limit_s)
+    run_start = time.perf_counter()
     try:
-        while done < cfg.num_updates:
-            length = min(config.updates_per_call, cfg.num_updates - done)
-            state, metrics = step_fn(length)(state)
-            host = ppo.metrics_to_numpy(metrics)  # waits for the chunk
-            bad = first_nonfinite_update(host)
-            if bad is not None:
-                last = ckpt.latest_step()
-                raise NonFiniteError(
-                    f"non-finite loss or gradient norm at update {done + bad + 1}; stopped "
-                    f"without saving it. Last good checkpoint: "
-                    f"{'none' if last is None else f'update {last}'} in {ckpt.directory}")
-            done += length
-            window.append(host)
-            # A wall-clock budget ends the run at a chunk boundary, saved and evaluated like a
-            # finished one (and resumable with --resume).
-            out_of_time = (config.time_limit_s > 0
-                           and time.perf_counter() - run_start >= config.time_limit_s)
-            if done % config.log_every == 0 or done == cfg.num_updates or out_of_time:
-                now = time.perf_counter()
-                record = summarize_window(window)
-                updates_in_window = sum(len(r["loss/total"]) for r in window)
-                record["time/wall_seconds"] = wall_offset + now - run_start
-                # Includes compilation in the first window; later windows are steady state.
-                record["time/env_steps_per_second"] = (
-                    updates_in_window * cfg.env_steps_per_update / (now - window_start))
-                writer.write(done, record)
-                last_return = record.get("episode/return", last_return)
-                shown = "n/a" if math.isnan(last_return) else f"{last_return:.3f}"
-                print(f"[psi0_jax.system0] update {done}/{cfg.num_updates}  env steps "
-                      f"{int(record['env_steps']):,}  return {shown}  loss "
-                      f"{record['loss/total']:.4f}  {record['time/env_steps_per_second']:,.0f} "
-                      "steps/s", flush=True)
-                window = []
-            if done % config.checkpoint_every == 0 or done == cfg.num_updates or out_of_time:
-                save(done, state)
-            if out_of_time:
-                print(f"[psi0_jax.system0] time limit {config.time_limit_s:g} s reached at update "
-                      f"{done}/{cfg.num_updates}; resume with --resume", flush=True)
-                break
-            if not window:  # a record was just written: keep save time out of the next one
-                window_start = time.perf_counter()
+        end = run_host_loop(plan, advance, log, lambda update: save(update, state))
     finally:
         writer.close()
         ckpt.close()
+    if end.out_of_time:
+        print(f"[psi0_jax.system0] time limit {config.time_limit_s:g} s reached at update "
+              f"{done}/{cfg.num_updates}; resume with --resume", flush=True)
 
     plot_path = plot_reward_curve(writer.path, os.path.join(run_dir, "reward_curve.png"))
     with open(os.path.join(run_dir, "summary.json"), "w") as f:

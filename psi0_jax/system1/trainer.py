@@ -10,7 +10,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import time
 from typing import Any
 
 import jax
@@ -24,6 +23,7 @@ from psi0_jax.data.loader import ChunkDataset, prefetch_to_device, resolve_data_
 from psi0_jax.data.normalize import NormStats
 from psi0_jax.runs import checkpoints, distributed, sharding
 from psi0_jax.runs.cli import config_from_cli, use_compilation_cache
+from psi0_jax.runs.loop import LoopPlan, run_host_loop
 from psi0_jax.runs.metrics import MetricsWriter, plot_loss
 from psi0_jax.runs.optimizer import make_optimizer, make_schedule
 from psi0_jax.runs.run_dir import NonFiniteError, prepare_run_dir
@@ -186,31 +186,32 @@ def train(config: TrainConfig, devices: list[jax.Device] | None = None) -> Train
                 f"{'none' if last is None else f'step {last}'} in {ckpt.directory}"
             )
 
-    pending: list[dict[str, Any]] = []
     last_loss = float("nan")
-    window_start = time.perf_counter()
     bar = tqdm(total=config.num_steps, initial=start_step, unit="step",
                disable=not (config.progress_bar and primary), dynamic_ncols=True)
+
+    def advance(length: int) -> dict[str, jax.Array]:
+        nonlocal state
+        state, metrics = step_fn(state, next(batches), train_key)
+        bar.update(length)
+        return metrics
+
+    def log(done: int, window: list[dict[str, jax.Array]], seconds: float) -> None:
+        nonlocal last_loss
+        averaged = _mean_metrics(window)
+        averaged["samples_per_second"] = len(window) * config.data.batch_size / seconds
+        averaged["learning_rate"] = float(schedule(done))
+        writer.write(done, averaged)
+        last_loss = averaged["loss"]
+        bar.set_postfix(loss=f"{last_loss:.4f}", samples_s=f"{averaged['samples_per_second']:.0f}")
+
+    def save(done: int) -> None:
+        ckpt.save(done, state, state.ema_params, {**assets, "step": done})
+
+    plan = LoopPlan(start=start_step, total=config.num_steps, log_every=config.log_every,
+                    checkpoint_every=config.checkpoint_every)
     try:
-        for step in range(start_step, config.num_steps):
-            state, metrics = step_fn(state, next(batches), train_key)
-            pending.append(metrics)
-            done = step + 1
-            if done % config.log_every == 0 or done == config.num_steps:
-                averaged = _mean_metrics(pending)
-                stop_if_nonfinite()
-                elapsed = time.perf_counter() - window_start
-                averaged["samples_per_second"] = len(pending) * config.data.batch_size / elapsed
-                averaged["learning_rate"] = float(schedule(done))
-                writer.write(done, averaged)
-                last_loss = averaged["loss"]
-                bar.set_postfix(loss=f"{last_loss:.4f}",
-                                samples_s=f"{averaged['samples_per_second']:.0f}")
-                pending, window_start = [], time.perf_counter()
-            if done % config.checkpoint_every == 0 or done == config.num_steps:
-                stop_if_nonfinite()
-                ckpt.save(done, state, state.ema_params, {**assets, "step": done})
-            bar.update(1)
+        run_host_loop(plan, advance, log, save, before_record=stop_if_nonfinite)
     finally:
         bar.close()
         writer.close()
