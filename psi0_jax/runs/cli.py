@@ -72,7 +72,8 @@ def config_from_cli(
     try:
         base = registry.get(chosen.config)
     except KeyError as error:
-        raise SystemExit(f"error: {error.args[0]}") from None
+        print(f"error: {error.args[0]}", file=sys.stderr, flush=True)
+        raise SystemExit(2) from None
     description = f"Config {chosen.config!r} (choose with --config; known: {', '.join(registry.names())})"
     return tyro.cli(type(base), default=base, args=rest, prog=prog, description=description)
 
