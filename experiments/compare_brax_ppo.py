@@ -1,9 +1,9 @@
 """psi0_jax's PPO against brax's `ppo.train` on the same environment, hyperparameters matched.
 
-    python experiments/compare_brax_ppo.py --env point_mass --out docs/
-    python experiments/compare_brax_ppo.py --env g1_cpu --out docs/ --seeds 0 --total-steps 640000 \
-        --num-evals 10 --eval-episodes 64 --final-eval-episodes 256 --no-brax-evaluator
-    python experiments/compare_brax_ppo.py --env g1_debug --out docs/ --total-steps 2000000
+    python experiments/compare_brax_ppo.py --env point_mass --out docs/experiments/
+    python experiments/compare_brax_ppo.py --env g1_cpu --out docs/experiments/ --seeds 0 \
+        --total-steps 640000 --num-evals 10 --eval-episodes 64 --final-eval-episodes 256 --no-brax-evaluator
+    python experiments/compare_brax_ppo.py --env g1_debug --out docs/experiments/ --total-steps 2000000
 
 Both trainers see the same raw env, wrapped the same way (vmap, brax's `EpisodeWrapper` time
 limit, an auto-reset that draws a fresh initial state), and the same hyperparameters (below).

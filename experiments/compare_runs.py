@@ -1,7 +1,7 @@
 """System-0 runs side by side: their logged metrics against env steps, from `metrics.jsonl`.
 
     python experiments/compare_runs.py runs/rl/a runs/rl/b --labels constant adaptive \
-        --out docs/g1_lr_schedules_cpu --at 100000 300000
+        --out docs/experiments/g1_lr_schedules_cpu --at 100000 300000
 
 Writes `<out>/compare.png` (one panel per metric: return, episode length, KL, clip fraction,
 step size, entropy) and `<out>/compare.json` (each run's records at the requested env steps),

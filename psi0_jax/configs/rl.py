@@ -177,9 +177,9 @@ def _g1_locomotion() -> RLConfig:
     """Full scale on one GPU: 8,192 worlds x 20-step unrolls (~164k transitions per update),
     ~1,200 updates (~200M env steps), the batch shape public MJX G1 joystick runs use.
 
-    The step size adapts to the policy's KL: with a constant 3e-4, two H100 runs stalled at
-    ~430-step episodes after ~40M steps while the KL per minibatch grew to 0.05 and 47% of
-    the samples were clipped (docs/benchmarks.md, System-0)."""
+    The step size adapts to the policy's KL: a constant 3e-4 keeps its size while the action
+    noise shrinks, so the KL per minibatch outgrows PPO's trust region, most samples end up
+    clipped and the return plateaus (docs/experiments/g1_locomotion_h100_run2.md)."""
     env = get_env_config("g1_locomotion")
     return RLConfig(
         name="g1_locomotion",

@@ -91,10 +91,10 @@ def make_renderer(mj_model: Any, width: int, height: int) -> Any:
 
 
 # Mesa's software rasterisers. They draw the G1's 630k visual-mesh triangles once per pass;
-# shadows add a depth pass per light and the floor's reflection a mirrored pass. A 320x240 G1
-# frame took 1.29 s with both and 0.56 s without on a 2-core Xeon (llvmpipe through EGL), and
-# the closed-loop stage of `make demo` draws two 61-frame videos. On these the video keeps its
-# geometry and drops the two effects; a hardware context keeps both.
+# shadows add a depth pass per light and the floor's reflection a mirrored pass, together more
+# than half of a frame's time (docs/benchmarks.md, CPU), and the closed-loop stage of `make demo`
+# draws two 61-frame videos. On these the video keeps its geometry and drops the two effects; a
+# hardware context keeps both.
 _SOFTWARE_RASTERISERS = ("llvmpipe", "softpipe", "swrast")
 
 

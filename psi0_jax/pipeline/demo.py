@@ -17,7 +17,7 @@
    Each writes metrics.json (success rate with a confidence interval, falls, tracking, jerk),
    a plot and an MP4.
 
-    python -m psi0_jax.pipeline.demo                          # everything (9-23 minutes on a 2-core CPU)
+    python -m psi0_jax.pipeline.demo                          # everything (how long: docs/benchmarks.md)
     python -m psi0_jax.pipeline.demo --stages pretrain        # one stage; later stages reuse earlier dirs
     python -m psi0_jax.pipeline.demo --root /tmp/demo         # every run directory under another root
 

@@ -33,7 +33,7 @@ from psi0_jax.configs.base import Registry
 C = TypeVar("C")
 
 # Where the commands keep compiled XLA programs between runs. About half of a CPU run's time
-# is compilation (275 of 578 s in one `make demo` on 2 cores, docs/benchmarks.md), and the
+# is compilation (figures in docs/benchmarks.md), and the
 # programs are the same from one run to the next. A path in PSI0_JAX_COMPILATION_CACHE moves the cache,
 # "off" disables it; JAX's own JAX_COMPILATION_CACHE_DIR (or a cache a caller already set, as
 # the test suite does) takes precedence. Entries are keyed on the program and the XLA version
@@ -81,7 +81,7 @@ def config_from_cli(
 # thread per core). MJX factors mass matrices and Newton Hessians with jaxlib's batched LAPACK
 # Cholesky, which hands batch tasks to that same pool and blocks its thread until they finish;
 # with 2 threads both can end up blocked so, and a G1 rollout of 32 or more worlds hangs for
-# good (docs/ppo_vs_brax.md, "A hang on 2-core CPUs"). At least 8 threads leave others free to
+# good (docs/experiments/ppo_vs_brax.md, "A hang on 2-core CPUs"). At least 8 threads leave others free to
 # run the tasks; machines with more cores keep one per core. An explicit PJRT_NPROC wins.
 MIN_CPU_POOL_THREADS = 8
 TRACEBACK_ENV = "PSI0_JAX_TRACEBACK"

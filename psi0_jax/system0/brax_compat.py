@@ -27,7 +27,7 @@ def device_put_replicated(tree: Any, devices: Sequence[jax.Device]) -> Any:
     # The mesh axis is named like brax's pmap axis ('i' in its PPO, SAC and APG): jax's pmap
     # returns arrays sharded over a mesh axis of that name, and an input laid out on a mesh
     # named otherwise is a different sharding, so brax's second `training_epoch` call would
-    # compile the whole program again (measured on CPU: ~7 s of a 14 s point-mass run).
+    # compile the whole program again (docs/experiments/ppo_vs_brax.md, "brax on this jax").
     sharding = NamedSharding(Mesh(np.array(devices), (_BRAX_PMAP_AXIS,)),
                              PartitionSpec(_BRAX_PMAP_AXIS))
 
