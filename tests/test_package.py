@@ -116,12 +116,12 @@ def test_no_import_cycles_private_names_or_in_function_imports_of_our_modules():
     assert not problems, "\n".join(problems)
 
 
-def test_a_user_error_is_one_line_and_exit_status_2():
+def test_a_user_error_is_one_line_and_exit_status_1():
     code = ("from psi0_jax.runs.cli import run_main\n"
             "def main():\n    raise ValueError('optim.learning_rate: expected > 0, got -1')\n"
             "run_main(main)\n")
     env = {k: v for k, v in os.environ.items() if k != cli.TRACEBACK_ENV}
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
                          timeout=120)
-    assert out.returncode == 2
+    assert out.returncode == 1
     assert out.stderr.strip() == "error: optim.learning_rate: expected > 0, got -1"

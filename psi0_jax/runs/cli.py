@@ -8,7 +8,7 @@ field of it (tyro turns the dataclass tree into flags).
 `run_main(main)` is how every entry point starts: `configure_process()` (before the first JAX
 computation), then `main()`, with the errors a user can fix (a config value out of range, a
 broken data file, a mismatched checkpoint, a run directory that exists) ending in one
-`error: ...` line and exit status 2 instead of a traceback (`PSI0_JAX_TRACEBACK=1` shows it).
+`error: ...` line on stderr and exit status 1 instead of a traceback (`PSI0_JAX_TRACEBACK=1` shows it).
 
 `use_compilation_cache()` gives the training, recording and evaluation commands a persistent
 XLA compilation cache, so that running a command again skips most of its compiles (module
@@ -72,8 +72,7 @@ def config_from_cli(
     try:
         base = registry.get(chosen.config)
     except KeyError as error:
-        print(f"error: {error.args[0]}", file=sys.stderr, flush=True)
-        raise SystemExit(2) from None
+        raise SystemExit(f"error: {error.args[0]}") from None
     description = f"Config {chosen.config!r} (choose with --config; known: {', '.join(registry.names())})"
     return tyro.cli(type(base), default=base, args=rest, prog=prog, description=description)
 
@@ -116,5 +115,4 @@ def run_main(main: Callable[[], object]) -> None:
     except USER_ERRORS as error:
         if os.environ.get(TRACEBACK_ENV):
             raise
-        print(f"error: {error_message(error)}", file=sys.stderr, flush=True)
-        raise SystemExit(2) from None
+        raise SystemExit(f"error: {error_message(error)}") from None
