@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from tokenizers import Tokenizer, models, pre_tokenizers, trainers, decoders
+from tokenizers import Tokenizer, decoders, models, pre_tokenizers, trainers
 from transformers import (
     PreTrainedTokenizerFast,
     Qwen2VLImageProcessor,
@@ -162,7 +162,9 @@ def main() -> None:
 
     (out / "reference_versions.json").write_text(json.dumps(
         {"torch": torch.__version__, "transformers": transformers.__version__}, indent=2))
-    print(f"image processor {type(image_processor).__name__}; wrote {out}: vocab {vocab}, ids {inputs['input_ids'].shape}, grid {inputs['image_grid_thw'].tolist()}")
+    grid = inputs["image_grid_thw"].tolist()
+    print(f"{type(image_processor).__name__}; wrote {out}: vocab {vocab}, "
+          f"{inputs['input_ids'].shape[1]} tokens, grid {grid}")
 
 
 if __name__ == "__main__":

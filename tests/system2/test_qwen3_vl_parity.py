@@ -30,9 +30,7 @@ def ours(loaded, reference):
     config, params = loaded
     processor = processing.Qwen3VLProcessor.from_dir(FIXTURE, config)
     inputs = processor(INSTRUCTION, reference["image"])
-    out = model.jit_forward(params, config, jnp.asarray(inputs["input_ids"]), jnp.asarray(inputs["position_ids"]),
-                            jnp.asarray(inputs["attention_mask"]), jnp.asarray(inputs["pixel_values"]),
-                            inputs["grid_thw"])
+    out = model.apply_processed(params, config, inputs)
     return processor, inputs, out
 
 

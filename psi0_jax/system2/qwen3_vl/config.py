@@ -136,7 +136,8 @@ def from_hf_dict(raw: dict[str, Any]) -> Qwen3VLConfig:
     architectures = raw.get("architectures") or []
     if architectures and not set(architectures) & set(SUPPORTED_ARCHITECTURES):
         raise ConfigError(
-            f"config.json architectures {architectures} not supported; expected one of {SUPPORTED_ARCHITECTURES}"
+            f"config.json architectures {architectures} not supported; "
+            f"expected one of {SUPPORTED_ARCHITECTURES}"
         )
     if "text_config" not in raw or "vision_config" not in raw:
         raise ConfigError("config.json needs both text_config and vision_config")

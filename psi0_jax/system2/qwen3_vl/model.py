@@ -175,17 +175,17 @@ def text_rotary(config: TextConfig, position_ids: Int[Array, "3 b l"]) -> tuple[
 
 
 def decoder_layer(p: Params, config: TextConfig, x: Float[Array, "b l h"], cos, sin, mask):
-    b, l, _ = x.shape
+    b, length, _ = x.shape
     eps = config.rms_norm_eps
     attn = p["self_attn"]
     h = rms_norm(p["input_layernorm"], x, eps)
-    q = rms_norm(attn["q_norm"], dense(attn["q_proj"], h).reshape(b, l, -1, config.head_dim), eps)
-    k = rms_norm(attn["k_norm"], dense(attn["k_proj"], h).reshape(b, l, -1, config.head_dim), eps)
-    v = dense(attn["v_proj"], h).reshape(b, l, -1, config.head_dim)
+    q = rms_norm(attn["q_norm"], dense(attn["q_proj"], h).reshape(b, length, -1, config.head_dim), eps)
+    k = rms_norm(attn["k_norm"], dense(attn["k_proj"], h).reshape(b, length, -1, config.head_dim), eps)
+    v = dense(attn["v_proj"], h).reshape(b, length, -1, config.head_dim)
     c, s = cos.astype(x.dtype)[:, :, None], sin.astype(x.dtype)[:, :, None]
     q, k = q * c + rotate_half(q) * s, k * c + rotate_half(k) * s
     heads = lambda t: t.transpose(0, 2, 1, 3)
-    out = attention(heads(q), heads(k), heads(v), mask).reshape(b, l, -1)
+    out = attention(heads(q), heads(k), heads(v), mask).reshape(b, length, -1)
     x = x + dense(attn["o_proj"], out)
     h = rms_norm(p["post_attention_layernorm"], x, eps)
     mlp = p["mlp"]
@@ -268,3 +268,15 @@ def jit_forward(params, config, input_ids, position_ids, attention_mask=None, pi
     """`forward` under one jit: a new image size or text length compiles anew, nothing else."""
     return forward(params, config, input_ids, position_ids, attention_mask, pixel_values, grid_thw,
                    return_logits, keep_layers)
+
+
+def apply_processed(
+    params: Params, config: Qwen3VLConfig, inputs: dict[str, Any], **options
+) -> Qwen3VLOutput:
+    """`jit_forward` on what `processing.Qwen3VLProcessor` returns."""
+    pixels = inputs.get("pixel_values")
+    return jit_forward(
+        params, config, jnp.asarray(inputs["input_ids"]), jnp.asarray(inputs["position_ids"]),
+        jnp.asarray(inputs["attention_mask"]), None if pixels is None else jnp.asarray(pixels),
+        inputs.get("grid_thw"), **options,
+    )

@@ -24,7 +24,7 @@ from typing import Any, NamedTuple
 import jinja2
 import jinja2.sandbox
 import numpy as np
-from jaxtyping import Float, Int, UInt8
+from jaxtyping import Float, UInt8
 from tokenizers import Tokenizer
 
 from psi0_jax.system2.qwen3_vl import positions
@@ -220,7 +220,8 @@ class Qwen3VLProcessor:
             processed = preprocess_image(image, self.image_config)
             count = num_image_tokens(processed.grid_thw, self.image_config.merge_size)
             if text.count(IMAGE_PAD) != 1:
-                raise ValueError(f"the chat template gave {text.count(IMAGE_PAD)} image placeholders, expected 1")
+                found = text.count(IMAGE_PAD)
+                raise ValueError(f"the chat template gave {found} image placeholders, expected 1")
             text = text.replace(IMAGE_PAD, IMAGE_PAD * count)
         ids = np.asarray([self.tokenizer.encode(text, add_special_tokens=False).ids], np.int64)
         limit = max_length or self.model_config.text.max_position_embeddings

@@ -155,18 +155,20 @@ def _get(tree: Params, path: tuple) -> Any:
 
 
 def init_params(config: Qwen3VLConfig, key: jax.Array, dtype=jnp.float32, scale: float = 0.02) -> Params:
-    """Random parameters of the right shapes: norms at one, biases at zero, weights N(0, scale)."""
+    """Random parameters of the right shapes: norms at one, biases at zero, weights N(0, scale).
+    Drawn with numpy from a seed taken from `key`: op-by-op JAX dispatch (or one jit) of a few
+    hundred tensors costs tens of seconds on a busy CPU, numpy costs milliseconds."""
+    seed = np.asarray(jax.random.key_data(key)).astype(np.uint32).tolist()
+    rng = np.random.default_rng(seed)
     tree: Params = {}
-    specs = tensor_specs(config)
-    keys = jax.random.split(key, len(specs))
-    for spec, k in zip(specs, keys, strict=True):
+    for spec in tensor_specs(config):
         if spec.name.endswith(".bias"):
-            value = jnp.zeros(spec.shape, dtype)
+            value = np.zeros(spec.shape, np.float32)
         elif spec.path[-1] == "scale":
-            value = jnp.ones(spec.shape, dtype)
+            value = np.ones(spec.shape, np.float32)
         else:
-            value = (scale * jax.random.normal(k, spec.shape, jnp.float32)).astype(dtype)
-        _set(tree, spec.path, to_tree(value, spec))  # jnp arrays transpose like numpy ones
+            value = scale * rng.standard_normal(spec.shape, np.float32)
+        _set(tree, spec.path, jnp.asarray(to_tree(value, spec), dtype))
     return tree
 
 
@@ -249,6 +251,10 @@ def load_params(
     return config, tree
 
 
+def _export(params: Params, spec: TensorSpec, convert: Callable[[np.ndarray], np.ndarray]) -> np.ndarray:
+    return np.ascontiguousarray(convert(from_tree(np.asarray(_get(params, spec.path)), spec)))
+
+
 def save_params(
     model_dir: str | Path, config: Qwen3VLConfig, params: Params, shard_count: int = 1,
     convert: Callable[[np.ndarray], np.ndarray] = lambda a: a,
@@ -261,7 +267,7 @@ def save_params(
     (model_dir / "config.json").write_text(json.dumps(to_hf_dict(config), indent=2))
     prefixes = {"visual": VISION_PREFIXES[0], "text": TEXT_PREFIXES[0], "head": ""}
     tensors = {
-        prefixes[s.tower] + s.name: np.ascontiguousarray(convert(from_tree(np.asarray(_get(params, s.path)), s)))
+        prefixes[s.tower] + s.name: _export(params, s, convert)
         for s in tensor_specs(config)
     }
     if shard_count == 1:
