@@ -50,6 +50,7 @@ from jaxtyping import Array
 
 from psi0_jax.configs.ppo import PPO_CONFIGS, PPOConfig
 from psi0_jax.envs.wrappers import wrap_for_training
+from psi0_jax.runs.cli import run_main
 from psi0_jax.system0 import ppo
 from psi0_jax.system0.brax_compat import ensure_brax_compat
 from psi0_jax.system0.evaluate import make_rollout, summarize_episodes
@@ -595,4 +596,4 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 
 
 if __name__ == "__main__":
-    main()
+    run_main(main)

@@ -19,6 +19,7 @@ import shutil
 
 import numpy as np
 
+from psi0_jax.runs.cli import run_main
 from psi0_jax.runs.metrics import read_metrics
 
 PANELS = (("episode/return", "mean episode return"), ("episode/length", "mean episode length"),
@@ -100,4 +101,4 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    run_main(main)

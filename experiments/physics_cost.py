@@ -34,6 +34,7 @@ from mujoco import mjx
 from psi0_jax.configs.envs import get_env_config
 from psi0_jax.envs.g1 import constants as c
 from psi0_jax.envs.g1.model import build_g1_spec, default_qpos
+from psi0_jax.runs.cli import run_main
 
 OURS = "ours"
 VARIANTS = {
@@ -189,4 +190,4 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    run_main(main)

@@ -32,6 +32,8 @@ from transformers import (
     Qwen3VLForConditionalGeneration,
 )
 
+from psi0_jax.runs.cli import run_main
+
 SPECIAL_TOKENS = ["<|endoftext|>", "<|im_start|>", "<|im_end|>", "<|vision_start|>", "<|vision_end|>",
                   "<|image_pad|>", "<|video_pad|>"]
 CORPUS = [
@@ -168,4 +170,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run_main(main)

@@ -25,6 +25,7 @@ import numpy as np
 from mujoco import mjx
 
 from psi0_jax.configs.envs import get_env_config
+from psi0_jax.runs.cli import run_main
 from psi0_jax.system0.locomotion import G1LocomotionEnv
 
 REFERENCE = (50, 50)  # (iterations, line-search iterations) taken as converged
@@ -111,4 +112,4 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    run_main(main)

@@ -23,6 +23,7 @@ from brax.envs.wrappers import training as brax_training
 
 from psi0_jax.configs.rl import get_rl_config
 from psi0_jax.envs.wrappers import FreshAutoResetWrapper, WorldModelWrapper
+from psi0_jax.runs.cli import run_main
 from psi0_jax.system0.environments import make_env, make_randomization
 
 
@@ -93,4 +94,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run_main(main)
