@@ -8,7 +8,8 @@ from __future__ import annotations
 
 import dataclasses
 
-from psi0_jax.configs.base import check, check_choice
+from psi0_jax.configs.base import Registry, check, check_choice
+from psi0_jax.configs.system1 import DataConfig, OptimizerConfig
 
 # Registered in psi0_jax.system2.sources; kept here so validation needs no model code.
 SYSTEM2_SOURCES = ("text_projection", "qwen3_vl")
@@ -50,3 +51,84 @@ class System2Config:
         check(self.num_tokens > 0, f"{prefix}.num_tokens", "must be positive")
         check(self.source != "text_projection" or self.feature_dim > 0, f"{prefix}.feature_dim",
               "the text stand-in needs an explicit width")
+
+
+@dataclasses.dataclass(frozen=True)
+class PretrainVLMConfig:
+    """Psi-0's stage 1: next-token training of Qwen3-VL on FAST tokens of action chunks,
+    conditioned on an image and the instruction (`python -m psi0_jax.system2.pretrain_vlm`)."""
+
+    name: str = "debug"  # registry name this config came from
+    data: DataConfig = DataConfig()  # demonstrations (task-space EgoDex format, synthetic or real)
+    preset: str = "tiny"  # Qwen3-VL shapes, trained from scratch (no weights offline)
+    # Rows of the LM vocabulary: the preset's own text ids plus room at the tail for the FAST
+    # ids (pi0-FAST maps them downwards from the last id); must exceed the text ids' end.
+    lm_vocab_size: int = 512
+    skip_tokens: int = 0  # last LM ids kept out of the FAST range (pi0-FAST skips 128 specials)
+    fast_scale: float = 10.0  # DCT coefficients times this before rounding (precision 0.5/scale)
+    fast_vocab_size: int = 256  # BPE vocabulary of the FAST tokenizer
+    fast_fit_chunks: int = 2048  # chunks of the dataset the FAST tokenizer is fitted on (at most)
+    image_height: int = 64  # synthetic camera frame height (EgoDex data has no images yet)
+    image_width: int = 64  # synthetic camera frame width
+    max_seq_len: int = 160  # prompt + FAST tokens + end token, padded; longer samples are an error
+    optim: OptimizerConfig = OptimizerConfig()  # AdamW; ema_decay is unused here
+    num_steps: int = 200  # optimizer steps
+    seed: int = 0  # root of every RNG stream (init, data order)
+    run_dir: str = ""  # "" = runs/pretrain_vlm_<name>
+    overwrite: bool = False  # allow replacing an existing run directory
+    resume: bool = False  # continue from the newest checkpoint in run_dir
+    log_every: int = 10  # steps between metric records
+    checkpoint_every: int = 100  # steps between checkpoints (the last step is always saved)
+    keep_checkpoints: int = 2  # newest checkpoints kept
+
+    @property
+    def resolved_run_dir(self) -> str:
+        return self.run_dir or f"runs/pretrain_vlm_{self.name}"
+
+    def validate(self) -> None:
+        self.data.validate()
+        self.optim.validate()
+        check(not self.data.joint_space, "data.source",
+              "stage 1 reads task-space EgoDex-format data (synthetic or egodex) for now")
+        check(self.lm_vocab_size > 0, "lm_vocab_size", "must be positive")
+        check(self.skip_tokens >= 0, "skip_tokens", "must be >= 0")
+        check(self.fast_scale > 0, "fast_scale", "must be positive")
+        check(self.fast_vocab_size > 0, "fast_vocab_size", "must be positive")
+        check(self.fast_fit_chunks > 0, "fast_fit_chunks", "must be positive")
+        check(self.image_height > 0 and self.image_width > 0, "image_height",
+              f"image of zero size: {self.image_height}x{self.image_width}")
+        check(self.max_seq_len > 0, "max_seq_len", "must be positive")
+        check(self.num_steps > 0, "num_steps", "must be positive")
+        check(self.log_every > 0 and self.checkpoint_every > 0, "log_every", "must be positive")
+        check(self.keep_checkpoints > 0, "keep_checkpoints", "must be positive")
+        check(self.optim.warmup_steps <= self.num_steps, "optim.warmup_steps",
+              f"{self.optim.warmup_steps} exceeds num_steps={self.num_steps}")
+        check(not (self.overwrite and self.resume), "resume", "resume and overwrite exclude each other")
+
+
+PRETRAIN_VLM_CONFIGS: Registry[PretrainVLMConfig] = Registry("pretrain_vlm")
+
+
+@PRETRAIN_VLM_CONFIGS.register("debug")
+def _debug() -> PretrainVLMConfig:
+    # Seconds on a CPU: the tiny preset, four short synthetic episodes, chunks of 8.
+    return PretrainVLMConfig(
+        name="debug",
+        data=DataConfig(num_synthetic_episodes=4, synthetic_episode_len=40, chunk_len=8,
+                        batch_size=4, num_context_tokens=4),
+        fast_vocab_size=200, fast_fit_chunks=256, max_seq_len=256,
+        optim=OptimizerConfig(learning_rate=3e-3, warmup_steps=2, ema_decay=0.0),
+        num_steps=6, log_every=2, checkpoint_every=3,
+    )
+
+
+@PRETRAIN_VLM_CONFIGS.register("demo")
+def _demo() -> PretrainVLMConfig:
+    # `make demo`-sized: a few minutes on two CPU cores.
+    return PretrainVLMConfig(
+        name="demo",
+        data=DataConfig(num_synthetic_episodes=16, synthetic_episode_len=90, chunk_len=16,
+                        batch_size=8, num_context_tokens=4),
+        max_seq_len=448, optim=OptimizerConfig(learning_rate=1e-3, warmup_steps=20, ema_decay=0.0),
+        num_steps=300, log_every=20, checkpoint_every=100,
+    )
