@@ -8,7 +8,7 @@ CKPT   ?=
 STAMP  := $(VENV)/.installed-stamp
 config_flag = $(if $(CONFIG),--config $(CONFIG),)
 
-.PHONY: install test test-all demo demos pretrain posttrain finetune rl rl-sweep eval-rl eval bench lint clean
+.PHONY: install test test-all demo demos pretrain pretrain-vlm posttrain finetune rl rl-sweep eval-rl eval bench lint clean
 
 $(STAMP): pyproject.toml constraints.txt
 	python3 -m venv $(VENV)
@@ -36,6 +36,10 @@ demos: install
 
 pretrain: install
 	$(PY) -m psi0_jax.system1.pretrain $(config_flag) $(ARGS)
+
+# Psi-0 stage 1 (System-2): Qwen3-VL on FAST action tokens; CONFIG=debug|demo
+pretrain-vlm: install
+	$(PY) -m psi0_jax.system2.pretrain_vlm $(config_flag) $(ARGS)
 
 # Joint-space stages (default configs posttrain_g1 / finetune_g1; CONFIG=posttrain_debug and
 # finetune_debug chain from `make pretrain CONFIG=debug` on CPU). ARGS="--init-from ''": scratch.
