@@ -12,6 +12,7 @@ import math
 from psi0_jax.configs.base import Registry, check, check_choice
 
 SOLVERS = ("newton", "cg")
+REFERENCE_POSES = ("default", "commanded")
 FOOT_COLLIDERS = ("spheres", "box")
 
 
@@ -91,8 +92,8 @@ class G1RobotConfig:
 class CommandConfig:
     """Ranges of the 8 System-0 commands (AMO's public ranges bound every default here)."""
 
-    vx: tuple[float, float] = (-0.5, 0.5)  # forward velocity, m/s (AMO: +-0.5)
-    vy: tuple[float, float] = (-0.3, 0.3)  # lateral velocity, m/s (AMO: +-0.4)
+    vx: tuple[float, float] = (-1.0, 1.0)  # forward velocity, m/s (Playground's G1: +-1.0)
+    vy: tuple[float, float] = (-0.5, 0.5)  # lateral velocity, m/s (Playground's G1: +-0.5)
     yaw_rate: tuple[float, float] = (-1.0, 1.0)  # rad/s
     base_height: tuple[float, float] = (0.60, 0.78)  # pelvis height, m (AMO: 0.45-0.80)
     torso_roll: tuple[float, float] = (-0.3, 0.3)  # torso roll vs. the pelvis heading frame (AMO +-0.7)
@@ -131,29 +132,42 @@ class RewardConfig:
     tracking_yaw_rate: float = 0.8  # exp(-(w_cmd - w_z)^2 / sigma)
     base_height: float = 0.5  # exp(-(h_cmd - h)^2 / height_sigma)
     torso_orientation: float = 0.5  # exp(-|rpy_cmd - rpy|^2 / orientation_sigma)
-    feet_air_time: float = 1.0  # sum over touchdowns of (air time - threshold), when moving
-    feet_clearance: float = -1.0  # sum over feet of (z - target)^2 * |v_xy| (penalty)
-    upright: float = -1.0  # |projected gravity xy|^2 of the pelvis (penalty)
+    feet_air_time: float = 2.0  # sum over touchdowns of clip(air - low, max=high - low), moving
+    feet_phase: float = 1.0  # exp(-|z_feet - z_clock|^2 / feet_phase_sigma): swing on the clock
+    feet_slip: float = -0.25  # sum over feet in contact of |v_xy|^2 (penalty)
+    stand_still: float = -0.5  # sum |q - q_ref| of the legs and waist when told to stand (penalty)
+    # Off: feet_phase already asks for the swing height, and both at once fight over it.
+    feet_clearance: float = 0.0  # sum over feet of (z - target)^2 * |v_xy| (penalty)
+    upright: float = -2.0  # |projected gravity xy|^2 of the pelvis (penalty)
     torque: float = -1e-5  # sum of squared actuator forces (penalty)
     action_rate: float = -0.01  # sum of squared action changes (penalty)
     joint_limit: float = -2.0  # radians beyond the soft joint limits (penalty)
-    termination: float = -10.0  # once, on a fall
+    # Not multiplied by the control step (a one-off, not a rate): with dt-scaled step rewards of
+    # ~0.1 and gamma 0.97, living on is worth ~3, so -5 makes a fall cost about three times that.
+    termination: float = -5.0  # once, on a fall
+    # Playground's convention: a term's scale is per second, so returns do not depend on the
+    # control rate and value targets stay O(1) (unscaled, 50 Hz targets reached ~69).
+    scale_by_dt: bool = True  # multiply every step term except termination by the control step
     tracking_sigma: float = 0.25  # (m/s)^2 and (rad/s)^2 width of the velocity kernels
     height_sigma: float = 0.01  # m^2 width of the height kernel
     orientation_sigma: float = 0.1  # rad^2 width of the torso orientation kernel
-    air_time_threshold: float = 0.4  # s; shorter steps are penalised, longer rewarded
+    air_time_window: tuple[float, float] = (0.2, 0.5)  # s; below low costs, above high pays no more
     clearance_target: float = 0.08  # m, swing-foot height above its standing height
+    swing_height: float = 0.08  # m, the gait clock's peak foot height (feet_phase's target)
+    feet_phase_sigma: float = 0.01  # m^2 width of the feet_phase kernel
     soft_limit_factor: float = 0.95  # fraction of each joint's range before the penalty starts
 
     def validate(self, prefix: str = "rewards") -> None:
         for name in ("tracking_sigma", "height_sigma", "orientation_sigma"):
             check(getattr(self, name) > 0, f"{prefix}.{name}", "must be positive")
-        check(self.air_time_threshold >= 0, f"{prefix}.air_time_threshold", "must be >= 0")
+        _check_range(self.air_time_window, f"{prefix}.air_time_window", 0.0, 5.0)
+        check(self.swing_height >= 0, f"{prefix}.swing_height", "must be >= 0")
+        check(self.feet_phase_sigma > 0, f"{prefix}.feet_phase_sigma", "must be positive")
         check(self.clearance_target >= 0, f"{prefix}.clearance_target", "must be >= 0")
         check(0 < self.soft_limit_factor <= 1, f"{prefix}.soft_limit_factor",
               f"must lie in (0, 1], got {self.soft_limit_factor}")
         for name in ("upright", "torque", "action_rate", "joint_limit", "termination",
-                     "feet_clearance"):
+                     "feet_clearance", "feet_slip", "stand_still"):
             check(getattr(self, name) <= 0, f"{prefix}.{name}", "a penalty scale must be <= 0")
 
 
@@ -174,7 +188,11 @@ class RandomizationConfig:
     joint_pos_noise: float = 0.01  # rad
     joint_vel_noise: float = 1.5  # rad/s
     action_delay_steps: int = 0  # 0: act now; 1: the physics sees last step's action
-    init_joint_noise: float = 0.05  # rad, uniform, on lower-body joints at reset
+    # Wide enough that the policy must recover from poses and motion it did not choose, which
+    # is what a push or a hand-off from another controller leaves it in.
+    init_joint_noise: float = 0.15  # rad, uniform, on lower-body joints at reset
+    init_base_velocity: float = 0.3  # m/s, uniform per horizontal axis, pelvis at reset
+    init_base_angular_velocity: float = 0.3  # rad/s, uniform per axis, pelvis at reset
     init_yaw: bool = True  # random initial heading
 
     def validate(self, prefix: str = "randomization") -> None:
@@ -185,7 +203,8 @@ class RandomizationConfig:
         _check_range(self.kd_scale, f"{prefix}.kd_scale", 0.0, 10.0)
         _check_range(self.push_interval, f"{prefix}.push_interval", 0.02, math.inf)
         for name in ("push_velocity", "obs_noise_level", "gravity_noise", "gyro_noise",
-                     "joint_pos_noise", "joint_vel_noise", "init_joint_noise"):
+                     "joint_pos_noise", "joint_vel_noise", "init_joint_noise",
+                     "init_base_velocity", "init_base_angular_velocity"):
             check(getattr(self, name) >= 0, f"{prefix}.{name}", "must be >= 0")
         check(self.action_delay_steps in (0, 1), f"{prefix}.action_delay_steps",
               f"must be 0 or 1, got {self.action_delay_steps}")
@@ -206,6 +225,63 @@ class UpperBodyConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class GaitConfig:
+    """The gait clock the actor and critic see and feet_phase rewards (see `envs.gait`)."""
+
+    frequency: float = 1.25  # Hz, full cycles (two steps) per second; Playground's G1 uses 1.25-1.5
+
+    def validate(self, prefix: str = "gait") -> None:
+        check(0 < self.frequency <= 5.0, f"{prefix}.frequency", "must lie in (0, 5] Hz")
+
+
+@dataclasses.dataclass(frozen=True)
+class CurriculumConfig:
+    """Disturbances (arm-motion amplitude, push velocity) ramp up over the run: full strength
+    from the first step buries the balance signal. Progress is env steps / the run's total, set
+    by the trainer each update; outside training (evaluation, tests) it is 1 (full strength)."""
+
+    disturbance_start: float = 0.2  # fraction of full disturbance strength at progress 0
+    ramp_fraction: float = 0.5  # progress at which disturbances reach full strength
+
+    def validate(self, prefix: str = "curriculum") -> None:
+        check(0 <= self.disturbance_start <= 1, f"{prefix}.disturbance_start",
+              "must lie in [0, 1]")
+        check(0 < self.ramp_fraction <= 1, f"{prefix}.ramp_fraction", "must lie in (0, 1]")
+
+
+@dataclasses.dataclass(frozen=True)
+class JointActionScales:
+    """rad of target offset per unit action, per joint kind (both sides alike). Sized so that,
+    around the commanded reference pose, a leg can place its foot 0.2 m ahead or behind and
+    0.1 m outward (a 1 m/s, 0.5 m/s lateral stride at 1.25 Hz) with |action| < 1 (pinned by
+    tests/envs/test_reachability.py); larger ones make early exploration topple the robot."""
+
+    hip_pitch: float = 0.5  # stride length
+    hip_roll: float = 0.35  # lateral steps
+    hip_yaw: float = 0.35  # turning steps
+    knee: float = 0.5  # swing clearance and height
+    ankle_pitch: float = 0.35  # sole flat over the stride
+    ankle_roll: float = 0.2  # sole flat sideways
+    waist_yaw: float = 0.3  # around the commanded torso yaw
+    waist_roll: float = 0.2  # around the commanded torso roll
+    waist_pitch: float = 0.2  # around the commanded torso pitch
+
+    def per_joint(self, joint_names) -> tuple[float, ...]:
+        """The scales in `joint_names` order (names like "left_hip_pitch_joint")."""
+        def kind(name: str) -> str:
+            for side in ("left_", "right_"):
+                name = name.removeprefix(side)
+            return name.removesuffix("_joint")
+
+        return tuple(float(getattr(self, kind(name))) for name in joint_names)
+
+    def validate(self, prefix: str = "joint_action_scales") -> None:
+        for field in dataclasses.fields(self):
+            value = getattr(self, field.name)
+            check(0 < value <= 2.0, f"{prefix}.{field.name}", f"must lie in (0, 2] rad, got {value}")
+
+
+@dataclasses.dataclass(frozen=True)
 class G1LocomotionConfig:
     """System-0's task: 8 commands in, 15 leg and waist targets out, at 50 Hz."""
 
@@ -214,8 +290,15 @@ class G1LocomotionConfig:
     rewards: RewardConfig = RewardConfig()
     randomization: RandomizationConfig = RandomizationConfig()
     upper_body: UpperBodyConfig = UpperBodyConfig()
+    gait: GaitConfig = GaitConfig()
+    curriculum: CurriculumConfig = CurriculumConfig()
     obs_history: int = 3  # actor frames stacked, oldest first
-    action_scale: float = 0.25  # rad of target offset per unit action
+    action_scale: float = 0.25  # rad of target offset per unit action, if joint_action_scales is None
+    # Per joint kind; None: `action_scale` for every joint (the tasks' plug-in still expects that).
+    joint_action_scales: JointActionScales | None = JointActionScales()
+    # "commanded": actions offset a pose squatted to the commanded height with the waist at the
+    # commanded torso angles (`envs.gait.ReferencePose`); "default": offsets of the standing pose.
+    reference_pose: str = "commanded"
     action_clip: float = 1.0  # actions are clipped to +-this before scaling (NaN becomes 0)
     fall_height: float = 0.3  # m; a pelvis lower than this ends the episode
     fall_tilt: float = 1.0  # rad; a pelvis tilted further ends the episode
@@ -228,6 +311,11 @@ class G1LocomotionConfig:
         self.rewards.validate(f"{prefix}.rewards")
         self.randomization.validate(f"{prefix}.randomization")
         self.upper_body.validate(f"{prefix}.upper_body")
+        self.gait.validate(f"{prefix}.gait")
+        self.curriculum.validate(f"{prefix}.curriculum")
+        if self.joint_action_scales is not None:
+            self.joint_action_scales.validate(f"{prefix}.joint_action_scales")
+        check_choice(self.reference_pose, REFERENCE_POSES, f"{prefix}.reference_pose")
         check(self.obs_history >= 1, f"{prefix}.obs_history", "must be >= 1")
         check(self.action_scale > 0, f"{prefix}.action_scale", "must be positive")
         check(self.action_clip > 0, f"{prefix}.action_clip", "must be positive")

@@ -3,7 +3,9 @@ arms and hands move on their own.
 
 Interface (DESIGN.md section 2):
 - action: 15 position-target offsets for the 12 leg and 3 waist joints (`LOWER_BODY_JOINTS`
-  order), target = default pose + action_scale * clip(action), at 50 Hz;
+  order), target = reference pose + per-joint scale * clip(action), at 50 Hz; the reference is
+  the standing pose or, by default, the pose squatted to the commanded height with the waist at
+  the commanded torso angles (`envs.gait.ReferencePose`), so every command is reachable;
 - commands (`COMMANDS` layout, the last 8 dims of g1_36): torso roll, pitch, yaw (torso vs. the
   pelvis heading frame), base height, vx, vy (pelvis heading frame), yaw rate, target yaw
   (world). With probability `heading_probability` a command is in heading mode: the yaw-rate
@@ -29,10 +31,12 @@ from jaxtyping import Array, Bool, Float, Key
 from mujoco import mjx
 
 from psi0_jax.configs.envs import G1LocomotionConfig
+from psi0_jax.envs import gait
 from psi0_jax.envs import rewards as rw
 from psi0_jax.envs.base import MjxEnv, State, physics_is_healthy, tree_where
 from psi0_jax.envs.g1 import constants as c
 from psi0_jax.envs.g1.model import build_g1_model, default_qpos
+from psi0_jax.envs.wrappers import CURRICULUM_PROGRESS
 from psi0_jax.layouts import G1_36, ActionLayout
 
 # The 8 commands, in g1_36's order (its fields after the 28 upper-body joints).
@@ -54,6 +58,9 @@ ACTOR_FRAME = ActionLayout(
         ("last_action", len(c.LOWER_BODY_JOINTS)),
         ("commands", COMMANDS.dim),  # target yaw replaced by the heading error
         ("upper_body_pos", len(c.UPPER_BODY_JOINTS_G1_36)),  # g1_36 order, relative to default
+        # The arms' motion is the disturbance to balance: their velocities say where it goes.
+        ("upper_body_vel", len(c.UPPER_BODY_JOINTS_G1_36)),  # g1_36 order, rad/s
+        ("gait_phase", 4),  # (cos, sin) of the gait clock per foot (`envs.gait`)
     ),
 )
 # What the critic sees beyond the clean actor frame.
@@ -144,7 +151,45 @@ class G1LocomotionEnv(MjxEnv):
         noise[frame.slice("joint_pos")] = r.joint_pos_noise
         noise[frame.slice("joint_vel")] = r.joint_vel_noise
         noise[frame.slice("upper_body_pos")] = r.joint_pos_noise
+        noise[frame.slice("upper_body_vel")] = r.joint_vel_noise
         self._obs_noise = noise * r.obs_noise_level
+        self._reference = gait.ReferencePose(m, qpos0)
+        self._upper_qvel = c.joint_indices(m, c.UPPER_BODY_JOINTS_G1_36, "qvel")
+        if config.joint_action_scales is None:
+            scales = np.full(self.action_size, config.action_scale)
+        else:
+            scales = np.asarray(config.joint_action_scales.per_joint(c.LOWER_BODY_JOINTS))
+        self._action_scales = scales.astype(np.float32)
+
+    # ---------------------------------------------------------------- action parameterisation
+    @property
+    def action_scales(self) -> np.ndarray:
+        """rad of target offset per unit action, `LOWER_BODY_JOINTS` order."""
+        return self._action_scales
+
+    def reference_pose(self, command: Float[Array, "8"]) -> Float[Array, "15"]:
+        """The lower-body targets that zero actions ask for under `command`."""
+        if self.config.reference_pose == "default":
+            return jnp.asarray(self._default_lower)
+        return self._reference(command[COMMANDS.slice("torso_rpy")],
+                               command[COMMANDS.slice("base_height")][0])
+
+    def lower_body_target(self, command: Float[Array, "8"], action: Float[Array, "15"]
+                          ) -> Float[Array, "15"]:
+        """PD targets of the legs and waist for an (already clipped) action."""
+        return self.reference_pose(command) + jnp.asarray(self._action_scales) * action
+
+    def gait_phase(self, info: dict[str, Array]) -> Float[Array, "2"]:
+        """The gait clock at `info`'s step, for its command (stance while standing)."""
+        time = info["step"].astype(jnp.float32) * self.dt
+        moving = self.is_moving_command(info["command"]).astype(jnp.float32)
+        return gait.gait_phase(time, self.config.gait.frequency, moving)
+
+    def disturbance_scale(self, progress: Float[Array, ""]) -> Float[Array, ""]:
+        """Multiplier of arm-motion amplitude and push velocity at a run's `progress`."""
+        cur = self.config.curriculum
+        fraction = jnp.clip(progress / cur.ramp_fraction, 0.0, 1.0)
+        return cur.disturbance_start + (1.0 - cur.disturbance_start) * fraction
 
     # ---------------------------------------------------------------- interface sizes
     @property
@@ -216,9 +261,9 @@ class G1LocomotionEnv(MjxEnv):
             "phase": jax.random.uniform(k_phase, shape, minval=0.0, maxval=2 * math.pi),
         }
 
-    def _upper_body_target(self, params: dict[str, Array], time: Float[Array, ""]
-                           ) -> Float[Array, "28"]:
-        wave = params["amplitude"] * jnp.sin(
+    def _upper_body_target(self, params: dict[str, Array], time: Float[Array, ""],
+                           strength: Float[Array, ""] | float = 1.0) -> Float[Array, "28"]:
+        wave = strength * params["amplitude"] * jnp.sin(
             2 * math.pi * params["frequency"] * time + params["phase"])
         target = self._default_upper + jnp.sum(wave, axis=-1)
         return jnp.clip(target, self._upper_range[:, 0], self._upper_range[:, 1])
@@ -234,7 +279,8 @@ class G1LocomotionEnv(MjxEnv):
         return ctrl.at[self._addr.lower_act].set(lower_target).at[self._addr.upper_act].set(upper_target)
 
     # ---------------------------------------------------------------- episodes
-    def _new_episode(self, rng: Key[Array, ""]) -> tuple[mjx.Data, dict]:
+    def _new_episode(self, rng: Key[Array, ""], progress: Float[Array, ""] | float = 1.0
+                     ) -> tuple[mjx.Data, dict]:
         """Initial physics and per-episode info.
 
         Only kinematics run here (poses of bodies and sites), not a full forward pass: that is
@@ -243,7 +289,7 @@ class G1LocomotionEnv(MjxEnv):
         the compile time). Contact sensors therefore read zero in the first observation.
         """
         r = self.config.randomization
-        k_joint, k_yaw, k_cmd, k_upper, k_push = jax.random.split(rng, 5)
+        k_joint, k_yaw, k_cmd, k_upper, k_push, k_vel = jax.random.split(rng, 6)
         yaw = jnp.where(r.init_yaw, jax.random.uniform(k_yaw, (), minval=-math.pi,
                                                        maxval=math.pi), 0.0)
         qpos = jnp.asarray(self._qpos0, dtype=jnp.float32)
@@ -253,10 +299,19 @@ class G1LocomotionEnv(MjxEnv):
             k_joint, (self.action_size,), minval=-r.init_joint_noise, maxval=r.init_joint_noise)
         lower = jnp.clip(lower, self._lower_range[:, 0], self._lower_range[:, 1])
         upper_params = self._sample_upper_body(k_upper)
-        upper = self._upper_body_target(upper_params, jnp.zeros(()))
+        upper = self._upper_body_target(upper_params, jnp.zeros(()),
+                                        self.disturbance_scale(jnp.asarray(progress)))
         qpos = qpos.at[self._addr.lower_qpos].set(lower).at[self._addr.upper_qpos].set(upper)
+        # The pelvis starts moving (world frame): linear xy, then angular about all three axes.
+        k_lin, k_ang = jax.random.split(k_vel)
+        linear = jax.random.uniform(k_lin, (2,), minval=-1.0, maxval=1.0) * r.init_base_velocity
+        angular = jax.random.uniform(k_ang, (3,), minval=-1.0,
+                                     maxval=1.0) * r.init_base_angular_velocity
+        root = self._addr.root_qvel
+        qvel = jnp.zeros(self.mj_model.nv).at[root:root + 2].set(linear)
+        qvel = qvel.at[root + 3:root + 6].set(angular)
         data = mjx.make_data(self.sys)
-        data = data.replace(qpos=qpos, qvel=jnp.zeros(self.mj_model.nv),
+        data = data.replace(qpos=qpos, qvel=qvel,
                             ctrl=self._ctrl(jnp.asarray(self._default_lower, jnp.float32), upper))
         data = mjx.kinematics(self.sys, data)
         command, heading = self._sample_command(k_cmd, yaw)
@@ -276,6 +331,8 @@ class G1LocomotionEnv(MjxEnv):
         rng, k_episode, k_noise = jax.random.split(rng, 3)
         data, info = self._new_episode(k_episode)
         info["rng"] = rng
+        # Full strength unless a trainer says otherwise (`wrappers.set_curriculum_progress`).
+        info[CURRICULUM_PROGRESS] = jnp.ones(())
         frame, privileged = self._observe(data, info, k_noise)
         obs = {"state": jnp.tile(frame, self.config.obs_history), "privileged_state": privileged}
         metrics = {f"reward/{name}": jnp.zeros(()) for name in rw.REWARD_NAMES}
@@ -304,14 +361,17 @@ class G1LocomotionEnv(MjxEnv):
         action = jnp.clip(jnp.nan_to_num(action, nan=0.0, posinf=0.0, neginf=0.0),
                           -cfg.action_clip, cfg.action_clip)
         applied = info["last_action"] if cfg.randomization.action_delay_steps else action
-        lower_target = self._default_lower + cfg.action_scale * applied
+        lower_target = self.lower_body_target(info["command"], applied)
         time = info["step"].astype(jnp.float32) * self.dt
-        ctrl = self._ctrl(lower_target, self._upper_body_target(info["upper_body"], time))
+        progress = info[CURRICULUM_PROGRESS]
+        strength = self.disturbance_scale(progress)
+        ctrl = self._ctrl(lower_target,
+                          self._upper_body_target(info["upper_body"], time, strength))
 
         data = state.pipeline_state
         push_now = self.push_due(info)
         kick = jax.random.uniform(k_push, (2,), minval=-1.0, maxval=1.0)
-        kick = kick * cfg.randomization.push_velocity * push_now
+        kick = kick * cfg.randomization.push_velocity * strength * push_now
         data = data.replace(qvel=data.qvel.at[self._addr.root_qvel:self._addr.root_qvel + 2].add(kick))
         countdown = jnp.where(push_now, self._sample_push_countdown(k_interval),
                               info["push_countdown"] - 1)
@@ -335,10 +395,13 @@ class G1LocomotionEnv(MjxEnv):
         air_time, first_contact, touchdown_air = rw.update_air_time(
             info["feet_air_time"], contact, info["last_contact"], self.dt)
         foot_height = data.site_xpos[self._foot_sites, 2] - self._foot_stance_z
-        foot_speed = jnp.linalg.norm(self._foot_velocity(data)[:, :2], axis=-1)
+        foot_velocity_xy = self._foot_velocity(data)[:, :2]
+        foot_speed = jnp.linalg.norm(foot_velocity_xy, axis=-1)
         command = info["command"]
         velocity_command = command[COMMANDS.slice("base_velocity")]
         moving = self.is_moving_command(command)
+        # The clock at the end of this step: where the feet should be now.
+        phase = self.gait_phase({"step": info["step"] + 1, "command": command})
         tilt = jnp.arccos(jnp.clip(-gravity[2], -1.0, 1.0))
         fell = (height < cfg.fall_height) | (tilt > cfg.fall_tilt)
         rc = cfg.rewards
@@ -352,7 +415,14 @@ class G1LocomotionEnv(MjxEnv):
             "torso_orientation": rw.tracking_torso_orientation(
                 command[COMMANDS.slice("torso_rpy")], torso_rpy, rc.orientation_sigma),
             "feet_air_time": rw.feet_air_time(touchdown_air, first_contact,
-                                              rc.air_time_threshold, moving.astype(jnp.float32)),
+                                              rc.air_time_window, moving.astype(jnp.float32)),
+            "feet_phase": rw.feet_phase(foot_height,
+                                        gait.swing_height_target(phase, rc.swing_height),
+                                        rc.feet_phase_sigma),
+            "feet_slip": rw.feet_slip(contact, foot_velocity_xy),
+            "stand_still": rw.stand_still(data.qpos[self._addr.lower_qpos],
+                                          self.reference_pose(command),
+                                          moving.astype(jnp.float32)),
             "feet_clearance": rw.feet_clearance(foot_height, foot_speed, rc.clearance_target),
             "upright": rw.upright(gravity),
             "torque": rw.torque(data.actuator_force[self._addr.lower_act]),
@@ -362,7 +432,7 @@ class G1LocomotionEnv(MjxEnv):
             "termination": rw.termination(fell),
         }
         # A diverged world earns nothing this step and must not leak NaN into any sum.
-        weighted = {name: jnp.where(healthy, jnp.nan_to_num(getattr(rc, name) * value), 0.0)
+        weighted = {name: jnp.where(healthy, jnp.nan_to_num(self.reward_scale(name) * value), 0.0)
                     for name, value in terms.items()}
         reward = sum(weighted.values())
 
@@ -385,7 +455,7 @@ class G1LocomotionEnv(MjxEnv):
         )
 
         # A world whose physics blew up restarts in place from a fresh episode.
-        fresh_data, fresh_info = self._new_episode(k_reset)
+        fresh_data, fresh_info = self._new_episode(k_reset, progress)
         fresh_info["rng"] = rng
         data = tree_where(healthy, data, fresh_data)
         # Only the env's own keys: wrappers' bookkeeping (episode metrics, ...) carries on.
@@ -405,6 +475,14 @@ class G1LocomotionEnv(MjxEnv):
         done = (fell | ~healthy).astype(jnp.float32)
         return state.replace(pipeline_state=data, obs=obs, reward=jnp.nan_to_num(reward),
                              done=done, metrics=metrics, info=info)
+
+    def reward_scale(self, name: str) -> float:
+        """A term's weight in the step reward: its config scale, per control step when the
+        config scales by dt (termination is a one-off and never is)."""
+        scale = getattr(self.config.rewards, name)
+        if self.config.rewards.scale_by_dt and name != "termination":
+            scale *= self.dt
+        return scale
 
     # ---------------------------------------------------------------- sensing
     def _foot_contacts(self, data: mjx.Data) -> tuple[Float[Array, "2"], Float[Array, "2"]]:
@@ -441,6 +519,8 @@ class G1LocomotionEnv(MjxEnv):
             info["last_action"],
             command_obs,
             data.qpos[self._addr.upper_qpos] - self._default_upper,
+            qvel[self._upper_qvel],
+            gait.phase_features(self.gait_phase(info)),
         ])
         frame = jnp.nan_to_num(frame)
         noise = jax.random.uniform(rng, frame.shape, minval=-1.0, maxval=1.0) * self._obs_noise

@@ -16,6 +16,9 @@ REWARD_NAMES = (
     "base_height",
     "torso_orientation",
     "feet_air_time",
+    "feet_phase",
+    "feet_slip",
+    "stand_still",
     "feet_clearance",
     "upright",
     "torque",
@@ -71,12 +74,34 @@ def update_air_time(
 
 
 def feet_air_time(air_time_at_touchdown: Float[Array, "*b feet"],
-                  first_contact: Float[Array, "*b feet"], threshold: float,
+                  first_contact: Float[Array, "*b feet"], window: tuple[float, float],
                   moving: Float[Array, "*b"]) -> Float[Array, "*b"]:
-    """sum over touchdowns of (air time - threshold): long steps pay, shuffling costs; off when
-    the command asks to stand (a standing robot should not step)."""
-    per_foot = (air_time_at_touchdown - threshold) * first_contact
+    """sum over touchdowns of clip(air time - low, max=high - low): a step shorter than `low`
+    costs, one inside the window pays more the longer it is, and nothing pays beyond `high`
+    (an unclipped term would reward hopping). Off when the command asks to stand."""
+    low, high = window
+    per_foot = jnp.minimum(air_time_at_touchdown - low, high - low) * first_contact
     return jnp.sum(per_foot, axis=-1) * moving
+
+
+def feet_phase(foot_height: Float[Array, "*b feet"], target_height: Float[Array, "*b feet"],
+               sigma: float) -> Float[Array, "*b"]:
+    """exp(-sum (z - z_clock)^2 / sigma): each foot's height follows the gait clock's swing
+    profile (and stays down while the clock stands)."""
+    return jnp.exp(-jnp.sum(jnp.square(foot_height - target_height), axis=-1) / sigma)
+
+
+def feet_slip(contact: Float[Array, "*b feet"], foot_velocity_xy: Float[Array, "*b feet 2"]
+              ) -> Float[Array, "*b"]:
+    """sum over feet in contact of |v_xy|^2: a planted foot should not slide."""
+    return jnp.sum(contact * jnp.sum(jnp.square(foot_velocity_xy), axis=-1), axis=-1)
+
+
+def stand_still(joint_pos: Float[Array, "*b n"], reference: Float[Array, "*b n"],
+                moving: Float[Array, "*b"]) -> Float[Array, "*b"]:
+    """sum |q - q_ref| while the command asks to stand: stand in the reference pose rather
+    than fidget (0 while moving)."""
+    return jnp.sum(jnp.abs(joint_pos - reference), axis=-1) * (1.0 - moving)
 
 
 def feet_clearance(foot_height: Float[Array, "*b feet"], foot_speed_xy: Float[Array, "*b feet"],

@@ -34,6 +34,9 @@ State = brax_base.State
 _RESET_KEY = "autoreset_rng"
 PRE_RESET_OBS = "pre_reset_obs"  # the observation a step produced before any reset replaced it
 WORLD_MODEL = "world_model"  # info key: a world's randomised model fields (WorldModelWrapper)
+# info key: the run's progress in [0, 1] (a curriculum's clock). The trainer sets it every update;
+# an auto-reset keeps it, since it belongs to the run, not to the episode.
+CURRICULUM_PROGRESS = "curriculum_progress"
 
 
 class FreshAutoResetWrapper(brax_base.Wrapper):
@@ -47,7 +50,7 @@ class FreshAutoResetWrapper(brax_base.Wrapper):
         super().__init__(env)
         # The info keys the unwrapped env creates; wrappers' keys (steps, metrics) are kept.
         probe = jax.eval_shape(env.unwrapped.reset, jax.random.PRNGKey(0))
-        self._env_info_keys = tuple(probe.info)
+        self._env_info_keys = tuple(key for key in probe.info if key != CURRICULUM_PROGRESS)
 
     def reset(self, rng: Key[Array, " worlds"]) -> State:
         reset_rng, rng = _split_each(rng)
@@ -190,6 +193,16 @@ class WorldModelWrapper(brax_base.Wrapper):
         next_state = jax.vmap(lambda f, s, a: self._in_world(f, self.env.step, s, a))(
             fields, inner, action)
         return next_state.replace(info={**next_state.info, WORLD_MODEL: fields})
+
+
+def set_curriculum_progress(env_state: State, progress: Float[Array, ""]) -> State:
+    """`env_state` with every world's curriculum clock at `progress`; unchanged for an env
+    without one (its reset puts no CURRICULUM_PROGRESS in info)."""
+    info = getattr(env_state, "info", {})
+    if CURRICULUM_PROGRESS not in info:
+        return env_state
+    clock = jnp.broadcast_to(jnp.asarray(progress, jnp.float32), info[CURRICULUM_PROGRESS].shape)
+    return env_state.replace(info={**info, CURRICULUM_PROGRESS: clock})
 
 
 def carries_world_models(env_state: State) -> bool:

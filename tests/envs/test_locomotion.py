@@ -59,7 +59,7 @@ def _assert_finite(tree):
 
 def test_shapes_and_no_nan(env, rollout):
     frame_dim = ACTOR_FRAME.dim
-    assert frame_dim == 3 + 3 + 15 + 15 + 15 + 8 + 28
+    assert frame_dim == 3 + 3 + 15 + 15 + 15 + 8 + 28 + 28 + 4
     for state in rollout:
         assert state.obs["state"].shape == (NUM_WORLDS, frame_dim * env.config.obs_history)
         assert state.obs["privileged_state"].shape == (NUM_WORLDS, frame_dim + PRIVILEGED_EXTRAS.dim)

@@ -39,9 +39,13 @@ def test_air_time_clock_and_reward():
     np.testing.assert_allclose(new_air, [0.0, 0.0])
     np.testing.assert_allclose(first, [1.0, 0.0])
     np.testing.assert_allclose(at_touchdown, [0.32, 0.0], rtol=1e-6)
-    # reward = (0.32 - 0.4) * 1 = -0.08 when moving; 0 when standing.
-    assert rw.feet_air_time(at_touchdown, first, 0.4, jnp.array(1.0)) == pytest.approx(-0.08)
-    assert rw.feet_air_time(at_touchdown, first, 0.4, jnp.array(0.0)) == 0.0
+    # Window (0.2, 0.5): reward = min(0.32 - 0.2, 0.3) = 0.12 when moving; 0 when standing.
+    window = (0.2, 0.5)
+    assert rw.feet_air_time(at_touchdown, first, window, jnp.array(1.0)) == pytest.approx(0.12)
+    assert rw.feet_air_time(at_touchdown, first, window, jnp.array(0.0)) == 0.0
+    # A short shuffle (0.1 s) costs 0.1; a 0.9 s hop pays no more than the window's 0.3.
+    assert rw.feet_air_time(jnp.array([0.1, 0.9]), jnp.array([1.0, 1.0]), window,
+                            jnp.array(1.0)) == pytest.approx(-0.1 + 0.3)
     # A foot in the air keeps counting.
     new_air, first, _ = rw.update_air_time(jnp.array([0.1, 0.0]), jnp.array([0.0, 1.0]),
                                            jnp.array([0.0, 1.0]), dt)
@@ -72,3 +76,31 @@ def test_every_named_term_has_a_scale():
 
     for name in rw.REWARD_NAMES:
         assert isinstance(getattr(RewardConfig(), name), float)
+
+
+def test_feet_phase_slip_and_stand_still():
+    # Heights 0.05 and 0.0 against targets 0.08 and 0.0: exp(-0.0009 / 0.01).
+    value = rw.feet_phase(jnp.array([0.05, 0.0]), jnp.array([0.08, 0.0]), 0.01)
+    assert value == pytest.approx(math.exp(-0.09), rel=1e-5)
+    # Only the planted foot's slide counts: 0.3^2 + 0.4^2 = 0.25.
+    velocity = jnp.array([[0.3, 0.4], [2.0, 0.0]])
+    assert rw.feet_slip(jnp.array([1.0, 0.0]), velocity) == pytest.approx(0.25)
+    q, ref = jnp.array([0.1, -0.2]), jnp.zeros(2)
+    assert rw.stand_still(q, ref, jnp.array(0.0)) == pytest.approx(0.3)
+    assert rw.stand_still(q, ref, jnp.array(1.0)) == 0.0
+
+
+def test_gait_clock():
+    from psi0_jax.envs import gait
+
+    moving, standing = jnp.array(1.0), jnp.array(0.0)
+    phase = gait.gait_phase(jnp.array(0.2), 1.25, moving)  # a quarter cycle in
+    np.testing.assert_allclose(phase, [math.pi / 2, -math.pi / 2], atol=1e-5)
+    # Left foot mid-swing at the swing height, right foot in stance.
+    np.testing.assert_allclose(gait.swing_height_target(phase, 0.08), [0.08, 0.0], atol=1e-6)
+    np.testing.assert_allclose(gait.gait_phase(jnp.array(0.2), 1.25, standing),
+                               [math.pi, math.pi])
+    np.testing.assert_allclose(gait.swing_height_target(jnp.full(2, math.pi), 0.08), 0.0,
+                               atol=1e-6)
+    features = gait.phase_features(phase)
+    np.testing.assert_allclose(features, [0.0, 1.0, 0.0, -1.0], atol=1e-6)
