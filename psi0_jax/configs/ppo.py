@@ -41,6 +41,11 @@ class PPOConfig:
     max_learning_rate: float = 1e-2  # adaptive_kl: ceiling of the step size
     adam_eps: float = 1e-5  # Adam epsilon (1e-5, not 1e-8, is the PPO habit: calmer early steps)
     max_grad_norm: float = 0.5  # global-norm gradient clipping; 0 disables
+    # Separate clips: the critic's gradient (value targets in return units) is often many times
+    # the actor's, so one shared clip mostly shrinks the actor's step. Either > 0 replaces
+    # max_grad_norm by a clip per network (0 on one of them leaves that network unclipped).
+    actor_max_grad_norm: float = 0.0  # global-norm clip of the actor's gradient alone
+    critic_max_grad_norm: float = 0.0  # global-norm clip of the critic's gradient alone
     # --- returns -----------------------------------------------------------------------------
     gamma: float = 0.99  # discount per env step
     gae_lambda: float = 0.95  # GAE lambda: 0 = one-step TD, 1 = Monte-Carlo
@@ -112,6 +117,8 @@ class PPOConfig:
                   f"max_learning_rate] = [{self.min_learning_rate}, {self.max_learning_rate}]")
         check(self.adam_eps > 0, "adam_eps", f"must be positive, got {self.adam_eps}")
         check(self.max_grad_norm >= 0, "max_grad_norm", f"must be >= 0, got {self.max_grad_norm}")
+        for name in ("actor_max_grad_norm", "critic_max_grad_norm"):
+            check(getattr(self, name) >= 0, name, f"must be >= 0, got {getattr(self, name)}")
         check(0.0 < self.gamma <= 1.0, "gamma", f"must lie in (0, 1], got {self.gamma}")
         check(0.0 <= self.gae_lambda <= 1.0, "gae_lambda", f"must lie in [0, 1], got {self.gae_lambda}")
         check(math.isfinite(self.reward_scaling) and self.reward_scaling > 0, "reward_scaling",

@@ -188,10 +188,14 @@ def _g1_locomotion() -> RLConfig:
         ppo=PPOConfig(num_envs=8192, unroll_length=20, episode_length=env.episode_length,
                       num_updates=1220, update_epochs=4, num_minibatches=32,
                       learning_rate=3e-4, lr_schedule="adaptive_kl", desired_kl=0.01,
-                      max_grad_norm=1.0, gamma=0.97, gae_lambda=0.95,
+                      # Clipped per network: one shared clip of 1 against a gradient norm of
+                      # ~7 (mostly the critic's) left the actor a sliver of its step.
+                      max_grad_norm=1.0, actor_max_grad_norm=1.0, critic_max_grad_norm=5.0,
+                      gamma=0.97, gae_lambda=0.95,
                       entropy_coef=5e-3, actor_hidden_sizes=(512, 256, 128),
                       critic_hidden_sizes=(512, 256, 128), activation="silu",
-                      init_log_std=-0.5),
+                      # A std floor keeps exploring the stepping the gait clock asks for.
+                      init_log_std=-0.5, min_std=0.1),
         evaluation=EvalConfig(num_episodes=256, video_steps=500),
         updates_per_call=10,
         log_every=10,

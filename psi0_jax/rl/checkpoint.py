@@ -86,6 +86,9 @@ def _g1_assets(env: Any) -> dict[str, Any]:
         "default_joint_pos": [float(x) for x in qpos0[qpos_index]],
         "action_scale": float(config.action_scale),  # target = default + scale * clip(action)
         "action_clip": float(config.action_clip),
+        # target = reference + action_scales * clip(action), LOWER_BODY_JOINTS order.
+        "action_scales": [float(x) for x in env.action_scales],
+        "reference_pose": config.reference_pose,
         "ctrl_dt": float(env.dt),
         "obs_history": int(config.obs_history),
         "commands": [[name, width] for name, width in COMMANDS.fields],

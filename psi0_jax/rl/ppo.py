@@ -63,7 +63,7 @@ from jaxtyping import Array, Float, Int
 
 from psi0_jax.configs.base import ConfigError
 from psi0_jax.configs.ppo import PPOConfig
-from psi0_jax.envs.wrappers import wrap_for_training
+from psi0_jax.envs.wrappers import set_curriculum_progress, wrap_for_training
 from psi0_jax.rl.gae import compute_gae
 from psi0_jax.rl.networks import ActorCritic, ActorCriticParams, Observation, make_actor_critic
 
@@ -333,6 +333,9 @@ class PPOProgram:
 
         def clipped_adam(learning_rate: Any) -> optax.GradientTransformation:
             adam = optax.adam(learning_rate, eps=cfg.adam_eps)
+            if cfg.actor_max_grad_norm > 0 or cfg.critic_max_grad_norm > 0:
+                return optax.chain(clip_per_network(cfg.actor_max_grad_norm,
+                                                    cfg.critic_max_grad_norm), adam)
             if cfg.max_grad_norm > 0:
                 return optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), adam)
             return adam
@@ -402,6 +405,10 @@ class PPOProgram:
         update_key = jax.random.fold_in(state.key, state.update_step)
         rollout_key, sgd_key = jax.random.split(update_key)
         del update_key
+        # An env with a curriculum clock reads the run's progress (a run resumed past
+        # num_updates stays at 1).
+        progress = jnp.minimum(state.update_step.astype(jnp.float32) / cfg.num_updates, 1.0)
+        state = state.replace(env_state=set_curriculum_progress(state.env_state, progress))
 
         # 1. Rollout: T steps of every world under the current (behaviour) policy.
         def env_step(env_state: State, step_key: Array):
@@ -489,6 +496,8 @@ class PPOProgram:
             updates, opt_state = optimizer.update(grads, opt_state, params)
             params = optax.apply_updates(params, updates)
             metrics["optim/grad_norm"] = optax.tree.norm(grads)
+            metrics["optim/actor_grad_norm"] = optax.tree.norm(grads.actor)
+            metrics["optim/critic_grad_norm"] = optax.tree.norm(grads.critic)
             return (params, opt_state), metrics
 
         if axis is not None:
@@ -527,6 +536,16 @@ class PPOProgram:
         metrics["value/explained_variance"] = explained_variance(batch.value, batch.target, axis)
         metrics["value/mean_target"] = _mean(batch.target, axis)
         metrics["rollout/reward"] = _mean(rollout["reward"], axis)
+        # Pinned actions (|tanh| near 1) have vanishing gradients: a rising share flags targets
+        # the action range cannot reach.
+        squashed = jnp.abs(jnp.tanh(rollout["raw_action"]))
+        metrics["policy/saturated_fraction"] = _mean((squashed > 0.95).astype(jnp.float32), axis)
+        metrics["policy/mean_abs_action"] = _mean(squashed, axis)
+        std = policy_std(nets, params)
+        metrics["policy/std_mean"] = jnp.mean(std)
+        metrics["policy/std_min"] = jnp.min(std)
+        for index in range(std.shape[0]):
+            metrics[f"policy/std/{index:02d}"] = std[index]
         for name, value in rollout["env_metrics"].items():
             metrics[name] = _mean(value, axis)
         metrics["optim/learning_rate"] = self.learning_rate_at(hp, state.update_step, opt_state)
@@ -552,6 +571,33 @@ class PPOProgram:
     def policy_params(self, state: TrainState):
         """Deployment parameters (actor + its input statistics) from a train state."""
         return self.networks.policy_params(state.params, state.obs_stats)
+
+
+def policy_std(networks: ActorCritic, params: ActorCriticParams) -> Float[Array, " A"]:
+    """The policy's (pre-tanh) std per action dim: state-independent, so one forward pass of a
+    zero observation reads it."""
+    raw_scale = params.actor["params"]["raw_scale"]
+    return jax.nn.softplus(raw_scale) + networks.actor.min_std
+
+
+def clip_per_network(actor_max_norm: float, critic_max_norm: float
+                     ) -> optax.GradientTransformation:
+    """Global-norm clipping of the actor's and the critic's gradients apart (0: leave that one
+    unclipped). Stateless, like `optax.clip_by_global_norm`, so optimiser states keep their
+    layout."""
+    def clip(tree, max_norm):
+        if max_norm <= 0:
+            return tree
+        norm = optax.tree.norm(tree)
+        factor = jnp.where(norm > max_norm, max_norm / jnp.maximum(norm, 1e-12), 1.0)
+        return jax.tree.map(lambda g: g * factor.astype(g.dtype), tree)
+
+    def update(grads, state, params=None):
+        del params
+        return grads.replace(actor=clip(grads.actor, actor_max_norm),
+                             critic=clip(grads.critic, critic_max_norm)), state
+
+    return optax.GradientTransformation(lambda params: optax.EmptyState(), update)
 
 
 def adapt_learning_rate(opt_state: optax.OptState, approx_kl: Float[Array, ""],

@@ -21,6 +21,8 @@ from jaxtyping import Array, Bool, Float, Int, Key
 from mujoco import mjx
 
 from psi0_jax.configs.tasks import G1TaskConfig
+from psi0_jax.configs.envs import G1LocomotionConfig
+from psi0_jax.envs import gait
 from psi0_jax.envs import rewards as rw
 from psi0_jax.envs.base import MjxEnv, State, physics_is_healthy, tree_where
 from psi0_jax.envs.g1 import constants as c
@@ -143,6 +145,9 @@ class G1ManipulationTask(MjxEnv):
         qpos0 = default_qpos(m, config.robot)
         self._qpos0 = qpos0.astype(np.float32)
         self._addr = c.g1_addresses(m)
+        self._upper_qvel = c.joint_indices(m, c.UPPER_BODY_JOINTS_G1_36, "qvel")
+        # The plugged System-0's gait clock (the trained configs' frequency).
+        self._gait_frequency = G1LocomotionConfig().gait.frequency
         self.default_lower = self._qpos0[self._addr.lower_qpos]
         self.default_upper = self._qpos0[self._addr.upper_qpos]
         self.upper_range = m.jnt_range[c.joint_ids(m, c.UPPER_BODY_JOINTS_G1_36)].astype(
@@ -273,7 +278,8 @@ class G1ManipulationTask(MjxEnv):
 
     def _system0_frame(self, data: mjx.Data, command: Float[Array, "8"],
                        last_action: Float[Array, "15"]) -> Float[Array, " frame"]:
-        """One System-0 actor frame, as `G1LocomotionEnv._observe` builds it (without noise)."""
+        """One System-0 actor frame, as `G1LocomotionEnv._observe` builds it (without noise).
+        The gait clock runs on physics time here (the env's runs on its own control steps)."""
         pelvis_rot = data.xmat[self._pelvis]
         yaw = _yaw_of(pelvis_rot)
         heading_error = rw.wrap_angle(command[COMMANDS.slice("target_yaw")] - yaw)
@@ -286,8 +292,18 @@ class G1ManipulationTask(MjxEnv):
             last_action,
             command.at[COMMANDS.slice("target_yaw")].set(heading_error),
             data.qpos[self._addr.upper_qpos] - self.default_upper,
+            data.qvel[self._upper_qvel],
+            gait.phase_features(gait.gait_phase(data.time, self._gait_frequency,
+                                                self._moving_command(command))),
         ])
         return jnp.nan_to_num(frame)
+
+    def _moving_command(self, command: Float[Array, "8"]) -> Float[Array, ""]:
+        """1.0 where a command asks to move (the gait clock runs), as the locomotion env says."""
+        velocity = command[COMMANDS.slice("base_velocity")]
+        threshold = G1LocomotionConfig().commands.moving_threshold
+        moving = (jnp.linalg.norm(velocity[:2]) > threshold) | (jnp.abs(velocity[2]) > threshold)
+        return moving.astype(jnp.float32)
 
     def _system0_obs(self, data: mjx.Data, history: Float[Array, " hf"]) -> dict[str, Array]:
         """What the lower-body controller sees: System-0's stacked actor frames ("state") and,
@@ -532,6 +548,15 @@ def make_system0_policy(task: G1ManipulationTask,
     if isinstance(shapes, Mapping) and actor_key in shapes:
         require(list(shapes[actor_key]) == [task.system0_obs_size],
                 f"actor observation {shapes[actor_key]} != [{task.system0_obs_size}]")
+    # Policies trained with per-joint scales or a commanded reference pose (issue 24) mean
+    # other targets than `default + scale * action`; the tasks do not build those yet.
+    require(assets.get("reference_pose", "default") == "default",
+            f"reference_pose {assets.get('reference_pose')!r}: the task applies actions around "
+            "the default pose only")
+    if "action_scales" in assets:
+        require(np.allclose(assets["action_scales"], cfg.system0_action_scale),
+                f"per-joint action_scales {assets['action_scales']} != task.system0_action_scale "
+                f"{cfg.system0_action_scale}")
     scale, clip = float(assets["action_scale"]), float(assets["action_clip"])
     default = jnp.asarray(default)
 
