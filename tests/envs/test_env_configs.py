@@ -19,10 +19,11 @@ def test_registry_has_default_and_debug():
         ENV_CONFIGS.get("debgu")
 
 
-def test_ranges_stay_within_amo_defaults():
+def test_ranges_stay_within_playground_and_amo_defaults():
     commands = CommandConfig()
-    assert -0.5 <= commands.vx[0] and commands.vx[1] <= 0.5
-    assert -0.4 <= commands.vy[0] and commands.vy[1] <= 0.4
+    # Velocities as Playground's G1 (DESIGN.md section 2), the rest within AMO's.
+    assert -1.0 <= commands.vx[0] and commands.vx[1] <= 1.0
+    assert -0.5 <= commands.vy[0] and commands.vy[1] <= 0.5
     assert 0.45 <= commands.base_height[0] and commands.base_height[1] <= 0.80
 
 
