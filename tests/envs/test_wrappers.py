@@ -15,7 +15,13 @@ from brax.envs.wrappers import training as brax_training
 from psi0_jax.configs.envs import get_env_config
 from psi0_jax.envs.g1.randomize import RANDOMIZED_FIELDS, make_randomization_fn
 from psi0_jax.envs.locomotion import G1LocomotionEnv
-from psi0_jax.envs.wrappers import WORLD_MODEL, WorldModelWrapper, wrap_for_training
+from psi0_jax.envs.wrappers import (
+    CURRICULUM_PROGRESS,
+    WORLD_MODEL,
+    WorldModelWrapper,
+    set_curriculum_progress,
+    wrap_for_training,
+)
 from psi0_jax.rl.toy_envs import WorldParameterPointMass, randomize_max_accel
 
 
@@ -167,3 +173,28 @@ def test_g1_worlds_carry_their_randomised_fields():
     assert models["actuator_gainprm"].shape == (2,) + env.mj_model.actuator_gainprm.shape
     after = jax.eval_shape(wrapped.step, state, jax.ShapeDtypeStruct((2, 15), jnp.float32))
     assert jax.tree.structure(after) == jax.tree.structure(state)
+
+
+class _CurriculumCounterEnv(_CounterEnv):
+    """_CounterEnv whose reset starts a curriculum clock at 1, as the G1 task's does."""
+
+    def reset(self, rng):
+        state = super().reset(rng)
+        return state.replace(info={**state.info, CURRICULUM_PROGRESS: jnp.ones(())})
+
+
+def test_curriculum_progress_survives_auto_reset():
+    env = wrap_for_training(_CurriculumCounterEnv(), episode_length=100)
+    state = jax.jit(env.reset)(jax.random.split(jax.random.PRNGKey(0), 2))
+    np.testing.assert_array_equal(np.asarray(state.info[CURRICULUM_PROGRESS]), [1.0, 1.0])
+    state = set_curriculum_progress(state, jnp.asarray(0.25))
+    step = jax.jit(env.step)
+    for _ in range(2):  # world 0 finishes and starts a new episode
+        state = step(state, jnp.array([[1.5], [0.5]]))
+    np.testing.assert_array_equal(np.asarray(state.done), [1.0, 0.0])
+    # The clock belongs to the run: the reset world keeps the trainer's value.
+    np.testing.assert_array_equal(np.asarray(state.info[CURRICULUM_PROGRESS]), [0.25, 0.25])
+    # An env without a clock is left alone.
+    plain = jax.jit(wrap_for_training(_CounterEnv(), 100).reset)(
+        jax.random.split(jax.random.PRNGKey(0), 2))
+    assert set_curriculum_progress(plain, jnp.asarray(0.5)) is plain

@@ -357,3 +357,33 @@ def test_array_observations_feed_both_networks():
     state, metrics = ppo.make_train(env, config)(jax.random.key(0))  # typed keys work too
     assert np.all(np.isfinite(metrics["loss/total"]))
     assert int(state.update_step) == config.num_updates
+
+
+def test_clip_per_network_clips_actor_and_critic_apart():
+    from psi0_jax.rl.networks import ActorCriticParams
+    from psi0_jax.rl.ppo import clip_per_network
+
+    # Actor gradient norm 5 clipped to 1; critic norm 0.5 under its clip of 2 is untouched.
+    grads = ActorCriticParams(actor={"w": jnp.array([3.0, 4.0])},
+                              critic={"w": jnp.array([0.3, 0.4])})
+    clip = clip_per_network(1.0, 2.0)
+    clipped, _ = clip.update(grads, clip.init(grads))
+    np.testing.assert_allclose(clipped.actor["w"], [0.6, 0.8], rtol=1e-6)
+    np.testing.assert_allclose(clipped.critic["w"], [0.3, 0.4], rtol=1e-6)
+    # 0 leaves that network unclipped.
+    unclipped, _ = clip_per_network(0.0, 0.1).update(grads, None)
+    np.testing.assert_allclose(unclipped.actor["w"], [3.0, 4.0])
+    np.testing.assert_allclose(unclipped.critic["w"], [0.06, 0.08], rtol=1e-5)
+
+
+def test_run_logs_std_saturation_and_per_network_grad_norms():
+    config = dataclasses.replace(PPO_CONFIGS.get("debug"), actor_max_grad_norm=1.0,
+                                 critic_max_grad_norm=5.0, min_std=0.1)
+    _, metrics = ppo.make_train(PointMassReach(), config)(jax.random.PRNGKey(0))
+    for name in ("policy/saturated_fraction", "policy/mean_abs_action", "policy/std_mean",
+                 "policy/std_min", "policy/std/00", "policy/std/01",
+                 "optim/actor_grad_norm", "optim/critic_grad_norm"):
+        assert name in metrics and np.all(np.isfinite(np.asarray(metrics[name]))), name
+    assert np.all(np.asarray(metrics["policy/std_min"]) >= 0.1)
+    assert np.all((0 <= np.asarray(metrics["policy/saturated_fraction"]))
+                  & (np.asarray(metrics["policy/saturated_fraction"]) <= 1))
