@@ -48,24 +48,12 @@ def from_dict(cls: type, data: dict[str, Any]) -> Any:
     kwargs = {}
     for name, value in data.items():
         hint = hints[name]
-        nested = _dataclass_in_hint(hint)
-        if nested is not None and isinstance(value, dict):
-            value = from_dict(nested, value)
+        if dataclasses.is_dataclass(hint) and isinstance(value, dict):
+            value = from_dict(hint, value)
         elif _is_tuple_hint(hint) and isinstance(value, list):
             value = tuple(value)
         kwargs[name] = value
     return cls(**kwargs)
-
-
-def _dataclass_in_hint(hint: Any) -> type | None:
-    """The dataclass a field holds: its hint itself, or the one of an optional (`X | None`)."""
-    if dataclasses.is_dataclass(hint):
-        return hint
-    if typing.get_origin(hint) in (typing.Union, types.UnionType):
-        classes = [arg for arg in typing.get_args(hint) if dataclasses.is_dataclass(arg)]
-        if len(classes) == 1:
-            return classes[0]
-    return None
 
 
 def _is_tuple_hint(hint: Any) -> bool:

@@ -293,9 +293,10 @@ class G1LocomotionConfig:
     gait: GaitConfig = GaitConfig()
     curriculum: CurriculumConfig = CurriculumConfig()
     obs_history: int = 3  # actor frames stacked, oldest first
-    action_scale: float = 0.25  # rad of target offset per unit action, if joint_action_scales is None
-    # Per joint kind; None: `action_scale` for every joint (the tasks' plug-in still expects that).
-    joint_action_scales: JointActionScales | None = JointActionScales()
+    action_scale: float = 0.25  # rad of target offset per unit action, if not per_joint_action_scales
+    # False: `action_scale` for every joint (what the tasks' System-0 plug-in still expects).
+    per_joint_action_scales: bool = True  # use joint_action_scales
+    joint_action_scales: JointActionScales = JointActionScales()  # rad per unit action, per joint
     # "commanded": actions offset a pose squatted to the commanded height with the waist at the
     # commanded torso angles (`envs.gait.ReferencePose`); "default": offsets of the standing pose.
     reference_pose: str = "commanded"
@@ -313,8 +314,7 @@ class G1LocomotionConfig:
         self.upper_body.validate(f"{prefix}.upper_body")
         self.gait.validate(f"{prefix}.gait")
         self.curriculum.validate(f"{prefix}.curriculum")
-        if self.joint_action_scales is not None:
-            self.joint_action_scales.validate(f"{prefix}.joint_action_scales")
+        self.joint_action_scales.validate(f"{prefix}.joint_action_scales")
         check_choice(self.reference_pose, REFERENCE_POSES, f"{prefix}.reference_pose")
         check(self.obs_history >= 1, f"{prefix}.obs_history", "must be >= 1")
         check(self.action_scale > 0, f"{prefix}.action_scale", "must be positive")

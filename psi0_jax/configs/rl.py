@@ -175,7 +175,7 @@ def _point_mass() -> RLConfig:
 @RL_CONFIGS.register("g1_locomotion")
 def _g1_locomotion() -> RLConfig:
     """Full scale on one GPU: 8,192 worlds x 20-step unrolls (~164k transitions per update),
-    ~1,200 updates (~200M env steps), the batch shape public MJX G1 joystick runs use.
+    500 updates (~82M env steps), the batch shape public MJX G1 joystick runs use.
 
     The step size adapts to the policy's KL: with a constant 3e-4, two H100 runs stalled at
     ~430-step episodes after ~40M steps while the KL per minibatch grew to 0.05 and 47% of
@@ -186,7 +186,10 @@ def _g1_locomotion() -> RLConfig:
         env_name="g1_locomotion",
         g1=env,
         ppo=PPOConfig(num_envs=8192, unroll_length=20, episode_length=env.episode_length,
-                      num_updates=1220, update_epochs=4, num_minibatches=32,
+                      # Two 9-minute H100 runs reach ~40M env steps each (~250 updates): the
+                      # run's length is what they can do, so the curriculum (which ramps over
+                      # progress = update / num_updates) reaches full strength within them.
+                      num_updates=500, update_epochs=4, num_minibatches=32,
                       learning_rate=3e-4, lr_schedule="adaptive_kl", desired_kl=0.01,
                       # Clipped per network: one shared clip of 1 against a gradient norm of
                       # ~7 (mostly the critic's) left the actor a sliver of its step.

@@ -155,7 +155,7 @@ class G1LocomotionEnv(MjxEnv):
         self._obs_noise = noise * r.obs_noise_level
         self._reference = gait.ReferencePose(m, qpos0)
         self._upper_qvel = c.joint_indices(m, c.UPPER_BODY_JOINTS_G1_36, "qvel")
-        if config.joint_action_scales is None:
+        if not config.per_joint_action_scales:
             scales = np.full(self.action_size, config.action_scale)
         else:
             scales = np.asarray(config.joint_action_scales.per_joint(c.LOWER_BODY_JOINTS))

@@ -106,7 +106,8 @@ def test_the_issue_claim_default_pose_floor(env, kin):
     """With the old parameterisation (standing pose + 0.25 * action) the pelvis cannot get
     below ~0.75 m with flat feet, so most of the 0.60-0.78 m commands were out of reach."""
     old = G1LocomotionEnv(dataclasses.replace(env.config, reference_pose="default",
-                                              joint_action_scales=None, action_scale=0.25),
+                                              per_joint_action_scales=False,
+                                              action_scale=0.25),
                           mj_model=env.mj_model)
     old_kin = Kinematics(old)
     command = _command(base_height=0.60)
