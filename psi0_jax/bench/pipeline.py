@@ -95,7 +95,11 @@ def make_system0(task: G1ManipulationTask, rl_config_name: str = "g1_locomotion"
     observation history set to the task's; the networks come back out of them as
     `restore_policy` rebuilds them, and `make_system0_policy` checks them against the task."""
     config = get_rl_config(rl_config_name)
-    g1 = dataclasses.replace(config.g1, obs_history=task.config.system0_obs_history)
+    # The tasks apply System-0's actions around the default pose with one scale (issue 24 part
+    # 5 will have them read per-joint scales and the commanded reference from the assets).
+    g1 = dataclasses.replace(config.g1, obs_history=task.config.system0_obs_history,
+                             per_joint_action_scales=False, reference_pose="default",
+                             action_scale=task.config.system0_action_scale)
     config = dataclasses.replace(config, g1=g1)
     config.validate()
     assets = make_assets(config, G1LocomotionEnv(config.g1))

@@ -209,3 +209,68 @@ def test_upper_body_reference_moves_within_joint_ranges(env):
     still = jax.tree.map(jnp.zeros_like, params)
     np.testing.assert_allclose(np.asarray(env._upper_body_target(still, 3.0)),
                                np.clip(env._default_upper, low, high), atol=1e-6)
+
+
+def test_gait_clock_and_arm_velocities_in_the_frame(env, rollout):
+    from psi0_jax.envs import gait
+
+    last = rollout[-1]
+    frame = np.asarray(last.obs["privileged_state"])[:, :ACTOR_FRAME.dim]  # the clean frame
+    for world in range(NUM_WORLDS):
+        info = {"step": last.info["step"][world], "command": last.info["command"][world]}
+        want = gait.phase_features(env.gait_phase(info))
+        np.testing.assert_allclose(frame[world, ACTOR_FRAME.slice("gait_phase")], want,
+                                   atol=1e-5)
+    qvel = np.asarray(last.pipeline_state.qvel)[:, env._upper_qvel]
+    np.testing.assert_allclose(frame[:, ACTOR_FRAME.slice("upper_body_vel")], qvel, atol=1e-5)
+    # A standing command freezes the clock at stance, whatever the time.
+    standing = jnp.zeros(8).at[COMMANDS.slice("base_height")].set(0.7)
+    for step in (0, 7, 31):
+        np.testing.assert_allclose(
+            env.gait_phase({"step": jnp.array(step), "command": standing}), [np.pi, np.pi])
+    moving = standing.at[COMMANDS.slice("base_velocity")].set(jnp.array([0.5, 0.0, 0.0]))
+    assert not np.allclose(env.gait_phase({"step": jnp.array(7), "command": moving}), np.pi)
+
+
+def test_rewards_are_per_second_but_a_fall_is_a_one_off(env):
+    rewards = env.config.rewards
+    assert rewards.scale_by_dt
+    assert env.reward_scale("tracking_lin_vel") == pytest.approx(
+        rewards.tracking_lin_vel * env.dt)
+    assert env.reward_scale("termination") == rewards.termination
+    # A fall costs more than a second of the best tracking pays.
+    best = sum(env.reward_scale(name) for name in ("tracking_lin_vel", "tracking_yaw_rate",
+                                                   "base_height", "torso_orientation",
+                                                   "feet_phase"))
+    assert -env.reward_scale("termination") > best / env.dt
+
+
+def test_disturbances_ramp_with_the_curriculum(env):
+    cur = env.config.curriculum
+    assert float(env.disturbance_scale(jnp.array(0.0))) == pytest.approx(cur.disturbance_start)
+    assert float(env.disturbance_scale(jnp.array(cur.ramp_fraction))) == pytest.approx(1.0)
+    assert float(env.disturbance_scale(jnp.array(1.0))) == pytest.approx(1.0)
+    # The arms' swing scales with it; a reset outside training is at full strength.
+    params = env._sample_upper_body(jax.random.PRNGKey(5))
+    time = jnp.array(1.3)
+    full = np.asarray(env._upper_body_target(params, time)) - env._default_upper
+    weak = np.asarray(env._upper_body_target(params, time, 0.5)) - env._default_upper
+    inside = np.abs(full) > 1e-3
+    np.testing.assert_allclose(weak[inside], 0.5 * full[inside], rtol=1e-3, atol=1e-3)
+
+
+def test_resets_start_moving_and_off_the_default_pose(rollout):
+    first = rollout[0]
+    qvel = np.asarray(first.pipeline_state.qvel)
+    assert np.all(np.abs(qvel[:, :2]) > 0) and np.all(np.abs(qvel[:, 3:6]) > 0)
+    np.testing.assert_array_equal(np.asarray(first.info["curriculum_progress"]), [1.0, 1.0])
+
+
+def test_reference_pose_squats_to_the_commanded_height(env):
+    command = jnp.zeros(8)
+    high = np.asarray(env.reference_pose(command.at[COMMANDS.slice("base_height")].set(0.78)))
+    low = np.asarray(env.reference_pose(command.at[COMMANDS.slice("base_height")].set(0.60)))
+    knees = [c.LOWER_BODY_JOINTS.index(j) for j in c.KNEE_JOINTS]
+    np.testing.assert_allclose(high, env._default_lower, atol=0.02)  # standing ~0.778 m
+    assert np.all(low[knees] > env._default_lower[knees] + 1.0)  # the 0.60 m squat
+    assert np.all(env.action_scales > 0) and env.action_scales.shape == (15,)
