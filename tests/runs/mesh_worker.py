@@ -13,9 +13,9 @@ import jax  # noqa: E402
 from psi0_jax.bench.system1 import synthetic_batch  # noqa: E402
 from psi0_jax.configs.registry import get_train_config  # noqa: E402
 from psi0_jax.configs.system1 import MeshConfig  # noqa: E402
-from psi0_jax.system1.action_expert import ActionExpert  # noqa: E402
 from psi0_jax.runs import sharding  # noqa: E402
 from psi0_jax.runs.optimizer import make_optimizer  # noqa: E402
+from psi0_jax.system1.action_expert import ActionExpert  # noqa: E402
 from psi0_jax.system1.state import create_train_state  # noqa: E402
 from psi0_jax.system1.step import jit_train_step, make_train_step  # noqa: E402
 

@@ -10,10 +10,9 @@ import jax
 import numpy as np
 import pytest
 
-from psi0_jax.runs import distributed
-from psi0_jax.system1.inference import load_action_expert
-from psi0_jax.runs import checkpoints
+from psi0_jax.runs import checkpoints, distributed
 from psi0_jax.runs.metrics import read_metrics
+from psi0_jax.system1.inference import load_action_expert
 
 TIMEOUT_S = 300
 COMPARED = ("loss", "grad_norm", "param_norm", "learning_rate")

@@ -179,6 +179,7 @@ class G1Addresses:
     lower_qvel: np.ndarray  # [15]
     lower_act: np.ndarray  # [15] actuators driving them
     upper_qpos: np.ndarray  # [28] hands then arms, in g1_36 order
+    upper_qvel: np.ndarray  # [28]
     upper_act: np.ndarray  # [28]
 
 
@@ -190,5 +191,6 @@ def g1_addresses(mj_model: mujoco.MjModel) -> G1Addresses:
         lower_qvel=joint_indices(mj_model, LOWER_BODY_JOINTS, "qvel"),
         lower_act=joint_indices(mj_model, LOWER_BODY_JOINTS, "actuator"),
         upper_qpos=joint_indices(mj_model, UPPER_BODY_JOINTS_G1_36, "qpos"),
+        upper_qvel=joint_indices(mj_model, UPPER_BODY_JOINTS_G1_36, "qvel"),
         upper_act=joint_indices(mj_model, UPPER_BODY_JOINTS_G1_36, "actuator"),
     )

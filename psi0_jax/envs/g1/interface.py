@@ -17,6 +17,7 @@ from jaxtyping import Array, Float
 from mujoco import mjx
 
 from psi0_jax.data.layouts import G1_36, ActionLayout
+from psi0_jax.envs import gait
 from psi0_jax.envs.g1 import constants as c
 
 # The 8 commands, in g1_36's order (its fields after the 28 upper-body joints): torso roll,
@@ -41,6 +42,9 @@ ACTOR_FRAME = ActionLayout(
         ("last_action", len(c.LOWER_BODY_JOINTS)),
         ("commands", COMMANDS.dim),  # target yaw replaced by the heading error
         ("upper_body_pos", len(c.UPPER_BODY_JOINTS_G1_36)),  # g1_36 order, relative to default
+        # The arms' motion is the disturbance to balance: their velocities say where it goes.
+        ("upper_body_vel", len(c.UPPER_BODY_JOINTS_G1_36)),  # g1_36 order, rad/s
+        ("gait_phase", 4),  # (cos, sin) of the gait clock per foot (`envs.gait`)
     ),
 )
 
@@ -79,9 +83,10 @@ def command_observation(command: Float[Array, "8"], pelvis_yaw: Float[Array, ""]
 
 def actor_frame(data: mjx.Data, addr: c.G1Addresses, pelvis_body: int,
                 default_lower: Float[Array, "15"], default_upper: Float[Array, "28"],
-                command: Float[Array, "8"], last_action: Float[Array, "15"]
-                ) -> Float[Array, " frame"]:
-    """One clean (noise-free) actor frame in `ACTOR_FRAME` order, free of NaN."""
+                command: Float[Array, "8"], last_action: Float[Array, "15"],
+                gait_phase: Float[Array, "2"]) -> Float[Array, " frame"]:
+    """One clean (noise-free) actor frame in `ACTOR_FRAME` order, free of NaN; `gait_phase` is
+    each foot's clock phase (`gait.gait_phase`), which the caller keeps on its own clock."""
     pelvis_rot = data.xmat[pelvis_body]
     qvel = data.qvel
     blocks = {
@@ -92,5 +97,7 @@ def actor_frame(data: mjx.Data, addr: c.G1Addresses, pelvis_body: int,
         "last_action": last_action,
         "commands": command_observation(command, yaw_of(pelvis_rot)),
         "upper_body_pos": data.qpos[addr.upper_qpos] - default_upper,
+        "upper_body_vel": qvel[addr.upper_qvel],
+        "gait_phase": gait.phase_features(gait_phase),
     }
     return jnp.nan_to_num(jnp.concatenate([blocks[name] for name in ACTOR_FRAME.field_names]))
