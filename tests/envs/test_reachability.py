@@ -16,11 +16,12 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
-from psi0_jax.system0.locomotion import COMMANDS, G1LocomotionEnv, _roll_pitch_yaw, _rotation_z
 from scipy.optimize import least_squares
 
 from psi0_jax.configs.envs import get_env_config
 from psi0_jax.envs.g1 import constants as c
+from psi0_jax.envs.g1.interface import COMMANDS, roll_pitch_yaw, rotation_z
+from psi0_jax.system0.locomotion import G1LocomotionEnv
 
 IN_RANGE = 0.95  # |action| bound of every solve: clear of tanh's flat region
 
@@ -62,9 +63,9 @@ class Kinematics:
 
     def torso_rpy(self) -> np.ndarray:
         rot = self.data.xmat[self.pelvis].reshape(3, 3)
-        heading = _rotation_z(jnp.arctan2(rot[1, 0], rot[0, 0]))
+        heading = rotation_z(jnp.arctan2(rot[1, 0], rot[0, 0]))
         torso = self.data.xmat[self.torso].reshape(3, 3)
-        return np.asarray(_roll_pitch_yaw(heading.T @ jnp.asarray(torso)))
+        return np.asarray(roll_pitch_yaw(heading.T @ jnp.asarray(torso)))
 
     def feet_in_pelvis(self) -> np.ndarray:
         """Foot sites relative to the pelvis, [2 feet, xyz] (the pelvis stays level here)."""
@@ -72,7 +73,7 @@ class Kinematics:
 
     def foot_tilt(self) -> np.ndarray:
         """Per foot, the sole's roll and pitch (0 when flat)."""
-        return np.stack([np.asarray(_roll_pitch_yaw(jnp.asarray(
+        return np.stack([np.asarray(roll_pitch_yaw(jnp.asarray(
             self.data.xmat[b].reshape(3, 3))))[:2] for b in self.foot_bodies])
 
 
