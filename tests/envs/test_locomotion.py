@@ -253,10 +253,11 @@ def test_disturbances_ramp_with_the_curriculum(env):
     # The arms' swing scales with it; a reset outside training is at full strength.
     params = env._sample_upper_body(jax.random.PRNGKey(5))
     time = jnp.array(1.3)
-    full = np.asarray(env._upper_body_target(params, time)) - env._default_upper
-    weak = np.asarray(env._upper_body_target(params, time, 0.5)) - env._default_upper
-    inside = np.abs(full) > 1e-3
-    np.testing.assert_allclose(weak[inside], 0.5 * full[inside], rtol=1e-3, atol=1e-3)
+    wave = np.sum(np.asarray(params["amplitude"]) * np.sin(
+        2 * np.pi * np.asarray(params["frequency"]) * 1.3 + np.asarray(params["phase"])), axis=-1)
+    low, high = env._upper_range[:, 0], env._upper_range[:, 1]
+    np.testing.assert_allclose(np.asarray(env._upper_body_target(params, time, 0.5)),
+                               np.clip(env._default_upper + 0.5 * wave, low, high), atol=1e-5)
 
 
 def test_resets_start_moving_and_off_the_default_pose(rollout):
