@@ -295,13 +295,21 @@ class G1LocomotionEnv(MjxEnv):
         qpos = jnp.asarray(self._qpos0, dtype=jnp.float32)
         quat = jnp.array([jnp.cos(yaw / 2), 0.0, 0.0, jnp.sin(yaw / 2)])
         qpos = qpos.at[self._addr.root_qpos + 3:self._addr.root_qpos + 7].set(quat)
-        lower = self._default_lower + jax.random.uniform(
+        command, heading = self._sample_command(k_cmd, yaw)
+        # Start in the command's reference pose: starting from the standing pose, a low height
+        # command would snap the knees ~1.2 rad on the first step and topple the robot.
+        lower = self.reference_pose(command) + jax.random.uniform(
             k_joint, (self.action_size,), minval=-r.init_joint_noise, maxval=r.init_joint_noise)
         lower = jnp.clip(lower, self._lower_range[:, 0], self._lower_range[:, 1])
         upper_params = self._sample_upper_body(k_upper)
         upper = self._upper_body_target(upper_params, jnp.zeros(()),
                                         self.disturbance_scale(jnp.asarray(progress)))
         qpos = qpos.at[self._addr.lower_qpos].set(lower).at[self._addr.upper_qpos].set(upper)
+        if self.config.reference_pose == "commanded":  # lower the squatted pelvis onto its feet
+            ref = self._reference
+            height = jnp.clip(command[COMMANDS.slice("base_height")][0],
+                              float(ref.squat_heights.min()), ref.standing_height)
+            qpos = qpos.at[self._addr.root_qpos + 2].add(height - ref.standing_height)
         # The pelvis starts moving (world frame): linear xy, then angular about all three axes.
         k_lin, k_ang = jax.random.split(k_vel)
         linear = jax.random.uniform(k_lin, (2,), minval=-1.0, maxval=1.0) * r.init_base_velocity
@@ -314,7 +322,6 @@ class G1LocomotionEnv(MjxEnv):
         data = data.replace(qpos=qpos, qvel=qvel,
                             ctrl=self._ctrl(jnp.asarray(self._default_lower, jnp.float32), upper))
         data = mjx.kinematics(self.sys, data)
-        command, heading = self._sample_command(k_cmd, yaw)
         info = {
             "command": command,
             "heading_mode": heading,
