@@ -47,9 +47,11 @@ from psi0_jax.data.normalize import normalize, unnormalize
 from psi0_jax.envs.base import State
 from psi0_jax.envs.tasks.common import LocoManipulationTask, LowerBodyPolicy
 from psi0_jax.pipeline.executors import ChunkExecutor
+from psi0_jax.pipeline.latency import LatencyConfig, draw_delay_steps, max_delay_steps, num_chunks
 from psi0_jax.system1.inference import LoadedExpert
 
 REQUIRED_LAYOUT = G1_36.name  # the task's action vector; System-1 must speak it
+LATENCY_KEY_SALT = 0x1A7E  # folded into an episode's key for its simulated inference delays
 
 
 class PipelineError(ValueError):
@@ -102,9 +104,19 @@ class Pipeline:
 
     def __init__(self, task: LocoManipulationTask, system1: LoadedExpert, executor: ChunkExecutor,
                  lower_bodies: Sequence[LowerBodyPolicy | None] = (None,),
-                 num_sample_steps: int | None = None):
+                 num_sample_steps: int | None = None, latency: LatencyConfig | None = None):
         check_system1_fits(system1, task)
-        executor.validate(system1.chunk_len)
+        self.latency = latency
+        if latency is not None:
+            latency.validate()
+            replan_every = getattr(executor, "replan_every", None)
+            if replan_every is None:
+                raise PipelineError(f"{type(executor).__name__} has no replan_every; the "
+                                    "latency simulator clips delays to replan_every - 1")
+            executor.validate(system1.chunk_len,
+                              max_delay_steps(latency, float(task.dt), replan_every))
+        else:
+            executor.validate(system1.chunk_len)
         lower_bodies = tuple(lower_bodies)
         if not lower_bodies:
             raise PipelineError("lower_bodies is empty: give at least one controller (None for "
@@ -148,11 +160,13 @@ class Pipeline:
 
     def _sample_chunks(self, params: Any, observation: dict[str, Array],
                        keys: Key[Array, " b"], prefix: Float[Array, "b h a"] | None = None,
-                       prefix_weights: Float[Array, " h"] | None = None
-                       ) -> Float[Array, "b h a"]:
+                       prefix_weights: Float[Array, " h"] | Float[Array, "b h"] | None = None,
+                       max_guidance_weight: float | None = None) -> Float[Array, "b h a"]:
         """One chunk per episode, each from its own key (batch 1 inside, vmapped); with
-        `prefix` (one per episode) and `prefix_weights` (per row, shared), inpainted towards
-        the episode's prefix (real-time chunking; `ActionExpert.sample`)."""
+        `prefix` (one per episode) and `prefix_weights` (per row, shared [h] or per episode
+        [b, h], as the latency simulator's delays make them), inpainted towards
+        the episode's prefix, or with `max_guidance_weight` guided towards it by RTC's exact
+        vector-Jacobian product (real-time chunking; `ActionExpert.sample`)."""
         expert, horizon, steps = self.system1.expert, self.system1.chunk_len, self.num_sample_steps
 
         if prefix is None:
@@ -162,12 +176,16 @@ class Pipeline:
 
             return jax.vmap(one)(observation, keys)
 
-        def one_inpainted(single_obs, key, single_prefix):
+        def one_inpainted(single_obs, key, single_prefix, weights):
             batched = jax.tree.map(lambda x: x[None], single_obs)
             return expert.sample(params, batched, key, horizon, steps, prefix=single_prefix[None],
-                                 prefix_weights=prefix_weights)[0]
+                                 prefix_weights=weights,
+                                 max_guidance_weight=max_guidance_weight)[0]
 
-        return jax.vmap(one_inpainted)(observation, keys, prefix)
+        prefix_weights = jnp.asarray(prefix_weights)
+        if prefix_weights.ndim == 1:
+            prefix_weights = jnp.broadcast_to(prefix_weights, prefix.shape[:2])
+        return jax.vmap(one_inpainted)(observation, keys, prefix, prefix_weights)
 
     def to_physical(self, action_normalised: Float[Array, "b a"]) -> Float[Array, "b 36"]:
         return unnormalize(action_normalised[:, :G1_36.dim], self.system1.action_stats,
@@ -186,21 +204,31 @@ class Pipeline:
             lower_body = jnp.repeat(jnp.arange(blocks, dtype=jnp.int32), num_episodes)
             start = start.replace(info={**start.info, "lower_body": lower_body})
         instruction_id = start.info["instruction_id"]
+        delays = None
+        if self.latency is not None:
+            # A key of its own per episode (folded, so resets and sampling noise are those of a
+            # rollout without the simulator), shared by the blocks like the episodes.
+            latency_keys = jax.vmap(lambda k: jax.random.fold_in(k, LATENCY_KEY_SALT))(
+                episode_keys[:num_episodes])
+            delays = jnp.tile(draw_delay_steps(
+                latency_keys, self.latency, num_chunks(num_steps, self.executor.replan_every),
+                self.control_dt, self.executor.replan_every), (blocks, 1))
         exec_state = self.executor.init(num_worlds, self.system1.chunk_len,
-                                        self.system1.expert.model_config.action_dim)
+                                        self.system1.expert.model_config.action_dim, delays)
         step_task = jax.vmap(task.step)
 
         def control_step(carry, t):
             state, exec_state = carry
 
-            def sample_fn(prefix=None, prefix_weights=None):
+            def sample_fn(prefix=None, prefix_weights=None, max_guidance_weight=None):
                 # Built here, under the executor's replan `cond`: steps that do not replan
                 # never normalise, project or gather the observation.
                 observation = self.observation(state.obs, instruction_id, context_tokens,
                                                context_mask)
                 # fold_in per step: a replan at step t draws the same noise in every mode.
                 keys = jax.vmap(lambda k: jax.random.fold_in(k, t))(policy_keys)
-                return self._sample_chunks(params, observation, keys, prefix, prefix_weights)
+                return self._sample_chunks(params, observation, keys, prefix, prefix_weights,
+                                           max_guidance_weight)
 
             action_normalised, exec_state = self.executor.step(exec_state, t, sample_fn)
             action = self.to_physical(action_normalised)
@@ -231,6 +259,9 @@ class Pipeline:
             "hand": start.info["hand"],
             "target_robot": start.obs["target"],
             "target_world": start.info["target_world"],
+            # [E, K] control steps each chunk's answer took (the latency simulator's draws, or
+            # the executor's constant delay as one column).
+            "delay_steps": exec_state.delays,
         }
 
     def rollout(self, key: Key[Array, ""], num_episodes: int, num_steps: int
@@ -248,7 +279,9 @@ class Pipeline:
           fingertip to target, push: box to spot in the table plane);
         - instruction_id, hand [E] (int32); target_robot, target_world [E, 3] (the goal: the
           reach target or the push spot);
-        - episode0_qpos [T + 1, nq]: episode 0's joint positions from its reset on (for video).
+        - episode0_qpos [T + 1, nq]: episode 0's joint positions from its reset on (for video);
+        - delay_steps [E, K] (int32): the inference delay of each chunk in control steps (with
+          a `latency` simulator, K = ceil(T / replan_every); else one column, the executor's).
         """
         if self.num_lower_bodies != 1:
             raise PipelineError(f"this pipeline runs {self.num_lower_bodies} lower bodies; "

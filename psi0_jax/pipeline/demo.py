@@ -44,6 +44,7 @@ from psi0_jax.configs.system1 import TrainConfig
 from psi0_jax.configs.tasks import get_task_config
 from psi0_jax.data.layouts import EGODEX48, FINGERTIPS, HANDS
 from psi0_jax.pipeline.evaluate import evaluate_lower_bodies
+from psi0_jax.pipeline.executors import EXECUTORS
 from psi0_jax.pipeline.record_demos import record_dataset
 from psi0_jax.runs.cli import run_main, use_compilation_cache
 from psi0_jax.system0.train import train as train_rl
@@ -346,7 +347,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--train-steps", type=int, default=defaults.train_steps,
                         help="steps of each System-1 stage (0 = each config's own)")
     parser.add_argument("--eval-episodes", type=int, default=defaults.eval_episodes)
-    parser.add_argument("--executor", default=defaults.executor, choices=("sync", "async", "rtc"))
+    parser.add_argument("--executor", default=defaults.executor, choices=tuple(EXECUTORS))
     parser.add_argument("--replan-every", type=int, default=defaults.replan_every)
     parser.add_argument("--delay", type=int, default=defaults.delay)
     parser.add_argument("--compare-sync", action="store_true",

@@ -314,9 +314,9 @@ def evaluate_pipeline(system1_path: str, system0_path: str | None, task_config_n
     """Rebuild System-1 (and System-0, or the scripted stance when `system0_path` is None) from
     their checkpoints, run the task's episodes in parallel and write the outputs (module doc).
     `out_dir` defaults to <system1_path>/eval_pipeline/<task>; `replan_every` to half a chunk;
-    `executor` picks the chunk execution mode (`pipeline.executors`: "sync", "async", "rtc"),
-    whose modelled inference latency `delay` (control steps) defaults to 0 for "sync" and to
-    half the replan period for the others."""
+    `executor` picks the chunk execution mode (`pipeline.executors.EXECUTORS`), whose
+    modelled inference latency `delay` (control steps) defaults to 0 for "sync" and to half
+    the replan period for the others."""
     if out_dir is None:
         out_dir = default_out_dir(system1_path, task_config_name)
     return evaluate_lower_bodies(system1_path, [system0_path], [out_dir], task_config_name,
@@ -377,7 +377,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--executor", default="sync", choices=tuple(EXECUTORS),
                         help="chunk execution: sync (wait for each chunk), async (inference "
                              "takes --delay steps, the old chunk plays on), rtc (async with "
-                             "real-time chunking inpainting)")
+                             "real-time chunking, Jacobian-free inpainting), rtc_guided (RTC "
+                             "with the paper's exact VJP guidance)")
     parser.add_argument("--delay", type=int, default=None,
                         help="inference latency in control steps for async/rtc (default: "
                              "replan_every // 2); must be < replan_every")

@@ -140,13 +140,17 @@ class ActionExpert:
         num_steps: int | Array | None = None,
         prefix: Float[Array, "b h a"] | None = None,
         prefix_weights: Float[Array, " h"] | Float[Array, "b h"] | None = None,
+        max_guidance_weight: float | None = None,
     ) -> Float[Array, "b h a"]:
         """An action chunk in normalised units; padded dims carry no meaning.
 
         With `prefix` (a chunk in the same units and width) and `prefix_weights` (per row, 1:
         reproduce the prefix row, 0: free), the chunk is inpainted towards the prefix
         (`flow.sample_actions_inpainted`, real-time chunking); the noise drawn from `key` is
-        the same as without, and all-zero weights give the plain sample.
+        the same as without, and all-zero weights give the plain sample. With
+        `max_guidance_weight` the pull is RTC's exact guidance instead, a vector-Jacobian
+        product through the network per step capped at that weight
+        (`flow.sample_actions_guided`).
         """
         batch = observation["proprio"].shape[0]
         steps = self.flow_config.num_sample_steps if num_steps is None else num_steps
@@ -159,6 +163,7 @@ class ActionExpert:
             self.flow_config.max_sample_steps,
             prefix=prefix,
             prefix_weights=prefix_weights,
+            max_guidance_weight=max_guidance_weight,
         )
 
 

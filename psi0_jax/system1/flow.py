@@ -1,5 +1,6 @@
 """Flow matching for action chunks: time samplers, the training loss and the Euler sampler
-(plain, and inpainted towards known rows for real-time chunking).
+(plain, and for real-time chunking either inpainted towards known rows without the Jacobian or
+guided towards them by RTC's exact vector-Jacobian product).
 
 Convention (DESIGN.md section 2), shared by every module that touches flow time:
 
@@ -257,6 +258,87 @@ def sample_actions_inpainted(
     return jnp.where(weights >= 1.0, target, x)
 
 
+# The RTC paper's cap on the guidance weight (Black et al. 2025, beta = 5).
+DEFAULT_MAX_GUIDANCE_WEIGHT = 5.0
+
+
+def rtc_guidance_weight(flow_time: Float[Array, "..."], max_guidance_weight: float
+                        ) -> Float[Array, "..."]:
+    """RTC's guidance weight min(beta, (1 - tau) / (tau * r^2)), r^2 = (1 - tau)^2 /
+    (tau^2 + (1 - tau)^2), written for our time (tau = 0 noise; the paper's kinetix code uses
+    the same direction).
+
+    r^2 is the variance of the Gaussian the paper puts around the clean estimate at time tau;
+    the product simplifies to (tau^2 + (1 - tau)^2) / (tau (1 - tau)), which is infinite at
+    both ends (so the cap binds there) and smallest, 2, at tau = 1/2. Evaluated as the
+    simplified quotient with the zero denominators replaced, so the ends give beta and no NaN
+    reaches a gradient or a `where`.
+    """
+    tau = jnp.asarray(flow_time, FLOW_TIME_DTYPE)
+    denominator = tau * (1.0 - tau)
+    safe = jnp.where(denominator > 0.0, denominator, 1.0)
+    ratio = (jnp.square(tau) + jnp.square(1.0 - tau)) / safe
+    return jnp.where(denominator > 0.0, jnp.minimum(ratio, max_guidance_weight),
+                     jnp.asarray(max_guidance_weight, FLOW_TIME_DTYPE))
+
+
+def sample_actions_guided(
+    velocity_fn: VelocityFn,
+    noise: Float[Array, "b h a"],
+    prefix: Float[Array, "b h a"],
+    prefix_weights: Float[Array, " h"] | Float[Array, "b h"],
+    num_steps: int | Int[Array, ""],
+    max_steps: int,
+    max_guidance_weight: float = DEFAULT_MAX_GUIDANCE_WEIGHT,
+) -> Float[Array, "b h a"]:
+    """`sample_actions` with RTC's exact guidance towards `prefix` (Black et al. 2025, the
+    pseudo-inverse guidance of their kinetix code): at every Euler step
+
+        a_hat(x) = x + (1 - tau) v(x, tau)                      the model's clean estimate
+        g = (W (y - a_hat))^T d a_hat / dx                      one vector-Jacobian product
+        v' = v + min(beta, (1 - tau) / (tau r^2)) g            (`rtc_guidance_weight`)
+
+    with W the per-row weights (1 on executed rows, decaying over the overlap, 0 beyond). The
+    Jacobian is what `sample_actions_inpainted` replaces by the identity; here it is the
+    network's own, so a prefix row also pulls on the free rows that attend to it, at the
+    price of a backward pass per step. Unlike the inpainting sampler nothing is pinned: the
+    executed rows end near the prefix, not on it (the robot executes the prefix anyway).
+
+    All-zero weights make g exactly zero and reproduce `sample_actions` for the same noise.
+    Compiled as `sample_actions`: one `fori_loop` for any step count up to `max_steps`.
+    """
+    _check_step_count(num_steps, max_steps)
+    if prefix.shape != noise.shape:
+        raise ValueError(f"prefix has shape {prefix.shape}, expected the chunk shape "
+                         f"{noise.shape}")
+    if not max_guidance_weight >= 0.0:
+        raise ValueError(f"max_guidance_weight must be >= 0, got {max_guidance_weight!r}")
+    steps = jnp.clip(jnp.asarray(num_steps, dtype=jnp.int32), 1, max_steps)
+    steps_f = steps.astype(FLOW_TIME_DTYPE)
+    step_size = 1.0 / steps_f
+    batch = noise.shape[0]
+    target = prefix.astype(noise.dtype)
+    weights = _row_weights(jnp.asarray(prefix_weights), noise)
+
+    def euler_step(i: Int[Array, ""], x: Float[Array, "b h a"]) -> Float[Array, "b h a"]:
+        tau_scalar = i.astype(FLOW_TIME_DTYPE) / steps_f
+        tau = jnp.full((batch,), tau_scalar)
+
+        def clean_estimate(x_in):
+            velocity = velocity_fn(x_in, tau).astype(x.dtype)
+            return x_in + (1.0 - tau_scalar).astype(x.dtype) * velocity, velocity
+
+        # Samples of a batch never see each other, so one VJP of the batch gives each sample
+        # its own product.
+        estimate, pullback, velocity = jax.vjp(clean_estimate, x, has_aux=True)
+        (correction,) = pullback(weights * (target - estimate))
+        guidance = rtc_guidance_weight(tau_scalar, max_guidance_weight).astype(x.dtype)
+        guided = velocity + guidance * correction.astype(x.dtype)
+        return (x + step_size.astype(x.dtype) * guided).astype(x.dtype)
+
+    return jax.lax.fori_loop(0, steps, euler_step, noise)
+
+
 def sample_actions_from_key(
     velocity_fn: VelocityFn,
     key: PRNGKeyArray,
@@ -266,15 +348,23 @@ def sample_actions_from_key(
     dtype: jnp.dtype = jnp.float32,
     prefix: Float[Array, "b h a"] | None = None,
     prefix_weights: Float[Array, " h"] | Float[Array, "b h"] | None = None,
+    max_guidance_weight: float | None = None,
 ) -> Float[Array, "b h a"]:
     """Draw eps ~ N(0, I) of `shape` = (batch, horizon, action_dim) and run `sample_actions`,
-    or `sample_actions_inpainted` when a `prefix` and its `prefix_weights` are given (the same
-    noise for the same key either way)."""
+    or, when a `prefix` and its `prefix_weights` are given, `sample_actions_inpainted`
+    (Jacobian-free) or with `max_guidance_weight` `sample_actions_guided` (RTC's exact VJP
+    guidance capped at that weight); the same noise for the same key in every case."""
     _check_step_count(num_steps, max_steps)
     if (prefix is None) != (prefix_weights is None):
         raise ValueError("prefix and prefix_weights go together: give both or neither")
+    if prefix is None and max_guidance_weight is not None:
+        raise ValueError("max_guidance_weight guides towards a prefix: give prefix and "
+                         "prefix_weights too")
     noise = jax.random.normal(key, shape, dtype=dtype)
     if prefix is None:
         return sample_actions(velocity_fn, noise, num_steps, max_steps)
+    if max_guidance_weight is not None:
+        return sample_actions_guided(velocity_fn, noise, prefix, prefix_weights, num_steps,
+                                     max_steps, max_guidance_weight)
     return sample_actions_inpainted(velocity_fn, noise, prefix, prefix_weights, num_steps,
                                     max_steps)

@@ -438,6 +438,20 @@ def test_rtc_rollout_inpaints_the_chunks_after_the_first(rtc_records, async_reco
     assert rtc_pipeline._jitted_rollout._cache_size() == 1
 
 
+def test_guided_rtc_rollout_runs_the_vjp_sampler_in_the_loop(async_pipeline, async_records):
+    """The exact RTC sampler (a VJP through the MM-DiT at every flow step, under the replan
+    `cond`, vmapped over episodes) compiles into the rollout and, like "rtc", leaves the first
+    chunk plain and guides the later ones."""
+    guided_pipeline = _mode_pipeline(async_pipeline, "rtc_guided")
+    guided = jax.device_get(guided_pipeline.rollout(jax.random.PRNGKey(1), NUM_EPISODES,
+                                                    NUM_STEPS))
+    _assert_finite_rollout(guided)
+    first_arrival = REPLAN_EVERY + DELAY
+    late, plain = guided["actions_normalised"], async_records["actions_normalised"]
+    np.testing.assert_allclose(late[:, :first_arrival], plain[:, :first_arrival], atol=1e-5)
+    assert not np.allclose(late[:, first_arrival:], plain[:, first_arrival:], atol=1e-3)
+
+
 def test_evaluate_records_the_executor(rtc_pipeline, rtc_records, tmp_path):
     info = eval_pipeline.RunInfo(task="debug", system1="system1", system1_step=POSTTRAIN_STEPS,
                                  system0=eval_pipeline.STANCE_NOTE, system0_step=None,

@@ -97,6 +97,45 @@ def test_sample_with_zero_weights_is_the_plain_sample(sample, observation, exper
     np.testing.assert_array_equal(np.asarray(inpainted), np.asarray(plain))
 
 
+@pytest.fixture(scope="module")
+def guided_sample(expert_and_params):
+    expert, params = expert_and_params
+
+    @jax.jit
+    def run(observation, key, prefix, weights):
+        return expert.sample(params, observation, key, CHUNK, STEPS, prefix=prefix,
+                             prefix_weights=weights, max_guidance_weight=5.0)
+
+    return run
+
+
+def test_guided_sample_with_zero_weights_is_the_plain_sample(sample, guided_sample, observation,
+                                                             expert_and_params):
+    width = expert_and_params[0].model_config.action_dim
+    prefix = jax.random.normal(jax.random.key(5), (BATCH, CHUNK, width))
+    plain, _ = sample(observation, jax.random.key(6), prefix, jnp.zeros((CHUNK,)))
+    guided = guided_sample(observation, jax.random.key(6), prefix, jnp.zeros((CHUNK,)))
+    np.testing.assert_array_equal(np.asarray(guided), np.asarray(plain))
+
+
+def test_guided_sample_pulls_the_executed_rows_through_the_network(sample, guided_sample,
+                                                                   observation,
+                                                                   expert_and_params):
+    """The VJP through the MM-DiT (hoisted time conditioning, attention) brings the executed
+    rows closer to the prefix than the plain sample, and moves the free rows as well."""
+    width = expert_and_params[0].model_config.action_dim
+    plain, _ = sample(observation, jax.random.key(4), jnp.zeros((BATCH, CHUNK, width)),
+                      jnp.zeros((CHUNK,)))
+    # A prefix near the plain sample, as the previous chunk of a trained policy would be.
+    prefix = plain + 0.5 * jax.random.normal(jax.random.key(3), plain.shape)
+    weights = jnp.array([1.0, 1.0, 1.0, 0.6, 0.3, 0.1, 0.0, 0.0])
+    guided = guided_sample(observation, jax.random.key(4), prefix, weights)
+    assert np.isfinite(np.asarray(guided)).all()
+    error = lambda chunk: float(jnp.mean(jnp.square(chunk[:, :3] - prefix[:, :3])))
+    assert error(guided) < 0.5 * error(plain)
+    assert not np.allclose(np.asarray(guided[:, -1]), np.asarray(plain[:, -1]), atol=1e-4)
+
+
 # ------------------------------------------------------------------ hoisted time conditioning
 @pytest.mark.parametrize("num_steps", [1, 3, 10])
 def test_hoisted_modulation_sample_equals_the_plain_field(expert_and_params, observation,
