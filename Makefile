@@ -8,7 +8,7 @@ CKPT   ?=
 STAMP  := $(VENV)/.installed-stamp
 config_flag = $(if $(CONFIG),--config $(CONFIG),)
 
-.PHONY: install test test-all demo demos pretrain posttrain finetune rl rl-sweep eval-rl eval bench lint clean
+.PHONY: install test test-all demo demos pretrain posttrain finetune rl rl-sweep eval-rl eval serve bench lint clean
 
 $(STAMP): pyproject.toml constraints.txt
 	python3 -m venv $(VENV)
@@ -63,6 +63,12 @@ eval-rl: install
 eval: install
 	$(if $(CKPT),,$(error CKPT=<System-1 run dir> is required))
 	$(PY) -m psi0_jax.pipeline.evaluate --system1 $(CKPT) $(ARGS)
+
+# Serve System-2 + System-1 over a websocket in openpi's wire format (psi0_jax/pipeline/serve.py),
+# e.g. make serve CKPT=runs/finetune_g1 ARGS="--host 0.0.0.0 --port 8000 --guidance".
+serve: install
+	$(if $(CKPT),,$(error CKPT=<System-1 run dir> is required))
+	$(PY) -m psi0_jax.pipeline.serve --checkpoint $(CKPT) $(ARGS)
 
 bench: install
 	$(PY) -m psi0_jax.bench $(ARGS)
