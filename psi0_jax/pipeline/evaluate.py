@@ -54,6 +54,7 @@ from psi0_jax.envs.g1.interface import wrap_angle
 from psi0_jax.envs.tasks import make_system0_policy, make_task
 from psi0_jax.pipeline.closed_loop import REQUIRED_LAYOUT, Pipeline
 from psi0_jax.pipeline.executors import EXECUTORS, make_executor
+from psi0_jax.pipeline.latency import max_delay_steps, parse_latency
 from psi0_jax.runs.checkpoints import CheckpointError
 from psi0_jax.runs.cli import run_main, use_compilation_cache
 from psi0_jax.system0.checkpoint import restore_policy
@@ -77,8 +78,9 @@ class RunInfo:
     replan_every: int
     chunk_len: int
     num_sample_steps: int
-    executor: str = "sync"  # chunk execution mode: sync, async or rtc (pipeline.executors)
+    executor: str = "sync"  # chunk execution mode (pipeline.executors.EXECUTORS)
     delay: int = 0  # modelled System-1 inference latency, control steps (async, rtc)
+    latency: str = ""  # the latency simulator's spec (pipeline.latency); "" = constant `delay`
 
 
 # ------------------------------------------------------------------------------------ metrics
@@ -211,7 +213,8 @@ def format_summary(metrics: dict[str, Any], info: RunInfo, success_radius: float
         f"{m['num_steps']} steps ({horizon_s:.1f} s at {1 / m['control_dt']:.0f} Hz)",
         f"  System-1  {info.system1} (step {info.system1_step}, {REQUIRED_LAYOUT}, chunk "
         f"{info.chunk_len}, {info.executor} executor, replan every {info.replan_every}"
-        + (f", delay {info.delay}" if info.executor != "sync" else "")
+        + (f", latency {info.latency}" if info.latency
+           else f", delay {info.delay}" if info.executor != "sync" or info.delay else "")
         + f", {info.num_sample_steps} flow steps)",
         f"  System-0  {system0}",
         f"  success          {m['successes']}/{m['num_episodes']} = {m['success_rate']:.1%}  "
@@ -310,7 +313,7 @@ def evaluate_pipeline(system1_path: str, system0_path: str | None, task_config_n
                       num_episodes: int = 64, seed: int = 0, out_dir: str | None = None,
                       replan_every: int | None = None, num_steps: int | None = None,
                       quiet: bool = False, render: bool = True, executor: str = "sync",
-                      delay: int | None = None) -> dict[str, Any]:
+                      delay: int | None = None, latency: str = "") -> dict[str, Any]:
     """Rebuild System-1 (and System-0, or the scripted stance when `system0_path` is None) from
     their checkpoints, run the task's episodes in parallel and write the outputs (module doc).
     `out_dir` defaults to <system1_path>/eval_pipeline/<task>; `replan_every` to half a chunk;
@@ -321,15 +324,15 @@ def evaluate_pipeline(system1_path: str, system0_path: str | None, task_config_n
         out_dir = default_out_dir(system1_path, task_config_name)
     return evaluate_lower_bodies(system1_path, [system0_path], [out_dir], task_config_name,
                                  num_episodes, seed, replan_every, num_steps, quiet, render,
-                                 executor, delay)[0]
+                                 executor, delay, latency)[0]
 
 
 def evaluate_lower_bodies(system1_path: str, system0_paths: Sequence[str | None],
                           out_dirs: Sequence[str], task_config_name: str = "debug",
                           num_episodes: int = 64, seed: int = 0, replan_every: int | None = None,
                           num_steps: int | None = None, quiet: bool = False, render: bool = True,
-                          executor: str = "sync", delay: int | None = None
-                          ) -> list[dict[str, Any]]:
+                          executor: str = "sync", delay: int | None = None,
+                          latency: str = "") -> list[dict[str, Any]]:
     """`evaluate_pipeline` for several lower bodies at once (System-0 run directories, None for
     the scripted stance), each writing into its `out_dirs` entry: one compiled program runs the
     same seeded episodes under each (`Pipeline.rollout_each`)."""
@@ -343,20 +346,24 @@ def evaluate_lower_bodies(system1_path: str, system0_paths: Sequence[str | None]
     if delay is None:
         delay = 0 if executor == "sync" else replan // 2
     chunk_executor = make_executor(executor, replan, int(delay))
-    chunk_executor.validate(system1.chunk_len)  # before any physics is compiled
+    task_config = get_task_config(task_config_name).task
+    # Before any physics is compiled: a bad latency spec, or delays the chunk cannot cover.
+    latency_config = parse_latency(latency) if latency else None
+    chunk_executor.validate(system1.chunk_len, None if latency_config is None else
+                            max_delay_steps(latency_config, task_config.robot.ctrl_dt, replan))
 
     system0s = [None if path is None else restore_policy(path) for path in system0_paths]
-    task_config = get_task_config(task_config_name).task
     task = make_task(task_config)
     lower_bodies = [None if system0 is None else make_system0_policy(task, *system0)
                     for system0 in system0s]
-    pipeline = Pipeline(task, system1, chunk_executor, lower_bodies)
+    pipeline = Pipeline(task, system1, chunk_executor, lower_bodies, latency=latency_config)
     infos = [RunInfo(
         task=task_config_name, system1=system1_path, system1_step=system1.step,
         system0=STANCE_NOTE if system0 is None else path,
         system0_step=None if system0 is None else int(system0[2]["checkpoint_step"]),
         replan_every=replan, chunk_len=system1.chunk_len,
-        num_sample_steps=pipeline.num_sample_steps, executor=executor, delay=int(delay))
+        num_sample_steps=pipeline.num_sample_steps, executor=executor, delay=int(delay),
+        latency=latency)
         for path, system0 in zip(system0_paths, system0s, strict=True)]
     return evaluate_each(pipeline, infos, num_episodes, seed, out_dirs, num_steps, quiet, render)
 
@@ -382,6 +389,11 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--delay", type=int, default=None,
                         help="inference latency in control steps for async/rtc (default: "
                              "replan_every // 2); must be < replan_every")
+    parser.add_argument("--latency", default="",
+                        help="latency simulator instead of a constant --delay: constant:MS, "
+                             "uniform:LOW:HIGH or histogram:EDGES:COUNTS (ms), @episode for one "
+                             "draw per episode; ceil to control steps, clipped to "
+                             "replan_every - 1")
     parser.add_argument("--out-dir", default=None,
                         help="default: <system1>/eval_pipeline/<task>")
     parser.add_argument("--with-stance", action="store_true",
@@ -400,7 +412,7 @@ def main(argv: list[str] | None = None) -> None:
         evaluate_lower_bodies(args.system1, system0s, out_dirs, args.task, args.episodes,
                               args.seed, args.replan_every, args.steps,
                               render=not args.no_render, executor=args.executor,
-                              delay=args.delay)
+                              delay=args.delay, latency=args.latency)
     except (CheckpointError, ValueError, KeyError) as error:
         raise SystemExit(f"error: {error}") from None
 

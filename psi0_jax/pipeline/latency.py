@@ -137,3 +137,32 @@ def draw_delay_steps(episode_keys: PRNGKeyArray, config: LatencyConfig, num_chun
 def num_chunks(num_steps: int, replan_every: int) -> int:
     """Requests in an episode of `num_steps` control steps: one every `replan_every` from 0."""
     return max(1, math.ceil(num_steps / replan_every))
+
+
+def parse_latency(spec: str) -> LatencyConfig:
+    """A command-line latency: "constant:MS", "uniform:LOW:HIGH" or
+    "histogram:E0,E1,...,En:C1,...,Cn" (ms edges, then counts), with "@episode" appended for
+    one draw per episode (default: per chunk). E.g. "uniform:50:200@episode"."""
+    body, _, per = spec.partition("@")
+    kind, _, rest = body.partition(":")
+    parts = rest.split(":") if rest else []
+    try:
+        if kind == "constant" and len(parts) == 1:
+            config = constant_latency(float(parts[0]))
+        elif kind == "uniform" and len(parts) == 2:
+            config = LatencyConfig(distribution="uniform", low_ms=float(parts[0]),
+                                   high_ms=float(parts[1]))
+        elif kind == "histogram" and len(parts) == 2:
+            config = LatencyConfig(
+                distribution="histogram",
+                histogram_edges_ms=tuple(float(x) for x in parts[0].split(",")),
+                histogram_counts=tuple(float(x) for x in parts[1].split(",")))
+        else:
+            raise ValueError
+    except ValueError:
+        raise ConfigError(f"latency {spec!r}: expected constant:MS, uniform:LOW:HIGH or "
+                          "histogram:EDGES:COUNTS (comma-separated ms), optionally @episode"
+                          ) from None
+    config = dataclasses.replace(config, per=per or "chunk")
+    config.validate()
+    return config

@@ -31,6 +31,7 @@ from psi0_jax.envs.tasks.reach_expert import demonstrations_to_episodes
 from psi0_jax.pipeline import evaluate as eval_pipeline
 from psi0_jax.pipeline.closed_loop import Pipeline, PipelineError
 from psi0_jax.pipeline.executors import ChunkExecutor, SynchronousExecutor, make_executor
+from psi0_jax.pipeline.latency import constant_latency
 from psi0_jax.runs.checkpoints import CheckpointError
 from psi0_jax.system1.inference import load_action_expert
 from psi0_jax.system1.trainer import train
@@ -450,6 +451,25 @@ def test_guided_rtc_rollout_runs_the_vjp_sampler_in_the_loop(async_pipeline, asy
     late, plain = guided["actions_normalised"], async_records["actions_normalised"]
     np.testing.assert_allclose(late[:, :first_arrival], plain[:, :first_arrival], atol=1e-5)
     assert not np.allclose(late[:, first_arrival:], plain[:, first_arrival:], atol=1e-3)
+
+
+def test_latency_simulator_of_a_constant_delay_is_the_constant_executor(async_pipeline,
+                                                                          async_records):
+    """A simulated latency of DELAY control periods (in ms, rounded up) gives every episode
+    and chunk that delay: the same actions as the executor's own constant delay, with the
+    table in the record."""
+    delay_ms = DELAY * 1000.0 * async_pipeline.control_dt
+    simulated = Pipeline(async_pipeline.task, async_pipeline.system1,
+                         make_executor("async", REPLAN_EVERY), latency=constant_latency(delay_ms))
+    records = jax.device_get(simulated.rollout(jax.random.PRNGKey(1), NUM_EPISODES, NUM_STEPS))
+    np.testing.assert_array_equal(records["delay_steps"],
+                                  np.full((NUM_EPISODES, -(-NUM_STEPS // REPLAN_EVERY)), DELAY))
+    np.testing.assert_allclose(records["actions_normalised"], async_records["actions_normalised"],
+                               atol=1e-6)
+    with pytest.raises(ValueError, match="exceeds chunk_len|must lie in"):
+        Pipeline(async_pipeline.task, async_pipeline.system1,
+                 make_executor("async", async_pipeline.system1.chunk_len),
+                 latency=constant_latency(1000.0))
 
 
 def test_evaluate_records_the_executor(rtc_pipeline, rtc_records, tmp_path):

@@ -120,3 +120,18 @@ def test_num_chunks():
 def test_bad_configs_name_the_field(config, field):
     with pytest.raises(ConfigError, match=field.replace(".", r"\.")):
         config.validate()
+
+
+def test_parse_latency():
+    from psi0_jax.pipeline.latency import parse_latency
+
+    assert parse_latency("constant:100") == constant_latency(100.0)
+    uniform = parse_latency("uniform:50:200@episode")
+    assert (uniform.distribution, uniform.low_ms, uniform.high_ms, uniform.per) == (
+        "uniform", 50.0, 200.0, "episode")
+    histogram = parse_latency("histogram:0,30,60:1,3")
+    assert histogram.histogram_edges_ms == (0.0, 30.0, 60.0)
+    assert histogram.histogram_counts == (1.0, 3.0)
+    for bad in ("gauss:1", "uniform:1", "constant:x", "uniform:5:1", "constant:1@step"):
+        with pytest.raises(ConfigError):
+            parse_latency(bad)
