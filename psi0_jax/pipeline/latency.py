@@ -60,7 +60,7 @@ class LatencyConfig:
             check(len(counts) >= 1 and len(edges) == len(counts) + 1,
                   f"{prefix}.histogram_edges_ms",
                   f"need one more edge than counts, got {len(edges)} edges, {len(counts)} counts")
-            check(edges[0] >= 0.0 and all(b > a for a, b in zip(edges, edges[1:])),
+            check(edges[0] >= 0.0 and all(np.diff(edges) > 0.0),
                   f"{prefix}.histogram_edges_ms", f"must be >= 0 and ascending, got {edges}")
             check(all(c >= 0.0 for c in counts) and sum(counts) > 0.0,
                   f"{prefix}.histogram_counts", f"must be >= 0 with a positive sum, got {counts}")
