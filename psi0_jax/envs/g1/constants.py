@@ -83,6 +83,7 @@ HAND_BODIES = tuple(
     f"{side}_hand_{part}_link" for side in SIDES for part in _HAND
 )
 STAND_KEYFRAME = "stand"
+HEAD_CAMERA = "head_camera"  # added by the model builder on the torso link (the XML has none)
 
 # Geoms and sensors the model builder adds (constants so the env finds them by name).
 FLOOR_GEOM = "floor"

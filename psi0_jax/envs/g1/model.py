@@ -10,7 +10,9 @@ What changes against the XML, and why:
 - all 43 actuators become PD position servos with one kp/kd per joint group from config;
 - the IMU sensors go (accelerometers force an extra inverse-dynamics pass each substep) and
   contact sensors report each foot collider's floor force instead;
-- the timestep is ctrl_dt / n_substeps and the solver runs few iterations.
+- the timestep is ctrl_dt / n_substeps and the solver runs few iterations;
+- a head camera (`constants.HEAD_CAMERA`) rides on the torso link, looking forward-down, for the
+  ray caster in `envs.camera` (the XML has no camera).
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
+from psi0_jax.configs.camera import HeadCameraConfig
 from psi0_jax.configs.envs import G1RobotConfig
 from psi0_jax.envs.g1 import constants as c
 
@@ -181,7 +184,26 @@ def _set_actuators(spec: mujoco.MjSpec, config: G1RobotConfig) -> None:
         raise KeyError(f"XML lacks actuators for joints {sorted(missing)}")
 
 
-def build_g1_spec(config: G1RobotConfig) -> tuple[mujoco.MjSpec, bool]:
+def head_camera_quat(pitch_down: float) -> np.ndarray:
+    """Orientation (w, x, y, z) in the torso frame of a camera looking along the torso's +x,
+    tilted down by `pitch_down`, with the image's up toward +z. A MuJoCo camera looks along its
+    -z axis with +y up, so its axes are (right, up, back) = (-y, up, -forward)."""
+    forward = np.array([np.cos(pitch_down), 0.0, -np.sin(pitch_down)])
+    up = np.array([np.sin(pitch_down), 0.0, np.cos(pitch_down)])
+    right = np.cross(forward, up)
+    quat = np.zeros(4)
+    mujoco.mju_mat2Quat(quat, np.stack([right, up, -forward], axis=1).reshape(-1))
+    return quat
+
+
+def _add_head_camera(spec: mujoco.MjSpec, camera: HeadCameraConfig) -> None:
+    spec.body(c.TORSO_BODY).add_camera(name=c.HEAD_CAMERA, pos=list(camera.pos),
+                                       quat=head_camera_quat(camera.pitch_down),
+                                       fovy=camera.fovy)
+
+
+def build_g1_spec(config: G1RobotConfig,
+                  head_camera: HeadCameraConfig | None = None) -> tuple[mujoco.MjSpec, bool]:
     """The edited spec, and whether visual meshes were kept."""
     xml_dir = Path(config.assets_dir) if config.assets_dir else g1_assets_dir()
     xml_path = xml_dir / G1_XML
@@ -219,6 +241,7 @@ def build_g1_spec(config: G1RobotConfig) -> tuple[mujoco.MjSpec, bool]:
     if config.hand_colliders:
         _add_hand_colliders(spec, config)
 
+    _add_head_camera(spec, head_camera or HeadCameraConfig())
     _set_actuators(spec, config)
     for joint in spec.joints:
         if joint.type == mujoco.mjtJoint.mjJNT_FREE:
@@ -251,10 +274,13 @@ def build_g1_spec(config: G1RobotConfig) -> tuple[mujoco.MjSpec, bool]:
     return spec, keep_meshes
 
 
-def build_g1_model(config: G1RobotConfig) -> mujoco.MjModel:
+def build_g1_model(config: G1RobotConfig,
+                   head_camera: HeadCameraConfig | None = None) -> mujoco.MjModel:
     """Compile the edited G1; see the module docstring for every change against the XML."""
     config.validate()
-    spec, _ = build_g1_spec(config)
+    head_camera = head_camera or HeadCameraConfig()
+    head_camera.validate()
+    spec, _ = build_g1_spec(config, head_camera)
     return spec.compile()
 
 
