@@ -137,6 +137,20 @@ def model_camera(mj_model: mujoco.MjModel, data: Any, name: str,
                   width=config.width, height=config.height)
 
 
+def make_camera_renderer(mj_model: mujoco.MjModel, config: CameraConfig, name: str
+                         ) -> Callable[[Any], tuple[Array, Array, Array]]:
+    """`data -> (rgb, depth, seg)` for one of the model's cameras: the scene is read and the
+    camera resolved once, here; the function is pure and jittable, and vmaps over a batch of
+    `mjx.Data` as it is."""
+    scene = scene_from_model(mj_model, config)
+    camera_id(mj_model, name)  # fail here, not inside a trace, on an unknown name
+
+    def render_frame(data: Any) -> tuple[Array, Array, Array]:
+        return render(scene, data, model_camera(mj_model, data, name, config))
+
+    return render_frame
+
+
 def pixel_directions(width: int, height: int, fovy: Float[Array, ""]) -> Float[Array, "h w 3"]:
     """Unit ray directions through pixel centres in the camera frame; row 0 is the image top.
     Square pixels, so the horizontal field of view follows from the aspect ratio, as in MuJoCo."""
