@@ -54,9 +54,9 @@ _MINVAL = mujoco.mjMINVAL  # MuJoCo's guard against division by zero, kept for a
 class GeomSet:
     """The visible geoms of one primitive type."""
 
-    geom_id: Int[Array, "n"]  # ids in the MuJoCo model (what segmentation reports)
-    size: Float[Array, "n 3"]  # MuJoCo's geom_size
-    rgb: Float[Array, "n 3"]  # base colour in [0, 1]
+    geom_id: Int[Array, " n_geoms"]  # ids in the MuJoCo model (what segmentation reports)
+    size: Float[Array, "n_geoms 3"]  # MuJoCo's geom_size
+    rgb: Float[Array, "n_geoms 3"]  # base colour in [0, 1]
 
 
 @struct.dataclass
@@ -303,9 +303,9 @@ _NORMAL: dict[str, Callable[[Array, Array], Array]] = {
 
 def cast_rays(scene: Scene, geom_xpos: Float[Array, "ngeom 3"],
               geom_xmat: Float[Array, "ngeom 3 3"], cam_pos: Float[Array, "3"],
-              cam_mat: Float[Array, "3 3"], dirs: Float[Array, "p 3"]
-              ) -> tuple[Float[Array, "p"], Int[Array, "p"], Float[Array, "p 3"],
-                         Float[Array, "p 3"]]:
+              cam_mat: Float[Array, "3 3"], dirs: Float[Array, "n_rays 3"]
+              ) -> tuple[Float[Array, " n_rays"], Int[Array, " n_rays"], Float[Array, "n_rays 3"],
+                         Float[Array, "n_rays 3"]]:
     """Nearest hit of rays from one origin along camera-frame directions `dirs`.
 
     Returns the distance along each ray (inf for a miss; along the ray's own length, so unit
@@ -358,7 +358,7 @@ def render(scene: Scene, data: Any, camera: Camera
     dirs = pixel_directions(width, height, camera.fovy).reshape(height // block, block * width, 3)
     light = camera.mat.T @ scene.light_dir  # into the camera frame, where the normals are
 
-    def cast_block(block_dirs: Float[Array, "p 3"]):
+    def cast_block(block_dirs: Float[Array, "n_rays 3"]):
         dist, geom, normal, colour = cast_rays(scene, geom_xpos, geom_xmat, camera.pos, camera.mat,
                                        block_dirs)
         hit = geom >= 0

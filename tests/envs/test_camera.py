@@ -50,6 +50,8 @@ SMALL_XML = """
 </mujoco>"""
 
 W, H = 32, 24  # small scene resolution
+# One tiny frame size for the synthetic-camera tests, so they share one compiled render.
+TINY = {"width": 8, "height": 6, "rows_per_block": 3}
 render_jit = jax.jit(cam.render)
 batch_render = jax.jit(jax.vmap(cam.render, in_axes=(None, 0, 0)))
 
@@ -141,17 +143,16 @@ def test_depth_is_z_depth_along_the_camera_axis(small):
     rays toward the corners are longer."""
     mj_model, _, _, data = small
     height = 1.5
-    config = CameraConfig(width=8, height=6, rows_per_block=6)
     camera = cam.Camera(pos=jnp.array([50.0, 0.0, height]), mat=jnp.eye(3), fovy=jnp.float32(60),
-                        width=8, height=6)
-    scene = cam.scene_from_model(mj_model, config)
-    _, depth, seg = render_jit(scene, data, camera)
+                        width=TINY["width"], height=TINY["height"])
+    _, depth, seg = render_jit(cam.scene_from_model(mj_model, CameraConfig(**TINY)), data, camera)
     np.testing.assert_allclose(np.asarray(depth), height, rtol=1e-5)
     assert (np.asarray(seg) == _geom(mj_model, "floor")).all()
-    dirs, _ = _world_dirs(camera)
-    dist, *_ = jax.jit(cam.cast_rays)(scene, data.geom_xpos, data.geom_xmat, camera.pos, camera.mat,
-                             jnp.asarray(dirs))
-    assert float(jnp.max(dist)) > 1.2 * height
+    # The distance along each ray is what the plane's ray cast gives: h / cos(angle off axis).
+    dirs, world = _world_dirs(camera)
+    ray_dist = np.asarray(depth).ravel() / -dirs[:, 2]
+    np.testing.assert_allclose(ray_dist, height / -world[:, 2], rtol=1e-5)
+    assert ray_dist.max() > 1.2 * height
 
 
 def test_segmentation_reports_geom_ids_and_minus_one_for_sky(small, small_frame):
@@ -163,9 +164,9 @@ def test_segmentation_reports_geom_ids_and_minus_one_for_sky(small, small_frame)
     for hidden in ("ghost", "visual", "mesh"):
         assert _geom(mj_model, hidden) not in seg
     # Looking up: nothing but sky, which reads -1, depth 0 and the background colour.
-    config = CameraConfig(width=8, height=6, rows_per_block=3, background=(0.2, 0.4, 0.6))
+    config = CameraConfig(**TINY, background=(0.2, 0.4, 0.6))
     up = cam.Camera(pos=jnp.array([0.0, 0.0, 2.0]), mat=jnp.diag(jnp.array([1.0, -1.0, -1.0])),
-                    fovy=jnp.float32(60), width=8, height=6)
+                    fovy=jnp.float32(60), width=TINY["width"], height=TINY["height"])
     sky_rgb, sky_depth, sky_seg = render_jit(cam.scene_from_model(mj_model, config), data, up)
     assert (np.asarray(sky_seg) == -1).all() and (np.asarray(sky_depth) == 0).all()
     assert (np.asarray(sky_rgb) == np.round(np.array([0.2, 0.4, 0.6]) * 255)).all()
@@ -178,10 +179,9 @@ def test_shading_uses_geom_and_material_colours(small, small_frame):
     red = rgb[seg == _geom(mj_model, "sphere")]  # its colour comes from a material
     assert len(red) and (red[:, 0] > 3 * red[:, 1]).all()
     # Floor facing a light shining straight down: full ambient + diffuse on the geom's rgba.
-    config = CameraConfig(width=4, height=2, rows_per_block=2, light_dir=(0, 0, -1),
-                          ambient=0.3, diffuse=0.5)
+    config = CameraConfig(**TINY, light_dir=(0, 0, -1), ambient=0.3, diffuse=0.5)
     down = cam.Camera(pos=jnp.array([50.0, 0.0, 1.0]), mat=jnp.eye(3), fovy=jnp.float32(40),
-                      width=4, height=2)
+                      width=TINY["width"], height=TINY["height"])
     floor_rgb, *_ = render_jit(cam.scene_from_model(mj_model, config), data, down)
     np.testing.assert_allclose(np.asarray(floor_rgb), 0.4 * 0.8 * 255, atol=0.6)
 
@@ -196,14 +196,16 @@ def test_row_blocks_do_not_change_the_image(small, small_frame):
 
 
 def test_vmapped_batch_of_worlds_matches_each_world(small):
-    mj_model, mx, mj_data, _ = small
+    mj_model, _, mj_data, _ = small
     config = CameraConfig(width=W, height=H, rows_per_block=4)
     scene = cam.scene_from_model(mj_model, config)
     ball = mj_model.jnt_qposadr[mj_model.body("ball").jntadr[0]]
-    qpos = np.repeat(mj_data.qpos[None], 3, axis=0)
-    qpos[:, ball:ball + 2] += np.array([[0.0, 0.0], [-0.3, 0.1], [0.2, -0.4]])
-    batch = jax.vmap(lambda q: mjx.camlight(mx, mjx.kinematics(mx, mjx.make_data(mx).replace(
-        qpos=q))))(jnp.asarray(qpos, jnp.float32))
+    worlds = []
+    for shift in ([0.0, 0.0], [-0.3, 0.1], [0.2, -0.4]):
+        qpos = mj_data.qpos.copy()
+        qpos[ball:ball + 2] += shift
+        worlds.append(mjx.put_data(mj_model, _forward(mj_model, qpos)))
+    batch = jax.tree.map(lambda *x: jnp.stack(x), *worlds)
     cameras = jax.vmap(lambda d: cam.model_camera(mj_model, d, "eye", config))(batch)
     rgb, depth, seg = batch_render(scene, batch, cameras)
     assert rgb.shape == (3, H, W, 3) and depth.shape == (3, H, W) and seg.shape == (3, H, W)
@@ -308,3 +310,18 @@ def test_g1_head_camera_matches_mujoco_renderer(g1):
     hit = same & (seg >= 0)
     assert np.abs(depth - ref_depth)[hit].max() < 0.01
     assert (seg[hit] != _geom(mj_model, c.FLOOR_GEOM)).any()
+
+
+def test_working_memory_follows_the_row_block_not_the_image(small):
+    """`lax.map` over row blocks: an image 8x taller needs about the same scratch memory."""
+    mj_model, _, _, data = small
+    temp = {}
+    for height in (8, 64):
+        config = CameraConfig(width=16, height=height, rows_per_block=2)
+        camera = cam.model_camera(mj_model, data, "eye", config)
+        compiled = render_jit.lower(cam.scene_from_model(mj_model, config), data, camera).compile()
+        analysis = compiled.memory_analysis()
+        if analysis is None:
+            pytest.skip("this backend reports no memory analysis")
+        temp[height] = analysis.temp_size_in_bytes
+    assert temp[64] < 2 * temp[8], temp
