@@ -295,6 +295,21 @@ def _mujoco_frames(mj_model, mj_data, camera_name, width, height, hidden_groups)
     return depth, seg
 
 
+def test_every_primitive_matches_mujoco_renderer(small):
+    """The small scene through MuJoCo's rasteriser at 64x48: finite planes, ellipsoids and
+    cylinders included, the same thresholds as the G1's."""
+    mj_model, _, mj_data, data = small
+    config = CameraConfig(width=64, height=48, rows_per_block=8)
+    camera = cam.model_camera(mj_model, data, "eye", config)
+    _, depth, seg = render_jit(cam.scene_from_model(mj_model, config), data, camera)
+    ref_depth, ref_seg = _mujoco_frames(mj_model, mj_data, "eye", 64, 48, config.hidden_groups)
+    seg, depth = np.asarray(seg), np.asarray(depth)
+    same = seg == ref_seg
+    assert same.mean() >= 0.99, f"same geom on {same.mean():.2%} of pixels"
+    assert np.abs(depth - ref_depth)[same & (seg >= 0)].max() < 0.01
+    assert len(set(seg[same].tolist())) == 7  # floor, tile, and the five bodies' geoms
+
+
 def test_g1_head_camera_matches_mujoco_renderer(g1):
     """64x48 through MuJoCo's rasteriser, colliders shown and visual meshes hidden: the same
     geom on 99% of pixels (edges differ by tessellation), z-depth within 1 cm where they agree."""
