@@ -301,12 +301,31 @@ _NORMAL: dict[str, Callable[[Array, Array], Array]] = {
 # ----------------------------------------------------------------------------------------------
 
 
-def cast_rays(scene: Scene, geom_xpos: Float[Array, "ngeom 3"],
-              geom_xmat: Float[Array, "ngeom 3 3"], cam_pos: Float[Array, "3"],
-              cam_mat: Float[Array, "3 3"], dirs: Float[Array, "n_rays 3"]
+@struct.dataclass
+class CameraInGeoms:
+    """The camera seen from each geom of one set: computed once per frame, then shared by every
+    ray, since a ray's direction in a geom's frame is just `rot` times its camera-frame one."""
+
+    pnt: Float[Array, "n_geoms 3"]  # camera origin in each geom's frame
+    rot: Float[Array, "n_geoms 3 3"]  # camera frame -> geom frame
+
+
+def camera_in_geoms(scene: Scene, geom_xpos: Float[Array, "ngeom 3"],
+                    geom_xmat: Float[Array, "ngeom 3 3"], cam_pos: Float[Array, "3"],
+                    cam_mat: Float[Array, "3 3"]) -> dict[str, CameraInGeoms]:
+    local = {}
+    for name, geoms in scene.sets.items():
+        xmat = geom_xmat[geoms.geom_id]
+        local[name] = CameraInGeoms(
+            pnt=jnp.einsum("nji,nj->ni", xmat, cam_pos - geom_xpos[geoms.geom_id]),
+            rot=jnp.einsum("nji,jk->nik", xmat, cam_mat))
+    return local
+
+
+def cast_rays(scene: Scene, local: dict[str, CameraInGeoms], dirs: Float[Array, "n_rays 3"]
               ) -> tuple[Float[Array, " n_rays"], Int[Array, " n_rays"], Float[Array, "n_rays 3"],
                          Float[Array, "n_rays 3"]]:
-    """Nearest hit of rays from one origin along camera-frame directions `dirs`.
+    """Nearest hit of rays from the camera along camera-frame directions `dirs`.
 
     Returns the distance along each ray (inf for a miss; along the ray's own length, so unit
     `dirs` give metres), the geom id hit (-1 for a miss), the hit surface's unit normal in the
@@ -319,16 +338,14 @@ def cast_rays(scene: Scene, geom_xpos: Float[Array, "ngeom 3"],
     best_rgb = jnp.zeros((num, 3), dirs.dtype)
     pixel = jnp.arange(num)
     for name, geoms in scene.sets.items():
-        xmat = geom_xmat[geoms.geom_id]
-        # The camera in each geom's frame, once per frame: origin and camera-to-geom rotation.
-        pnt = jnp.einsum("nji,nj->ni", xmat, cam_pos - geom_xpos[geoms.geom_id])
-        rot = jnp.einsum("nji,jk->nik", xmat, cam_mat)
+        pnt, rot = local[name].pnt, local[name].rot
         vec = jnp.einsum("nik,pk->npi", rot, dirs)
         dist = _INTERSECT[name](geoms.size[:, None], pnt[:, None], vec)  # [n, p]
         nearest = jnp.argmin(dist, axis=0)
         dist = jnp.min(dist, axis=0)
         size = geoms.size[nearest]
         hit = pnt[nearest] + jnp.where(jnp.isinf(dist), 0.0, dist)[:, None] * vec[nearest, pixel]
+        # Only the nearest geom of the set gets a normal, and it goes back to the camera frame.
         normal = jnp.einsum("pik,pi->pk", rot[nearest], _NORMAL[name](size, hit))
         closer = dist < best_dist
         best_dist = jnp.where(closer, dist, best_dist)
@@ -357,10 +374,10 @@ def render(scene: Scene, data: Any, camera: Camera
     geom_xmat = jnp.asarray(data.geom_xmat).reshape(-1, 3, 3)
     dirs = pixel_directions(width, height, camera.fovy).reshape(height // block, block * width, 3)
     light = camera.mat.T @ scene.light_dir  # into the camera frame, where the normals are
+    local = camera_in_geoms(scene, geom_xpos, geom_xmat, camera.pos, camera.mat)
 
     def cast_block(block_dirs: Float[Array, "n_rays 3"]):
-        dist, geom, normal, colour = cast_rays(scene, geom_xpos, geom_xmat, camera.pos, camera.mat,
-                                       block_dirs)
+        dist, geom, normal, colour = cast_rays(scene, local, block_dirs)
         hit = geom >= 0
         lambert = jnp.maximum(-normal @ light, 0.0)
         shade = scene.ambient + scene.diffuse * lambert
