@@ -89,6 +89,15 @@ def _ray_distance(depth, camera):
     return np.where(np.asarray(depth) > 0, dist, -1.0)
 
 
+def _assert_same_hits(depth, seg, camera, ref_dist, ref_geom):
+    """Same distance on every pixel and the same geom wherever the nearest hit is not a tie
+    (touching geoms, e.g. finger capsules meeting at a joint, are equally near in float32)."""
+    dist = _ray_distance(depth, camera)
+    np.testing.assert_allclose(dist, ref_dist, rtol=1e-4, atol=1e-5)
+    differ = np.asarray(seg) != ref_geom
+    assert differ.mean() <= 0.005 and (ref_geom[differ] >= 0).all(), np.argwhere(differ)
+
+
 @pytest.fixture(scope="module")
 def small():
     mj_model = mujoco.MjModel.from_xml_string(SMALL_XML)
@@ -112,8 +121,7 @@ def test_small_scene_agrees_with_mjx_ray_per_pixel(small):
     _, depth, seg = render_jit(cam.scene_from_model(mj_model, config), data, camera)
     ref_dist, ref_geom = _mjx_ray_reference(mx, data, camera, geomgroup=(1, 1, 0, 1, 0, 1))
     seg = np.asarray(seg)
-    np.testing.assert_array_equal(seg, ref_geom)
-    np.testing.assert_allclose(_ray_distance(depth, camera), ref_dist, rtol=1e-4, atol=1e-5)
+    _assert_same_hits(depth, seg, camera, ref_dist, ref_geom)
     seen = set(seg.ravel().tolist())
     assert {_geom(mj_model, n) for n in ("floor", "tile", "sphere", "capsule", "ellipsoid",
                                          "box")} <= seen
@@ -132,9 +140,7 @@ def test_every_primitive_agrees_with_mujoco_mj_ray(small, small_frame):
                                       geomgroup, 1, -1, geomid))
         ref_geom.append(int(geomid[0]))
     ref_geom = np.array(ref_geom).reshape(H, W)
-    np.testing.assert_array_equal(np.asarray(seg), ref_geom)
-    np.testing.assert_allclose(_ray_distance(depth, camera), np.array(ref_dist).reshape(H, W),
-                               rtol=1e-4, atol=1e-5)
+    _assert_same_hits(depth, seg, camera, np.array(ref_dist).reshape(H, W), ref_geom)
     assert _geom(mj_model, "cylinder") in ref_geom
 
 
@@ -268,8 +274,7 @@ def test_g1_head_camera_agrees_with_mjx_ray_per_pixel(g1):
     ref_dist, ref_geom = _mjx_ray_reference(mjx.put_model(mj_model), data, camera,
                                             geomgroup=(1, 1, 0, 1, 1, 1))
     seg = np.asarray(seg)
-    np.testing.assert_array_equal(seg, ref_geom)
-    np.testing.assert_allclose(_ray_distance(depth, camera), ref_dist, rtol=1e-4, atol=1e-5)
+    _assert_same_hits(depth, seg, camera, ref_dist, ref_geom)
     hand = seg[(seg >= 0) & (seg != _geom(mj_model, c.FLOOR_GEOM))]
     assert hand.size > 0, "the raised hands should be in the head camera's view"
 
