@@ -13,7 +13,9 @@ config_flag = $(if $(CONFIG),--config $(CONFIG),)
 $(STAMP): pyproject.toml constraints.txt
 	python3 -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -c constraints.txt -e '.[dev]'
+	$(PY) -m pip install -q -c constraints.txt -e '.[dev,serve]'
+	# openpi's client, which the server's tests drive it with, declares numpy<2 but runs on 2.
+	$(PY) -m pip install -q --no-deps -c constraints.txt openpi-client
 	touch $(STAMP)
 
 install: $(STAMP)

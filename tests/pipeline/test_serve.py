@@ -52,7 +52,7 @@ def test_wire_round_trip_and_openpi_encoding():
 
 
 def test_wire_interoperates_with_openpi_client():
-    msgpack_numpy = pytest.importorskip("openpi_client.msgpack_numpy")
+    from openpi_client import msgpack_numpy
     array = np.random.default_rng(0).normal(size=(4, DIM)).astype(np.float32)
     theirs = msgpack_numpy.unpackb(wire.packb({"actions": array, "n": np.int32(3)}))
     np.testing.assert_array_equal(theirs["actions"], array)
@@ -332,7 +332,7 @@ def test_real_policy_names_what_is_wrong(policy_server, obs, match):
 
 @pytest.mark.slow  # trains and compiles a tiny checkpoint once per module
 def test_openpi_client_drives_the_server(policy_server):
-    client_module = pytest.importorskip("openpi_client.websocket_client_policy")
+    from openpi_client import websocket_client_policy as client_module
     client = client_module.WebsocketClientPolicy(host="127.0.0.1", port=policy_server.port)
     assert client.get_server_metadata()["action_dim"] == DIM
     reply = client.infer(_obs())
