@@ -45,6 +45,7 @@ import numpy as np
 
 from psi0_jax.data.normalize import normalize
 from psi0_jax.pipeline import wire
+from psi0_jax.pipeline.executors import rtc_prefix_weights
 from psi0_jax.runs.checkpoints import CheckpointError
 from psi0_jax.runs.cli import run_main
 from psi0_jax.system1.flow import DEFAULT_MAX_GUIDANCE_WEIGHT
@@ -83,8 +84,6 @@ def rtc_weights_for_prefix(chunk_len: int, prefix_len: int, delay: int
     executed during inference: 1 on those, RTC's exponential decay c (e^c - 1) / (e - 1), c =
     (P - i) / (P - d + 1), over the rest of the prefix, 0 beyond it
     (`executors.rtc_prefix_weights` with s = H - P)."""
-    from psi0_jax.pipeline.executors import rtc_prefix_weights
-
     return rtc_prefix_weights(chunk_len, chunk_len - prefix_len, delay)
 
 

@@ -131,7 +131,7 @@ def test_every_height_and_torso_command_is_reachable(env, kin, end):
     for fields in cases:
         command = _command(**fields)
         want_rpy = command[COMMANDS.slice("torso_rpy")]
-        action = _solve(kin, command, lambda: np.concatenate([
+        action = _solve(kin, command, lambda want_rpy=want_rpy: np.concatenate([
             [10 * (kin.height() - height)], 3 * (kin.torso_rpy() - want_rpy),
             3 * kin.foot_tilt().ravel()]))
         assert np.all(np.abs(action) <= IN_RANGE + 1e-6)
@@ -165,7 +165,7 @@ def test_velocity_commands_are_reachable_as_foot_placements(env, kin, share):
         goal = nominal + offset
         # The left foot reaches the goal with its sole flat; its height is nearly free (a
         # stepping foot may sit a few cm higher or lower than in the squat it started from).
-        action = _solve(kin, command, lambda: np.concatenate([
+        action = _solve(kin, command, lambda goal=goal: np.concatenate([
             10 * (kin.feet_in_pelvis()[0][:2] - goal[:2]),
             [(kin.feet_in_pelvis()[0][2] - goal[2])], 3 * kin.foot_tilt()[0]]))
         assert np.all(np.abs(action) <= IN_RANGE + 1e-6)
