@@ -114,8 +114,9 @@ def test_v21_files_follow_the_upstream_layout(written, episodes):
     for key in ("observation.state", "action"):
         feature = info["features"][key]
         assert feature["dtype"] == "float32" and feature["shape"] == [36]
-        assert feature["names"] == layout_feature_names(G1_36) and feature["layout"] == "g1_36"
+        assert feature["names"] == layout_feature_names(G1_36)
         assert len(set(feature["names"])) == 36
+    assert info["psi0_jax"] == {"layout": "g1_36"}
     for key in ("frame_index", "episode_index", "index", "task_index"):
         assert info["features"][key] == {"dtype": "int64", "shape": [1], "names": None}
 
@@ -395,21 +396,52 @@ def test_layout_mismatch(written, tmp_path, version):
     root = written[version]
     with pytest.raises(LeRobotFormatError, match="layout 'egodex48', got 'g1_36'") as err:
         read_lerobot_dataset(root, expected_layout="egodex48")
-    assert err.value.path.endswith("info.json") and err.value.field.startswith("features.")
+    assert err.value.path.endswith("info.json") and err.value.field == "psi0_jax.layout"
     with pytest.raises(LeRobotFormatError, match="layout 'egodex48'"):
         dataset_stats(root, expected_layout="egodex48")
 
     # A dataset whose info claims another layout than its names and width describe.
     copy = copy_dataset(root, tmp_path / "ds")
-    info = json.load(open(os.path.join(copy, "meta/info.json")))
-    info["features"]["action"]["layout"] = "egodex48"
-    json.dump(info, open(os.path.join(copy, "meta/info.json"), "w"))
-    with pytest.raises(LeRobotFormatError, match="features.action.layout"):
-        read_lerobot_dataset(copy)  # state says g1_36, action says egodex48
-    info["features"]["observation.state"]["layout"] = "egodex48"
-    json.dump(info, open(os.path.join(copy, "meta/info.json"), "w"))
+    info_path = os.path.join(copy, "meta/info.json")
+    info = json.load(open(info_path))
+    info["psi0_jax"]["layout"] = "egodex48"
+    json.dump(info, open(info_path, "w"))
     with pytest.raises(LeRobotFormatError, match=r"\[48\] for layout 'egodex48', got \[36\]"):
         read_lerobot_dataset(copy)  # the recorded layout disagrees with the width
+    for bad in ("g1_99", 36):
+        info["psi0_jax"]["layout"] = bad
+        json.dump(info, open(info_path, "w"))
+        with pytest.raises(LeRobotFormatError, match="registered layout") as err:
+            read_lerobot_dataset(copy)
+        assert err.value.field == "psi0_jax.layout"
+    info["psi0_jax"] = "g1_36"
+    json.dump(info, open(info_path, "w"))
+    with pytest.raises(LeRobotFormatError, match="an object of psi0_jax metadata") as err:
+        read_lerobot_dataset(copy)
+    assert err.value.field == "psi0_jax"
+
+
+@pytest.mark.parametrize("version", VERSIONS)
+def test_layout_lives_outside_the_feature_descriptions(written, tmp_path, version):
+    # LeRobot's tools read a feature description as dtype, shape and names only.
+    root = written[version]
+    info = json.load(open(os.path.join(root, "meta/info.json")))
+    for key, feature in info["features"].items():
+        assert set(feature) <= {"dtype", "shape", "names"}, key
+    assert info["psi0_jax"]["layout"] == "g1_36"
+    assert read_lerobot_dataset(root)[0].layout == "g1_36"
+
+    # Without our key the layout still follows from the per-dim names, or from the caller.
+    copy = copy_dataset(root, tmp_path / "ds")
+    del info["psi0_jax"]
+    json.dump(info, open(os.path.join(copy, "meta/info.json"), "w"))
+    assert read_lerobot_dataset(copy)[0].layout == "g1_36"
+    for key in ("observation.state", "action"):
+        info["features"][key]["names"] = None
+    json.dump(info, open(os.path.join(copy, "meta/info.json"), "w"))
+    with pytest.raises(LeRobotFormatError, match="one recorded action layout, got none"):
+        read_lerobot_dataset(copy)
+    assert read_lerobot_dataset(copy, expected_layout="g1_36")[0].layout == "g1_36"
 
 
 def test_layout_names_mismatch(written, tmp_path):

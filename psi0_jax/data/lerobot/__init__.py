@@ -22,10 +22,12 @@ get a third vector column, LeRobot's `observation.environment_state` (list<float
 its own per-dim names; readers return it when the dataset has it. A dataset holds it for every
 episode or for none.
 
-Layout check: the writer records the action layout in `features.<key>.layout` and one name per
-dimension in `features.<key>.names`, so a reader refuses a dataset of another layout with a
-clear error instead of training on mislabelled dims. Upstream datasets that record neither are
-read when the caller names the layout (`expected_layout`) and the width matches it.
+Layout check: the writer records the action layout (of both vectors) under a top-level key of
+our own, `info["psi0_jax"]["layout"]`, leaving the feature descriptions with LeRobot's keys
+only (dtype, shape, names), and one name per dimension in `features.<key>.names`, so a reader
+refuses a dataset of another layout with a clear error instead of training on mislabelled dims.
+Upstream datasets that record neither are read when the caller names the layout
+(`expected_layout`) and the width matches it.
 
 The modules, each importing only those before it:
 - `schema`: the versions, feature keys, file paths and quantiles, `LeRobotFormatError`,
@@ -48,6 +50,8 @@ from psi0_jax.data.lerobot.schema import (
     ENVIRONMENT_KEY,
     INDEX_KEYS,
     INFO_PATH,
+    LAYOUT_INFO_KEY,
+    OWN_INFO_KEY,
     QUANTILES,
     STATE_KEY,
     STATS_PATH,
@@ -71,6 +75,8 @@ __all__ = [
     "ENVIRONMENT_KEY",
     "INDEX_KEYS",
     "INFO_PATH",
+    "LAYOUT_INFO_KEY",
+    "OWN_INFO_KEY",
     "QUANTILES",
     "STATE_KEY",
     "STATS_PATH",

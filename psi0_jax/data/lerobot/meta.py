@@ -1,7 +1,7 @@
-"""A dataset's metadata, read and checked: `meta/info.json` (version, fps, the vectors' layout
-and the scene-state width) and the JSON and JSON-lines loaders, shared by the reader and the
-statistics. Every malformed entry raises `LeRobotFormatError` naming the file, the field and
-what was expected.
+"""A dataset's metadata, read and checked: `meta/info.json` (version, fps, the vectors' layout,
+recorded under our own top-level key `psi0_jax`, and the scene-state width) and the JSON and
+JSON-lines loaders, shared by the reader and the statistics. Every malformed entry raises
+`LeRobotFormatError` naming the file, the field and what was expected.
 """
 
 from __future__ import annotations
@@ -16,6 +16,8 @@ from psi0_jax.data.lerobot.schema import (
     ACTION_KEY,
     ENVIRONMENT_KEY,
     INFO_PATH,
+    LAYOUT_INFO_KEY,
+    OWN_INFO_KEY,
     STATE_KEY,
     SUPPORTED_VERSIONS,
     VECTOR_KEYS,
@@ -89,6 +91,26 @@ def names_list(names: Any) -> list[str] | None:
     return None
 
 
+LAYOUT_FIELD = f"{OWN_INFO_KEY}.{LAYOUT_INFO_KEY}"
+
+
+def recorded_layout(info: dict[str, Any], info_path: str) -> str | None:
+    """The layout name our writer records (top level, `psi0_jax.layout`); None if absent."""
+    own = info.get(OWN_INFO_KEY)
+    if own is None:
+        return None  # upstream datasets record no layout
+    if not isinstance(own, dict):
+        raise LeRobotFormatError(info_path, OWN_INFO_KEY,
+                                 f"an object of psi0_jax metadata, got {type(own).__name__}")
+    name = own.get(LAYOUT_INFO_KEY)
+    if name is None:
+        return None
+    if not isinstance(name, str) or name not in ACTION_LAYOUTS:
+        raise LeRobotFormatError(info_path, LAYOUT_FIELD,
+                                 f"a registered layout {sorted(ACTION_LAYOUTS)}, got {name!r}")
+    return name
+
+
 def resolve_layout(
     info: dict[str, Any], info_path: str, expected: str | None
 ) -> ActionLayout:
@@ -107,8 +129,8 @@ def resolve_layout(
         if not (isinstance(shape, list) and len(shape) == 1 and isinstance(shape[0], int)):
             raise LeRobotFormatError(info_path, f"features.{key}.shape",
                                      f"a one-element list [D], got {shape!r}")
-        described[key] = (shape[0], names_list(feature.get("names")), feature.get("layout"))
-    widths = {key: width for key, (width, _, _) in described.items()}
+        described[key] = (shape[0], names_list(feature.get("names")))
+    widths = {key: width for key, (width, _) in described.items()}
     if widths[STATE_KEY] != widths[ACTION_KEY]:
         raise LeRobotFormatError(
             info_path, f"features.{STATE_KEY}.shape",
@@ -116,32 +138,29 @@ def resolve_layout(
             f"one layout here, got {widths[STATE_KEY]}",
         )
 
+    recorded = recorded_layout(info, info_path)
     if expected is not None:
         layout = get_layout(expected)
+        if recorded is not None and recorded != layout.name:
+            raise LeRobotFormatError(info_path, LAYOUT_FIELD,
+                                     f"layout {layout.name!r}, got {recorded!r}")
+    elif recorded is not None:
+        layout = get_layout(recorded)
     else:
-        recorded = {rec for _, _, rec in described.values() if rec}
-        by_names = {name for _, names, _ in described.values() if names
+        by_names = {name for _, names in described.values() if names
                     for name, known in ACTION_LAYOUTS.items()
                     if names == layout_feature_names(known)}
-        candidates = recorded or by_names
-        if len(candidates) != 1:
+        if len(by_names) != 1:
             raise LeRobotFormatError(
-                info_path, f"features.{ACTION_KEY}.layout",
+                info_path, LAYOUT_FIELD,
                 "one recorded action layout, got "
-                + (f"several {sorted(candidates)}" if candidates else "none")
+                + (f"several by dim names {sorted(by_names)}" if by_names else "none")
                 + f"; pass expected_layout (one of {sorted(ACTION_LAYOUTS)})",
             )
-        name = candidates.pop()
-        if name not in ACTION_LAYOUTS:
-            raise LeRobotFormatError(info_path, f"features.{ACTION_KEY}.layout",
-                                     f"a registered layout {sorted(ACTION_LAYOUTS)}, got {name!r}")
-        layout = get_layout(name)
+        layout = get_layout(by_names.pop())
 
     own_names = layout_feature_names(layout)
-    for key, (width, names, recorded) in described.items():
-        if recorded and recorded != layout.name:
-            raise LeRobotFormatError(info_path, f"features.{key}.layout",
-                                     f"layout {layout.name!r}, got {recorded!r}")
+    for key, (width, names) in described.items():
         if width != layout.dim:
             raise LeRobotFormatError(
                 info_path, f"features.{key}.shape",

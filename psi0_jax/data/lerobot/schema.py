@@ -16,6 +16,10 @@ ACTION_KEY = "action"
 VECTOR_KEYS = (STATE_KEY, ACTION_KEY)
 ENVIRONMENT_KEY = "observation.environment_state"  # optional scene-state vectors
 INDEX_KEYS = ("frame_index", "episode_index", "index", "task_index")
+# Our own entries in meta/info.json live under one top-level key, outside `features`: LeRobot's
+# tools read a feature description as exactly dtype, shape, names (and info for videos).
+OWN_INFO_KEY = "psi0_jax"
+LAYOUT_INFO_KEY = "layout"  # OWN_INFO_KEY.<this>: the layout of observation.state and action
 
 INFO_PATH = "meta/info.json"
 STATS_PATH = "meta/stats.json"

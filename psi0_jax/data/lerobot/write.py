@@ -28,6 +28,8 @@ from psi0_jax.data.lerobot.schema import (
     ENVIRONMENT_KEY,
     INDEX_KEYS,
     INFO_PATH,
+    LAYOUT_INFO_KEY,
+    OWN_INFO_KEY,
     QUANTILES,
     STATE_KEY,
     STATS_PATH,
@@ -176,8 +178,7 @@ class _DatasetPlan:
 
     def features(self) -> dict[str, Any]:
         names = layout_feature_names(self.layout)
-        vector = {"dtype": "float32", "shape": [self.layout.dim], "names": names,
-                  "layout": self.layout.name}
+        vector = {"dtype": "float32", "shape": [self.layout.dim], "names": names}
         features: dict[str, Any] = {key: dict(vector) for key in VECTOR_KEYS}
         if self.scene_dim:
             features[ENVIRONMENT_KEY] = {"dtype": "float32", "shape": [self.scene_dim],
@@ -214,6 +215,7 @@ class _DatasetPlan:
         info["data_path"] = V21_DATA_PATH if version == "v2.1" else V3_DATA_PATH
         info["video_path"] = None
         info["features"] = self.features()
+        info[OWN_INFO_KEY] = {LAYOUT_INFO_KEY: self.layout.name}
         return info
 
 
