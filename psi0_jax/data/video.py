@@ -1,0 +1,205 @@
+"""MP4 video on the host: RGB frames to H.264 and back, and each frame's clock, via PyAV.
+
+Frames are uint8 RGB arrays [T, H, W, 3]. The writer encodes H.264 in yuv420p (the pixel format
+every player and decoder reads), which halves chroma in both directions and so needs even sizes;
+frame k gets the presentation time k / fps exactly. The readers decode with PyAV (FFmpeg), so
+they read whatever codec a real recording uses, convert to RGB, and optionally resize to a
+target (H, W) with FFmpeg's scaler, which keeps a 1080p recording from ever living in memory at
+full size. Frame indices count decoded frames in presentation order, the index EgoDex aligns with
+its 30 Hz pose samples.
+
+A file that is missing, unreadable, has no video stream, holds no frames, or lacks a requested
+frame raises `VideoFormatError` naming the file and what was wrong.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import math
+import os
+from collections.abc import Iterator, Sequence
+from fractions import Fraction
+from typing import TYPE_CHECKING
+
+import numpy as np
+from jaxtyping import Float, UInt8
+
+from psi0_jax.data.episodes import EpisodeFormatError
+
+if TYPE_CHECKING:
+    import av
+
+CODEC = "libx264"
+PIXEL_FORMAT = "yuv420p"
+DEFAULT_CRF = 18  # x264 quality (0 lossless .. 51); 18 is visually lossless on natural frames
+
+
+class VideoFormatError(EpisodeFormatError):
+    """A video file is missing, unreadable, or lacks what was asked of it; names the file."""
+
+
+@dataclasses.dataclass(frozen=True, eq=False)  # arrays: compare with np, not ==
+class Video:
+    """What one decoding pass over a file gives."""
+
+    path: str
+    frames: UInt8[np.ndarray, "N H W 3"]  # the requested frames, in the order requested
+    timestamps: Float[np.ndarray, " T"]  # seconds (pts * time_base) of every frame in the file
+
+    @property
+    def num_frames(self) -> int:
+        """Frames in the file (all decoded, whether requested or not)."""
+        return int(self.timestamps.size)
+
+
+def write_video(
+    path: str | os.PathLike, frames: UInt8[np.ndarray, "T H W 3"], fps: float,
+    crf: int = DEFAULT_CRF,
+) -> str:
+    """Encode `frames` as H.264 (yuv420p) at `fps` into the MP4 `path`; returns the path.
+
+    The file appears under its name only once complete (written aside, then renamed), so an
+    interrupted write never leaves a truncated video that looks finished.
+    """
+    import av  # FFmpeg's libraries load only when a video is touched (~0.1 s)
+
+    path = os.fspath(path)
+    frames = np.asarray(frames)
+    if frames.dtype != np.uint8 or frames.ndim != 4 or frames.shape[-1] != 3:
+        raise ValueError(f"{path}: frames must be uint8 [T, H, W, 3] RGB, got {frames.dtype} "
+                         f"{frames.shape}")
+    num_frames, height, width = frames.shape[:3]
+    if num_frames == 0 or height == 0 or width == 0:
+        raise ValueError(f"{path}: need at least one frame of non-zero size, got {frames.shape}")
+    if height % 2 or width % 2:
+        raise ValueError(f"{path}: {PIXEL_FORMAT} halves chroma in both directions, so H.264 "
+                         f"needs an even height and width, got {height}x{width}")
+    if not (math.isfinite(fps) and fps > 0):
+        raise ValueError(f"{path}: fps must be a finite rate > 0, got {fps!r}")
+    # NTSC-style rates (30000/1001) stay exact; a plain float rate becomes a small fraction.
+    rate = Fraction(fps).limit_denominator(1001)
+    partial = path + ".partial"
+    try:
+        with av.open(partial, "w", format="mp4") as container:
+            stream = container.add_stream(CODEC, rate=rate, options={"crf": str(int(crf))})
+            stream.width, stream.height, stream.pix_fmt = width, height, PIXEL_FORMAT
+            for index, image in enumerate(frames):
+                frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(image), format="rgb24")
+                frame.pts, frame.time_base = index, 1 / rate  # frame k shows at k / fps
+                container.mux(stream.encode(frame))
+            container.mux(stream.encode())  # flush the frames the encoder still holds
+        os.replace(partial, path)
+    finally:
+        if os.path.exists(partial):
+            os.remove(partial)
+    return path
+
+
+def _check_indices(path: str, indices: Sequence[int] | np.ndarray) -> np.ndarray:
+    indices = np.asarray(indices)
+    if indices.ndim != 1 or not (indices.size == 0 or np.issubdtype(indices.dtype, np.integer)):
+        raise ValueError(f"{path}: frame indices must be a 1-D sequence of ints, got {indices!r}")
+    if indices.size and indices.min() < 0:
+        raise VideoFormatError(path, "frame index",
+                               f"indices >= 0, got {int(indices.min())}")
+    return indices.astype(np.int64)
+
+
+def _decoded(path: str) -> Iterator[av.VideoFrame]:
+    """Every frame of the file's first video stream, in presentation order."""
+    import av  # FFmpeg's libraries load only when a video is touched (~0.1 s)
+
+    if not os.path.isfile(path):
+        raise VideoFormatError(path, "file", "a video file, but it is missing")
+    try:
+        with av.open(path) as container:
+            if not container.streams.video:
+                raise VideoFormatError(path, "streams", "a video stream, found none")
+            stream = container.streams.video[0]
+            stream.thread_type = "AUTO"  # frame-parallel decoding of long recordings
+            yield from container.decode(stream)
+    except av.FFmpegError as err:  # also FFmpeg's OSError kin; a missing file is caught above
+        raise VideoFormatError(
+            path, "container", f"a readable video file; it is truncated or corrupt ({err})"
+        ) from err
+
+
+def _to_rgb(frame: av.VideoFrame, size: tuple[int, int] | None) -> np.ndarray:
+    if size is None:
+        return frame.to_ndarray(format="rgb24")
+    height, width = size
+    # Area averaging: the right filter for the large downscales from camera to model size.
+    return frame.reformat(width=width, height=height, format="rgb24",
+                          interpolation="AREA").to_ndarray()
+
+
+def _timestamp(path: str, index: int, frame: av.VideoFrame) -> float:
+    if frame.pts is None or frame.time_base is None:
+        raise VideoFormatError(path, f"frame {index}", "a presentation timestamp, got none")
+    return float(frame.pts * frame.time_base)
+
+
+def _decode(
+    path: str, indices: Sequence[int] | np.ndarray | None, size: tuple[int, int] | None,
+    stop_after_last: bool,
+) -> tuple[np.ndarray, list[float]]:
+    """The requested frames and the timestamps of the frames decoded (all of them unless
+    `stop_after_last`, which ends decoding at the last requested frame)."""
+    if size is not None and (len(size) != 2 or min(size) <= 0):
+        raise ValueError(f"{path}: size must be (height, width) > 0, got {size!r}")
+    wanted = None if indices is None else _check_indices(path, indices)
+    wanted_set = None if wanted is None else set(wanted.tolist())
+    last = None if wanted is None or not stop_after_last else int(wanted.max(initial=0))
+    kept: dict[int, np.ndarray] = {}
+    timestamps: list[float] = []
+    shape = size
+    with contextlib.closing(_decoded(path)) as decoded:
+        for index, frame in enumerate(decoded):
+            shape = shape or (frame.height, frame.width)
+            timestamps.append(_timestamp(path, index, frame))
+            if wanted_set is None or index in wanted_set:
+                kept[index] = _to_rgb(frame, size)  # only requested frames pay for conversion
+            if last is not None and index >= last:
+                break
+    count = len(timestamps)
+    if count == 0:
+        raise VideoFormatError(path, "frames", "at least one frame, got 0")
+    order = list(range(count)) if wanted is None else wanted.tolist()
+    beyond = [i for i in order if i >= count]
+    if beyond:
+        raise VideoFormatError(path, "frame index",
+                               f"indices in [0, {count}) ({count} frames), got {max(beyond)}")
+    # np.stack of no frames would lose the frame shape an empty selection still has.
+    frames = np.zeros((len(order), *shape, 3), np.uint8)
+    for row, index in enumerate(order):
+        frames[row] = kept[index]
+    return frames, timestamps
+
+
+def read_video(
+    path: str | os.PathLike, indices: Sequence[int] | np.ndarray | None = None,
+    size: tuple[int, int] | None = None,
+) -> Video:
+    """Decode the whole file once: the frames at `indices` (None: all) resized to `size`
+    (height, width; None: as stored), and the timestamp of every frame."""
+    path = os.fspath(path)
+    frames, timestamps = _decode(path, indices, size, stop_after_last=False)
+    return Video(path=path, frames=frames, timestamps=np.asarray(timestamps, np.float64))
+
+
+def read_frames(
+    path: str | os.PathLike, indices: Sequence[int] | np.ndarray | None = None,
+    size: tuple[int, int] | None = None,
+) -> UInt8[np.ndarray, "N H W 3"]:
+    """The frames at `indices` (None: all), uint8 RGB, resized to `size` (height, width) if given.
+
+    Decoding stops at the last requested frame, so a few early frames of a long recording cost
+    only their own decode.
+    """
+    return _decode(os.fspath(path), indices, size, stop_after_last=True)[0]
+
+
+def frame_timestamps(path: str | os.PathLike) -> Float[np.ndarray, " T"]:
+    """Presentation time in seconds (pts * time_base) of every frame, in presentation order."""
+    return read_video(path, indices=[]).timestamps
