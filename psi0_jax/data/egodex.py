@@ -18,8 +18,16 @@ of the same frame, `inverse(camera_T[t]) @ joint_T[t]`. Egocentric coordinates a
 robot's head camera sees, so they transfer across people, rooms and walking directions, while
 ARKit's world origin is arbitrary per recording. Without a camera the world frame is kept.
 
-Every malformed input raises `EgoDexFormatError` naming the file, the HDF5 path of the field
-and what was expected, before any array reaches training.
+Video: beside each HDF5 file lies an MP4 of the egocentric camera with the same stem
+(`<task>/<index>.mp4`), at the same 30 Hz, aligned by frame index (video frame k shows pose
+sample k). `read_episode(..., images=True)` decodes it (optionally resized) into `images`,
+one frame per returned pose sample. Recordings may differ by one frame at the end (the two
+streams stop a sample apart), so up to one extra frame on either side is dropped; a larger
+difference, or a video clock that strays from 30 Hz by more than half a frame, means the two
+files do not belong together, and reading stops with an error naming them.
+
+Every malformed input raises `EgoDexFormatError` (or, for the video file, `VideoFormatError`)
+naming the file, the field and what was expected, before any array reaches training.
 """
 
 from __future__ import annotations
@@ -30,11 +38,14 @@ from collections.abc import Mapping
 
 import h5py
 import numpy as np
-from jaxtyping import Float
+from jaxtyping import Float, UInt8
 
 from psi0_jax.data.episodes import EpisodeFormatError
 from psi0_jax.data.layouts import EGODEX48, FINGERTIPS, HANDS
+from psi0_jax.data.video import VideoFormatError, read_video
 
+FPS = 30.0  # EgoDex samples poses and video frames at 30 Hz
+VIDEO_SUFFIX = ".mp4"
 CAMERA_JOINT = "camera"
 # ARKit names of the fingertips, in the layout's FINGERTIPS order.
 _ARKIT_TIP = {
@@ -80,10 +91,17 @@ class Episode:
     states: Float[np.ndarray, "T 48"]  # float32, EGODEX48 order, camera frame (see module doc)
     confidences: Float[np.ndarray, " T"]  # float32, min over the 12 hand joints per frame
     instruction: str  # task text from the file's attributes
+    # Egocentric RGB frame per pose sample (uint8), or None unless read with images=True.
+    images: UInt8[np.ndarray, "T H W 3"] | None = None
 
     @property
     def num_frames(self) -> int:
         return int(self.states.shape[0])
+
+
+def video_path(path: str | os.PathLike) -> str:
+    """The MP4 beside an episode's HDF5 file: same folder, same stem."""
+    return os.path.splitext(os.fspath(path))[0] + VIDEO_SUFFIX
 
 
 def find_episode_files(root: str | os.PathLike) -> list[str]:
@@ -101,12 +119,21 @@ def find_episode_files(root: str | os.PathLike) -> list[str]:
     return sorted(files)
 
 
-def read_episode(path: str | os.PathLike, egocentric: bool = True) -> Episode:
-    """Read one EgoDex file into egodex48 states; `egocentric=False` keeps the world frame."""
+def read_episode(
+    path: str | os.PathLike, egocentric: bool = True, images: bool = False,
+    image_size: tuple[int, int] | None = None,
+) -> Episode:
+    """Read one EgoDex file into egodex48 states; `egocentric=False` keeps the world frame.
+
+    `images=True` also decodes the MP4 beside it into `Episode.images`, resized to
+    `image_size` (height, width; None keeps the recorded size, 1080p for real EgoDex, so pass
+    one for anything longer than a clip). The episode then holds the pose samples that have a
+    frame (see the module doc on alignment).
+    """
     path = os.fspath(path)
     try:
         with h5py.File(path, "r") as f:
-            return _read_open_file(f, path, egocentric)
+            episode = _read_open_file(f, path, egocentric)
     except EgoDexFormatError:
         raise
     except (OSError, KeyError, RuntimeError) as err:
@@ -115,6 +142,39 @@ def read_episode(path: str | os.PathLike, egocentric: bool = True) -> Episode:
         raise EgoDexFormatError(
             path, "/", f"a readable HDF5 file; it is truncated or corrupt ({err})"
         ) from err
+    return _with_images(episode, image_size) if images else episode
+
+
+def _with_images(episode: Episode, image_size: tuple[int, int] | None) -> Episode:
+    mp4 = video_path(episode.path)
+    video = read_video(mp4, size=image_size)
+    poses, frames = episode.num_frames, video.num_frames
+    if abs(poses - frames) > 1:
+        raise EgoDexFormatError(
+            episode.path, "video",
+            f"one frame per pose sample (give or take one) in {mp4}: the HDF5 file has {poses} "
+            f"pose samples, the video {frames} frames",
+        )
+    count = min(poses, frames)
+    check_video_clock(mp4, video.timestamps[:count])
+    return dataclasses.replace(episode, states=episode.states[:count],
+                               confidences=episode.confidences[:count],
+                               images=video.frames[:count])
+
+
+def check_video_clock(path: str, timestamps: Float[np.ndarray, " T"], fps: float = FPS) -> None:
+    """Frame k must show at t_0 + k / fps within half a frame: index alignment assumes it."""
+    expected = timestamps[0] + np.arange(timestamps.size) / fps
+    drift = np.abs(timestamps - expected)
+    late = np.flatnonzero(drift > 0.5 / fps)
+    if late.size:
+        k = int(late[0])
+        raise VideoFormatError(
+            path, "timestamps",
+            f"a {fps:g} Hz clock (frame k at t0 + k/{fps:g} s, within half a frame) to align "
+            f"frames with pose samples by index; frame {k} is at {timestamps[k]:.4f} s, not "
+            f"{expected[k]:.4f} s",
+        )
 
 
 def _read_open_file(f: h5py.File, path: str, egocentric: bool) -> Episode:

@@ -12,6 +12,13 @@ drawer pull or push), on top of per-task bands of low-frequency sinusoids and pe
 jitter, so that the instruction text tells the model which kind of motion to produce.
 Fingertips hang off the wrist through a small kinematic hand model whose fingers curl with a
 smooth grasp parameter in [0, 1]. Everything is a deterministic function of `seed`.
+
+Beside each HDF5 file goes the MP4 a real recording has (same stem, 30 Hz, one frame per pose
+sample): the head camera's view of the hands, drawn as one filled disc per wrist and fingertip
+(left hand red, right hand blue, fingertips lighter than wrists, nearer joints in front), the
+keypoints projected with a fixed pinhole camera riding on the episode's head-camera pose. The
+images thus show exactly what the egocentric states encode, so a vision model has something
+real to read; `video=False` writes the poses alone.
 """
 
 from __future__ import annotations
@@ -22,20 +29,25 @@ from collections.abc import Callable
 
 import h5py
 import numpy as np
-from jaxtyping import Float
+from jaxtyping import Float, UInt8
 
 from psi0_jax.data.egodex import (
     CAMERA_JOINT,
     DESCRIPTION2_ATTR,
     DESCRIPTION_ATTR,
+    FPS,
     WHICH_DESCRIPTION_ATTR,
     fingertip_joint,
+    invert_rigid,
+    video_path,
     wrist_joint,
 )
 from psi0_jax.data.layouts import FINGERTIPS, HANDS
+from psi0_jax.data.video import write_video
 
-FPS = 30.0
 MIN_TASK_SECONDS = 3.0
+# The System-2 tiny preset's camera size (configs.system2); H.264 needs even sizes.
+VIDEO_SIZE = (64, 64)  # height, width
 
 # Wrist orientation at rest in the body frame, palm down and fingers pointing forward.
 # Hand-local axes: x along the fingers, y out of the back of the hand, z towards the thumb side
@@ -349,18 +361,124 @@ def _episode(seed: int, index: int, episode_len: int) -> tuple[_TaskTemplate, di
     return task, world_poses, {"confidences": confidences, "attrs": attrs}
 
 
+# Rendering: a pinhole camera with a 60 degree horizontal field of view, which frames the
+# hands' workspace (about 0.4 m wide at 0.6 m) at a few pixels per joint in a 64-pixel frame;
+# discs of a fixed metric radius, so that nearer joints look bigger.
+_HORIZONTAL_FOV = np.deg2rad(60.0)
+# Principal point a quarter of the way down the frame (an off-centre sensor crop): the head
+# camera's axis points above the hands, which sit 15 to 30 degrees below it, so a centred
+# principal point would cut them at the bottom edge.
+_PRINCIPAL_ROW = 0.25
+_NEAR = 0.05  # metres; joints closer to (or behind) the camera are not drawn
+_DISC_RADIUS = {"wrist": 0.03, "tip": 0.014}  # metres
+_HAND_RGB = {"left": np.array([220.0, 50.0, 40.0]), "right": np.array([40.0, 80.0, 220.0])}
+_TIP_LIGHTEN = 0.45  # fingertips blend this far towards white, so they read apart from wrists
+
+
+def _render_joints() -> tuple[list[str], np.ndarray, np.ndarray]:
+    """Drawn joints (ARKit names), their disc radii in metres and their colours (uint8 RGB)."""
+    names, radii, colours = [], [], []
+    for side in HANDS:
+        names.append(wrist_joint(side))
+        radii.append(_DISC_RADIUS["wrist"])
+        colours.append(_HAND_RGB[side])
+        for tip in FINGERTIPS:
+            names.append(fingertip_joint(side, tip))
+            radii.append(_DISC_RADIUS["tip"])
+            colours.append(_HAND_RGB[side] + _TIP_LIGHTEN * (255.0 - _HAND_RGB[side]))
+    return names, np.array(radii), np.round(np.array(colours)).astype(np.uint8)
+
+
+def _background(height: int, width: int) -> UInt8[np.ndarray, "H W 3"]:
+    """A fixed vertical grey-to-beige gradient: a plain scene the discs stand out from."""
+    top, bottom = np.array([150.0, 150.0, 155.0]), np.array([200.0, 185.0, 160.0])
+    mix = np.linspace(0.0, 1.0, height)[:, None, None]
+    return np.broadcast_to((1 - mix) * top + mix * bottom, (height, width, 3)).astype(np.uint8)
+
+
+def project_to_pixels(
+    points: Float[np.ndarray, "*B 3"], size: tuple[int, int] = VIDEO_SIZE
+) -> tuple[Float[np.ndarray, "*B"], Float[np.ndarray, "*B"], Float[np.ndarray, "*B"]]:
+    """Row, column and depth of camera-frame points in the rendering camera's image.
+
+    ARKit cameras look along their -z with y up, so a point at (x, y, z) with depth -z lands
+    at column cx + f x / -z and row cy - f y / -z. Depths at or behind the camera give
+    finite but meaningless pixels; callers test the depth.
+    """
+    height, width = size
+    depth = -points[..., 2]
+    safe_depth = np.where(depth > _NEAR, depth, 1.0)
+    focal = 0.5 * width / np.tan(0.5 * _HORIZONTAL_FOV)
+    column = (width - 1) / 2 + focal * points[..., 0] / safe_depth
+    row = _PRINCIPAL_ROW * (height - 1) - focal * points[..., 1] / safe_depth
+    return row, column, depth
+
+
+def render_hand_frames(
+    poses: dict[str, Float[np.ndarray, "T 4 4"]], size: tuple[int, int] = VIDEO_SIZE
+) -> UInt8[np.ndarray, "T H W 3"]:
+    """The head camera's view of the hand keypoints, one RGB frame per pose sample.
+
+    `poses` holds world poses by ARKit name, `camera` included.
+    """
+    height, width = size
+    names, radii, colours = _render_joints()
+    world_to_camera = invert_rigid(poses[CAMERA_JOINT])
+    points = np.stack([poses[name][:, :3, 3] for name in names], axis=1)  # [T, J, 3]
+    camera = (np.einsum("tij,tkj->tki", world_to_camera[:, :3, :3], points)
+              + world_to_camera[:, None, :3, 3])
+    row, column, depth = project_to_pixels(camera, size)
+    visible = depth > _NEAR
+    safe_depth = np.where(visible, depth, 1.0)
+    focal = 0.5 * width / np.tan(0.5 * _HORIZONTAL_FOV)
+    # At least ~one pixel across, so a far joint never vanishes between pixel centres; at most
+    # an eighth of the frame, so a joint at the lens stays a bounded patch to draw.
+    max_radius = max(1, max(height, width) // 8)
+    radius = np.clip(focal * radii / safe_depth, 0.75, max_radius)
+
+    # Each disc covers pixels of a (2R+1)^2 patch around its centre; the patches of all discs
+    # at once are far fewer pixels than every disc tested against the whole frame.
+    num_frames, num_joints = depth.shape
+    offsets = np.arange(-max_radius, max_radius + 1)
+    patch_rows = (np.round(row)[..., None, None] + offsets[:, None]).astype(np.int64)
+    patch_cols = (np.round(column)[..., None, None] + offsets[None, :]).astype(np.int64)
+    covers = (((patch_rows - row[..., None, None]) ** 2 + (patch_cols - column[..., None, None]) ** 2
+               <= radius[..., None, None] ** 2)
+              & visible[..., None, None]
+              & (patch_rows >= 0) & (patch_rows < height) & (patch_cols >= 0) & (patch_cols < width))
+    patch_rows, patch_cols = np.broadcast_arrays(patch_rows, patch_cols)
+    # A z-buffer of depth ranks (0 = the frame's nearest joint): every pixel keeps the nearest
+    # disc that covers it, exactly, whatever order the discs are visited in.
+    order = np.argsort(np.where(visible, depth, np.inf), axis=1)  # [T, J] joint of each rank
+    rank = np.argsort(order, axis=1)  # [T, J] rank of each joint
+    frame = np.broadcast_to(np.arange(num_frames)[:, None, None, None], covers.shape)
+    ranks = np.broadcast_to(rank[..., None, None], covers.shape)
+    nearest = np.full((num_frames, height, width), num_joints, np.int64)
+    np.minimum.at(nearest, (frame[covers], patch_rows[covers], patch_cols[covers]), ranks[covers])
+    hit = nearest < num_joints
+    joint = np.take_along_axis(order, np.minimum(nearest, num_joints - 1).reshape(num_frames, -1),
+                               axis=1).reshape(nearest.shape)
+    return np.where(hit[..., None], colours[joint], _background(height, width))
+
+
 def write_synthetic_dataset(
-    root: str | os.PathLike, num_episodes: int, episode_len: int, seed: int = 0
+    root: str | os.PathLike, num_episodes: int, episode_len: int, seed: int = 0,
+    video: bool = True, video_size: tuple[int, int] = VIDEO_SIZE,
 ) -> list[str]:
     """Write `num_episodes` EgoDex-format files under `root/<task>/<i>.hdf5`; sorted paths.
 
     Episode k belongs to task `k % len(TASKS)`, so every task appears once the count reaches the
     number of tasks. The same arguments always produce the same poses, confidences and text.
+    With `video`, each file gets its `<i>.mp4` beside it, `video_size` (height, width; even).
     """
     if num_episodes <= 0 or episode_len <= 1:
         raise ValueError(
             f"need num_episodes > 0 and episode_len > 1, got {num_episodes} and {episode_len}"
         )
+    if video and (len(video_size) != 2 or min(video_size) <= 0
+                  or any(n % 2 for n in video_size)):
+        raise ValueError(f"video_size must be an even (height, width) > 0 (H.264 in yuv420p), "
+                         f"got {video_size!r}")
     root = os.fspath(root)
     paths = []
     for index in range(num_episodes):
@@ -368,6 +486,9 @@ def write_synthetic_dataset(
         folder = os.path.join(root, task.name)
         os.makedirs(folder, exist_ok=True)
         path = os.path.join(folder, f"{index // len(TASKS)}.hdf5")
+        if video:
+            # Before the HDF5 file: an episode file never appears without its video.
+            write_video(video_path(path), render_hand_frames(poses, video_size), FPS)
         # Write to a temporary name and rename, so an interrupted run never leaves a half file
         # that looks like a finished episode.
         partial = path + ".partial"

@@ -12,9 +12,17 @@ from psi0_jax.data.egodex import (
     Episode,
     find_episode_files,
     read_episode,
+    video_path,
 )
 from psi0_jax.data.layouts import EGODEX48, FINGERTIPS, HANDS
-from psi0_jax.data.synthetic_egodex import TASK_NAMES, so3_exp, write_synthetic_dataset
+from psi0_jax.data.synthetic_egodex import (
+    TASK_NAMES,
+    VIDEO_SIZE,
+    project_to_pixels,
+    so3_exp,
+    write_synthetic_dataset,
+)
+from psi0_jax.data.video import VideoFormatError, frame_timestamps, read_frames, write_video
 from tests.data.conftest import EPISODE_LEN, NUM_EPISODES
 
 
@@ -75,9 +83,8 @@ def test_motion_is_plausible_and_smooth(dataset_root):
 
 
 def test_generator_is_deterministic_and_tasks_differ(tmp_path):
-    a = write_synthetic_dataset(tmp_path / "a", 5, 30, seed=3)
-    b = write_synthetic_dataset(tmp_path / "b", 5, 30, seed=3)
-    c = write_synthetic_dataset(tmp_path / "c", 5, 30, seed=4)
+    a, b, c = (write_synthetic_dataset(tmp_path / name, 5, 30, seed=seed, video=False)
+               for name, seed in (("a", 3), ("b", 3), ("c", 4)))
     for pa, pb, pc in zip(a, b, c, strict=True):
         ea, eb, ec = read_episode(pa), read_episode(pb), read_episode(pc)
         np.testing.assert_array_equal(ea.states, eb.states)
@@ -236,3 +243,98 @@ def test_find_episode_files_errors(tmp_path):
         find_episode_files(tmp_path)
     with pytest.raises(FileNotFoundError, match="does not exist"):
         find_episode_files(tmp_path / "nowhere")
+
+
+# --------------------------------------------------------------------------------------------
+# Video beside each episode
+# --------------------------------------------------------------------------------------------
+
+
+def test_generator_writes_one_video_frame_per_pose_sample(dataset_root, tmp_path):
+    _, paths = dataset_root
+    for path in paths:
+        mp4 = video_path(path)
+        assert mp4 == path.removesuffix(".hdf5") + ".mp4" and os.path.isfile(mp4)
+        with h5py.File(path, "r") as f:
+            num_poses = f["transforms/leftHand"].shape[0]
+        timestamps = frame_timestamps(mp4)
+        assert timestamps.size == num_poses == EPISODE_LEN
+        np.testing.assert_allclose(timestamps, np.arange(EPISODE_LEN) / 30.0, atol=1e-9)
+    assert read_frames(video_path(paths[0]), [0]).shape == (1, *VIDEO_SIZE, 3)
+    without = write_synthetic_dataset(tmp_path / "poses_only", 1, 10, seed=0, video=False)
+    assert not os.path.exists(video_path(without[0]))
+    with pytest.raises(ValueError, match="even"):
+        write_synthetic_dataset(tmp_path / "odd", 1, 10, video_size=(48, 63))
+
+
+def test_rendered_hands_sit_where_the_egocentric_states_put_them(dataset_root):
+    # The wrist discs (left red, right blue) lie at the pixels the states project to, frame
+    # by frame: the video shows what the states encode, aligned by index.
+    _, paths = dataset_root
+    hits = total = 0
+    for path in paths:
+        episode = read_episode(path, images=True)
+        for side, (hue, other) in {"left": (0, 2), "right": (2, 0)}.items():
+            wrist = episode.states[:, EGODEX48.slice(f"{side}_wrist_pos")]
+            row, column, _ = project_to_pixels(wrist, VIDEO_SIZE)
+            row, column = np.round(row).astype(int), np.round(column).astype(int)
+            inside = (row >= 0) & (row < VIDEO_SIZE[0]) & (column >= 0) & (column < VIDEO_SIZE[1])
+            frames = np.flatnonzero(inside)
+            pixel = episode.images[frames, row[frames], column[frames]].astype(int)
+            hits += int(np.sum(pixel[:, hue] > pixel[:, other] + 60))
+            total += frames.size
+    assert total > 0.9 * 2 * NUM_EPISODES * EPISODE_LEN  # hands in view
+    assert hits >= 0.97 * total, (hits, total)  # the other hand may pass in front
+
+
+def _numbered_frames(count: int, size=(16, 16)) -> np.ndarray:
+    """Frame k is a flat grey of 10 + 11 k, so its index can be read back from its colour."""
+    assert 10 + 11 * (count - 1) <= 255
+    grey = (10 + 11 * np.arange(count)).astype(np.uint8)
+    return np.broadcast_to(grey[:, None, None, None], (count, *size, 3)).copy()
+
+
+def _frame_numbers(images: np.ndarray) -> np.ndarray:
+    return np.round((images.mean(axis=(1, 2, 3)) - 10) / 11).astype(int)
+
+
+@pytest.mark.parametrize("extra", [-1, 0, 1])
+def test_images_align_with_pose_samples_by_index(valid_file, extra):
+    num_poses = read_episode(valid_file).num_frames
+    write_video(video_path(valid_file), _numbered_frames(num_poses + extra), 30.0)
+    episode = read_episode(valid_file, images=True, image_size=(8, 12))
+    count = min(num_poses, num_poses + extra)  # one frame more or less: the tail is dropped
+    assert episode.images.shape == (count, 8, 12, 3) and episode.images.dtype == np.uint8
+    assert episode.states.shape[0] == episode.confidences.shape[0] == count
+    np.testing.assert_array_equal(_frame_numbers(episode.images), np.arange(count))
+    np.testing.assert_array_equal(episode.states, read_episode(valid_file).states[:count])
+    assert read_episode(valid_file).images is None
+
+
+@pytest.mark.parametrize("extra", [-2, 3])
+def test_frame_count_mismatch_names_both_files_and_counts(valid_file, extra):
+    num_poses = read_episode(valid_file).num_frames
+    mp4 = video_path(valid_file)
+    write_video(mp4, _numbered_frames(num_poses + extra), 30.0)
+    with pytest.raises(EgoDexFormatError) as err:
+        read_episode(valid_file, images=True)
+    message = str(err.value)
+    assert valid_file in message and mp4 in message
+    assert f"{num_poses} pose samples" in message and f"{num_poses + extra} frames" in message
+
+
+def test_video_clock_off_30_hz_is_refused(valid_file):
+    num_poses = read_episode(valid_file).num_frames
+    mp4 = video_path(valid_file)
+    write_video(mp4, _numbered_frames(num_poses), 25.0)  # frame 3 shows 1/50 s late
+    with pytest.raises(VideoFormatError, match="30 Hz.*frame 3 is at 0.1200 s") as err:
+        read_episode(valid_file, images=True)
+    assert err.value.path == mp4 and err.value.field == "timestamps"
+
+
+def test_missing_video_is_an_error_only_when_images_are_asked_for(valid_file):
+    os.remove(video_path(valid_file))
+    assert read_episode(valid_file).images is None
+    with pytest.raises(VideoFormatError, match="missing") as err:
+        read_episode(valid_file, images=True)
+    assert err.value.path == video_path(valid_file)
