@@ -133,6 +133,13 @@ class DataConfig:
     # chunk ahead: demonstrations that end at success (~37 frames for reach) give chunk-30
     # windows only from their first frames, and the policy never sees the approach's end.
     pad_episode_end: bool = True
+    # Also give each example the egocentric camera frame of its window's first frame (the
+    # proprio frame), as batch["images"] uint8 [B, H, W, 3], for System-2 to read. Task-space
+    # data only: the MP4 beside each EgoDex file (the synthetic generator writes them). Off,
+    # no video is read and batches hold BATCH_KEYS alone.
+    images: bool = False
+    image_height: int = 64  # frames are resized to this (the System-2 tiny preset's size)
+    image_width: int = 64
 
     @property
     def joint_space(self) -> bool:
@@ -168,6 +175,11 @@ class DataConfig:
         for name in ("num_synthetic_episodes", "synthetic_episode_len", "chunk_len", "batch_size",
                      "num_context_tokens"):
             check(getattr(self, name) > 0, f"{prefix}.{name}", f"must be positive, got {getattr(self, name)}")
+        check(not self.images or not self.joint_space, f"{prefix}.images",
+              f"needs task-space EgoDex data with videos (source 'synthetic' or 'egodex'), got "
+              f"source {self.source!r}")
+        check(self.image_height > 0 and self.image_width > 0, f"{prefix}.image_height",
+              f"image of zero size: {self.image_height}x{self.image_width}")
         check(self.prefetch >= 0, f"{prefix}.prefetch", "must be >= 0")
         check(self.max_samples >= 0, f"{prefix}.max_samples", "must be >= 0")
         check(0.0 <= self.min_confidence <= 1.0, f"{prefix}.min_confidence", "must lie in [0, 1]")

@@ -68,8 +68,9 @@ class PretrainVLMConfig:
     fast_scale: float = 10.0  # DCT coefficients times this before rounding (precision 0.5/scale)
     fast_vocab_size: int = 256  # BPE vocabulary of the FAST tokenizer
     fast_fit_chunks: int = 2048  # chunks of the dataset the FAST tokenizer is fitted on (at most)
-    image_height: int = 64  # synthetic camera frame height (EgoDex data has no images yet)
-    image_width: int = 64  # synthetic camera frame width
+    image_height: int = 64  # camera frame height (stage 1 draws frames from the states; the
+    # loader's data.images gives the EgoDex video frames instead, not yet read here)
+    image_width: int = 64  # camera frame width
     max_seq_len: int = 160  # prompt + FAST tokens + end token, padded; longer samples are an error
     optim: OptimizerConfig = OptimizerConfig()  # AdamW; ema_decay is unused here
     num_steps: int = 200  # optimizer steps

@@ -16,6 +16,10 @@ normalised with its own NormStats and projected by the frozen `SceneProjection`,
 the window's text tokens as one more context token, so the context follows the scene frame by
 frame while the instruction tokens stay per episode.
 
+Images (`data.images`): the egocentric camera frame of each window's proprio frame t, read
+once from the MP4 beside each EgoDex file (resized to `data.image_height` x `data.image_width`)
+and kept as uint8 rows aligned with the states, so a batch indexes them like the proprio.
+
 Order: the sample sequence is an endless concatenation of per-epoch permutations, each drawn
 from (seed, epoch) alone, and step s takes positions s*B .. s*B+B-1 of it. A batch is therefore a
 pure function of (seed, step, batch size): a resumed run at `start_step` sees exactly the
@@ -27,6 +31,7 @@ the same global batch and places only the rows its own devices hold (`put_batch`
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import os
 import queue
@@ -38,7 +43,7 @@ from typing import Any
 
 import jax
 import numpy as np
-from jaxtyping import Bool, Float, Int
+from jaxtyping import Bool, Float, Int, UInt8
 
 from psi0_jax.configs.base import ConfigError
 from psi0_jax.configs.system1 import DataConfig
@@ -52,6 +57,7 @@ from psi0_jax.system2.scene_features import SceneProjection
 from psi0_jax.system2.text_features import FeatureSource
 
 BATCH_KEYS = ("context_tokens", "context_mask", "proprio", "actions", "action_mask")
+IMAGES_KEY = "images"  # one more key with data.images: uint8 [B, H, W, 3]
 SYNTHETIC_MARKER = "synthetic_dataset.json"
 
 Batch = dict[str, np.ndarray]
@@ -84,6 +90,8 @@ class ChunkDataset:
         # Last row of each window's episode: chunk rows past it repeat it (padding at the
         # episode's end). None: every window's chunk lies inside its episode.
         window_last_rows: Int[np.ndarray, " W"] | None = None,
+        # Camera frame per row of `frames` (data.images), or None.
+        image_frames: UInt8[np.ndarray, "F H W 3"] | None = None,
     ):
         if len(window_starts) == 0:
             raise ValueError("ChunkDataset needs at least one window")
@@ -95,6 +103,10 @@ class ChunkDataset:
         self.window_starts = window_starts
         self.window_episode = window_episode
         self.window_last_rows = window_last_rows
+        if image_frames is not None and image_frames.shape[0] != frames.shape[0]:
+            raise ValueError(f"image_frames {image_frames.shape} must be row-aligned with "
+                             f"frames {frames.shape}")
+        self.image_frames = image_frames
         self.context_tokens = context_tokens
         self.context_mask = context_mask
         self.state_stats = state_stats
@@ -237,6 +249,7 @@ class ChunkDataset:
             instructions=tuple(e.instruction for e in episodes),
             **scene,
             window_last_rows=window_last_rows,
+            image_frames=np.concatenate([e.images for e in episodes]) if config.images else None,
         )
 
     def __len__(self) -> int:
@@ -270,7 +283,8 @@ class ChunkDataset:
 
         context_tokens f32 [B, N, C] (N = data.model_context_tokens), context_mask bool [B, N],
         proprio f32 [B, MAX_ACTION_DIM],
-        actions f32 [B, H, MAX_ACTION_DIM], action_mask bool [B, MAX_ACTION_DIM].
+        actions f32 [B, H, MAX_ACTION_DIM], action_mask bool [B, MAX_ACTION_DIM];
+        with images, also images uint8 [B, H, W, 3], the camera frame of each proprio state.
         """
         if batch_size <= 0 or step < 0:
             raise ValueError(f"need batch_size > 0 and step >= 0, got {batch_size}, {step}")
@@ -291,13 +305,16 @@ class ChunkDataset:
             scene_token = self.scene_projection(self.scene_frames[starts])[:, None]
             context_tokens = np.concatenate([context_tokens, scene_token], axis=1)
             context_mask = np.concatenate([context_mask, np.ones((batch_size, 1), bool)], axis=1)
-        return {
+        batch = {
             "context_tokens": context_tokens.astype(np.float32),
             "context_mask": context_mask,
             "proprio": proprio,
             "actions": actions,
             "action_mask": np.broadcast_to(self.action_mask, (batch_size, MAX_ACTION_DIM)).copy(),
         }
+        if self.image_frames is not None:
+            batch[IMAGES_KEY] = self.image_frames[starts]
+        return batch
 
     def batches(self, batch_size: int, seed: int, start_step: int = 0) -> Iterator[Batch]:
         """Endless batches from `start_step` on; resuming at k repeats an unbroken run's k-th."""
@@ -317,6 +334,7 @@ class _Recording:
     confidences: Float[np.ndarray, " T"]  # all ones where the source records none
     instruction: str
     environment_state: Float[np.ndarray, "T S"] | None = None  # joint-space data may have it
+    images: UInt8[np.ndarray, "T H W 3"] | None = None  # camera frames, with data.images
 
     @property
     def num_frames(self) -> int:
@@ -331,9 +349,12 @@ def _read_episodes(config: DataConfig, root: str | os.PathLike, layout: ActionLa
                            e.instruction, e.environment_state)
                 for e in read_lerobot_dataset(root, expected_layout=layout.name)]
     files = find_episode_files(root)
+    read = functools.partial(read_episode, images=config.images,
+                             image_size=(config.image_height, config.image_width))
     with ThreadPoolExecutor(max_workers=max(1, min(num_workers, len(files)))) as pool:
-        episodes: list[Episode] = list(pool.map(read_episode, files))
-    return [_Recording(e.path, e.states, None, e.confidences, e.instruction) for e in episodes]
+        episodes: list[Episode] = list(pool.map(read, files))
+    return [_Recording(e.path, e.states, None, e.confidences, e.instruction, images=e.images)
+            for e in episodes]
 
 
 def _scene_inputs(episodes: list[_Recording], root: str | os.PathLike, config: DataConfig,

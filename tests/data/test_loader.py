@@ -14,6 +14,7 @@ from psi0_jax.data.egodex import read_episode
 from psi0_jax.data.layouts import EGODEX48, MAX_ACTION_DIM
 from psi0_jax.data.loader import (
     BATCH_KEYS,
+    IMAGES_KEY,
     ChunkDataset,
     compute_stats,
     prefetch_to_device,
@@ -63,6 +64,24 @@ def test_batch_keys_shapes_dtypes_and_masks(dataset):
     assert batch["action_mask"][:, :dim].all() and not batch["action_mask"][:, dim:].any()
     assert not batch["proprio"][:, dim:].any() and not batch["actions"][..., dim:].any()
     assert batch["context_mask"].any(axis=1).all()
+
+
+def test_images_are_the_camera_frame_of_each_proprio_state(dataset, dataset_root):
+    root, _ = dataset_root
+    with_images = ChunkDataset.from_config(
+        _config(root, images=True, image_height=24, image_width=32), root,
+        TextProjectionFeatures(TOKENS, FEATURES))
+    batch = with_images.batch_at(2, batch_size=5, seed=4)
+    assert tuple(batch) == (*BATCH_KEYS, IMAGES_KEY)
+    assert batch[IMAGES_KEY].shape == (5, 24, 32, 3) and batch[IMAGES_KEY].dtype == np.uint8
+    _assert_batches_equal({k: batch[k] for k in BATCH_KEYS}, dataset.batch_at(2, 5, seed=4))
+    starts = with_images.window_starts[with_images.window_indices(2, 5, seed=4)]
+    episodes = [read_episode(p, images=True, image_size=(24, 32)) for p in dataset.episode_paths]
+    np.testing.assert_array_equal(batch[IMAGES_KEY],
+                                  np.concatenate([e.images for e in episodes])[starts])
+    assert dataset.image_frames is None and IMAGES_KEY not in dataset.batch_at(0, 2, seed=0)
+    with pytest.raises(ConfigError, match="data.images"):
+        _config(root, source="lerobot", action_layout="g1_36", images=True).validate()
 
 
 def test_unpadded_windows_keep_whole_chunks_inside_the_episode(dataset_root):
