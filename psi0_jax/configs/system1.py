@@ -93,6 +93,12 @@ class FlowConfig:
     beta_min_time: float = 0.001  # pi0 squashes its Beta sample into [0.001, 1]
     num_sample_steps: int = 10  # Euler steps at inference
     max_sample_steps: int = 64  # the sampler compiles once for any step count up to this
+    # Training-time real-time chunking (Psi-0's fine-tuning; Black et al. 2025, "Training-Time
+    # Action Conditioning"): each example draws a delay d uniform in [0, rtc_max_delay], its
+    # first d actions go in clean (flow time 1) and leave the loss, so the model learns to
+    # continue an executed prefix without any guidance at inference (executor "rtc_trained").
+    training_rtc: bool = False
+    rtc_max_delay: int = 8  # largest simulated inference delay, control steps (< chunk_len)
 
     def validate(self, prefix: str = "flow") -> None:
         check_choice(self.time_sampler, TIME_SAMPLERS, f"{prefix}.time_sampler")
@@ -103,6 +109,8 @@ class FlowConfig:
         check(self.max_sample_steps > 0, f"{prefix}.max_sample_steps", "must be positive")
         check(0 < self.num_sample_steps <= self.max_sample_steps, f"{prefix}.num_sample_steps",
               f"must lie in [1, max_sample_steps={self.max_sample_steps}], got {self.num_sample_steps}")
+        check(self.rtc_max_delay >= 0, f"{prefix}.rtc_max_delay",
+              f"must be >= 0 (a delay in control steps), got {self.rtc_max_delay}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -256,6 +264,11 @@ class TrainConfig:
         check(self.keep_checkpoints > 0, "keep_checkpoints", "must be positive")
         check(self.data.chunk_len <= self.model.max_action_len, "data.chunk_len",
               f"{self.data.chunk_len} exceeds model.max_action_len={self.model.max_action_len}")
+        # A delay of the whole chunk would leave no action in the loss.
+        check(not self.flow.training_rtc or self.flow.rtc_max_delay < self.data.chunk_len,
+              "flow.rtc_max_delay",
+              f"{self.flow.rtc_max_delay} must be below data.chunk_len={self.data.chunk_len} "
+              "with flow.training_rtc (at least one action of every chunk is learned)")
         check(self.optim.warmup_steps <= self.num_steps, "optim.warmup_steps",
               f"{self.optim.warmup_steps} exceeds num_steps={self.num_steps}")
         check(not (self.overwrite and self.resume), "resume", "resume and overwrite exclude each other")

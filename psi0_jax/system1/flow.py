@@ -1,6 +1,7 @@
 """Flow matching for action chunks: time samplers, the training loss and the Euler sampler
-(plain, and for real-time chunking either inpainted towards known rows without the Jacobian or
-guided towards them by RTC's exact vector-Jacobian product).
+(plain, and for real-time chunking either inpainted towards known rows without the Jacobian,
+guided towards them by RTC's exact vector-Jacobian product, or, for a model trained with
+training-time RTC, conditioned on an executed prefix held clean at tau = 1).
 
 Convention (DESIGN.md section 2), shared by every module that touches flow time:
 
@@ -9,6 +10,9 @@ Convention (DESIGN.md section 2), shared by every module that touches flow time:
 
 openpi and the public Psi-0 code run time the other way (t = 1 is noise, target eps - a); to
 compare, use tau = 1 - t and negate their velocity.
+
+Flow time is per example, [b], or per action token, [b, h]: training-time real-time chunking
+gives the executed prefix of a chunk tau = 1 (its clean actions) and the rest the example's tau.
 
 The model is seen only as a `VelocityFn` that closes over its parameters and conditioning, so this
 module needs no network and its tests need none either.
@@ -26,8 +30,10 @@ from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 from psi0_jax.configs.base import check_choice
 from psi0_jax.configs.system1 import TIME_SAMPLERS, FlowConfig
 
+# Flow time per example [b] or per action token [b, h].
+FlowTime = Float[Array, " b"] | Float[Array, "b h"]
 # (x_tau, tau) -> velocity dx/dtau; parameters and conditioning are closed over by the caller.
-VelocityFn = Callable[[Float[Array, "b h a"], Float[Array, " b"]], Float[Array, "b h a"]]
+VelocityFn = Callable[[Float[Array, "b h a"], FlowTime], Float[Array, "b h a"]]
 
 # Flow time is always float32: bf16 has only 8 mantissa bits, which would quantise tau to steps
 # of ~0.004 near 1 and make 1 - tau (the distance to the data) collapse to zero.
@@ -64,15 +70,18 @@ def sample_flow_time(key: PRNGKeyArray, batch_size: int, config: FlowConfig) -> 
     return 1.0 - noise_level
 
 
-def _broadcast_time(flow_time: Float[Array, " b"], like: Array) -> Array:
-    """Reshape per-sample time [b] to [b, 1, ..., 1] so it scales every element of a sample."""
-    return flow_time.astype(like.dtype).reshape(flow_time.shape + (1,) * (like.ndim - 1))
+def _broadcast_time(flow_time: FlowTime, like: Array) -> Array:
+    """Reshape per-sample time [b] to [b, 1, ..., 1] (per-token time [b, h] to [b, h, 1, ...])
+    so it scales every element of a sample (of a token)."""
+    return flow_time.astype(like.dtype).reshape(
+        flow_time.shape + (1,) * (like.ndim - flow_time.ndim))
 
 
 def interpolate(
-    noise: Float[Array, "b h a"], actions: Float[Array, "b h a"], flow_time: Float[Array, " b"]
+    noise: Float[Array, "b h a"], actions: Float[Array, "b h a"], flow_time: FlowTime
 ) -> Float[Array, "b h a"]:
-    """The point x(tau) = (1 - tau) * eps + tau * a on the straight path from noise to data."""
+    """The point x(tau) = (1 - tau) * eps + tau * a on the straight path from noise to data;
+    with per-token time each action token sits at its own tau (tau = 1: the clean action)."""
     tau = _broadcast_time(flow_time, actions)
     return (1.0 - tau) * noise.astype(actions.dtype) + tau * actions
 
@@ -98,10 +107,45 @@ def draw_flow_inputs(
     return noise, flow_time
 
 
-def _masked_row_norm(values: Array, mask: Array) -> Array:
-    """Mean over (batch, time) of the L2 norm over real action dims."""
+# Folded into the loss key for the training-time RTC delays, so that noise and flow times are
+# the draws of the same step without it (the two losses compare on equal inputs).
+RTC_DELAY_KEY_SALT = 0x52544344
+
+
+def draw_rtc_delays(key: PRNGKeyArray, batch_size: int, chunk_len: int, max_delay: int
+                    ) -> Int[Array, " b"]:
+    """Training-time RTC's simulated inference delay per example: d ~ U{0, ..., max_delay},
+    clipped below the chunk length so that every chunk keeps an action to learn."""
+    if max_delay < 0:
+        raise ValueError(f"max_delay must be >= 0, got {max_delay}")
+    largest = min(int(max_delay), chunk_len - 1)
+    return jax.random.randint(key, (batch_size,), 0, largest + 1, dtype=jnp.int32)
+
+
+def prefix_token_mask(prefix_len: Int[Array, " b"], chunk_len: int) -> Bool[Array, "b h"]:
+    """True on the first `prefix_len[e]` action tokens of example e (its executed prefix)."""
+    return jnp.arange(chunk_len, dtype=jnp.int32)[None, :] < jnp.asarray(
+        prefix_len, jnp.int32)[:, None]
+
+
+def prefix_flow_time(flow_time: Float[Array, " b"], prefix_len: Int[Array, " b"],
+                     chunk_len: int) -> Float[Array, "b h"]:
+    """Per-token flow time: 1 (clean) on each example's prefix, its own tau elsewhere."""
+    tau = jnp.asarray(flow_time, FLOW_TIME_DTYPE)
+    return jnp.where(prefix_token_mask(prefix_len, chunk_len), jnp.ones((), FLOW_TIME_DTYPE),
+                     tau[:, None])
+
+
+def _masked_row_norm(values: Array, mask: Array,
+                     token_mask: Bool[Array, "b h"] | None = None) -> Array:
+    """Mean over (batch, time) of the L2 norm over real action dims; with `token_mask`, over
+    the tokens it keeps only."""
     squared = jnp.square(jnp.where(mask, values.astype(jnp.float32), 0.0))
-    return jnp.mean(jnp.sqrt(jnp.sum(squared, axis=-1)))
+    norms = jnp.sqrt(jnp.sum(squared, axis=-1))
+    if token_mask is None:
+        return jnp.mean(norms)
+    kept = token_mask.astype(jnp.float32)
+    return jnp.sum(norms * kept) / jnp.maximum(jnp.sum(kept), 1.0)
 
 
 def flow_matching_loss(
@@ -117,6 +161,12 @@ def flow_matching_loss(
     multiply so that even a non-finite prediction there cannot reach the loss or its gradient,
     and the sum is divided by the number of real elements (batch * time * real dims per sample)
     so a wide padded layout does not shrink the loss of a narrow embodiment.
+
+    With `config.training_rtc` (training-time real-time chunking) each example also draws a
+    delay d (`draw_rtc_delays`): its first d action tokens get flow time 1, so the model sees
+    them clean, as the executed prefix it will be given at inference, and they leave the loss
+    (masked per token like padded dims, the sum divided by the real elements of the tokens
+    kept). The model is called with per-token time [b, h].
     """
     if action_mask.shape != (actions.shape[0], actions.shape[-1]):
         raise ValueError(
@@ -124,16 +174,27 @@ def flow_matching_loss(
             f"{(actions.shape[0], actions.shape[-1])}"
         )
     noise, flow_time = draw_flow_inputs(key, actions, config)
+    batch, chunk_len = actions.shape[:2]
+    model_time: FlowTime = flow_time
+    learned_tokens = None  # every token is learned
+    if config.training_rtc:
+        delays = draw_rtc_delays(jax.random.fold_in(key, RTC_DELAY_KEY_SALT), batch, chunk_len,
+                                 config.rtc_max_delay)
+        model_time = prefix_flow_time(flow_time, delays, chunk_len)
+        learned_tokens = ~prefix_token_mask(delays, chunk_len)
     del key
-    x_tau = interpolate(noise, actions, flow_time)
+    # At tau = 1 the interpolant is the clean action itself: (1 - 1) eps + 1 a = a.
+    x_tau = interpolate(noise, actions, model_time)
     target = target_velocity(noise, actions)
-    predicted = velocity_fn(x_tau, flow_time)
+    predicted = velocity_fn(x_tau, model_time)
     if predicted.shape != actions.shape:
         raise ValueError(
             f"velocity_fn returned shape {predicted.shape}, "
             f"expected the action shape {actions.shape}"
         )
     mask = jnp.broadcast_to(action_mask[:, None, :], actions.shape)
+    if learned_tokens is not None:
+        mask = mask & learned_tokens[:, :, None]
     # Accumulate in float32 whatever the compute dtype: bf16 sums over a large batch lose the
     # small differences the loss is made of.
     # Masking the error itself (not only its square) keeps the backward pass clean as well: the
@@ -145,10 +206,12 @@ def flow_matching_loss(
     loss = jnp.sum(squared) / jnp.maximum(num_real, 1.0)
     metrics = {
         "loss": loss,
-        "velocity_norm": _masked_row_norm(predicted, mask),
-        "target_norm": _masked_row_norm(target, mask),
+        "velocity_norm": _masked_row_norm(predicted, mask, learned_tokens),
+        "target_norm": _masked_row_norm(target, mask, learned_tokens),
         "flow_time_mean": jnp.mean(flow_time),
     }
+    if learned_tokens is not None:
+        metrics["rtc_delay_mean"] = jnp.mean(delays.astype(jnp.float32))
     return loss, metrics
 
 
@@ -339,6 +402,53 @@ def sample_actions_guided(
     return jax.lax.fori_loop(0, steps, euler_step, noise)
 
 
+def sample_actions_with_prefix(
+    velocity_fn: VelocityFn,
+    noise: Float[Array, "b h a"],
+    prefix: Float[Array, "b h a"],
+    prefix_len: Int[Array, " b"],
+    num_steps: int | Int[Array, ""],
+    max_steps: int,
+) -> Float[Array, "b h a"]:
+    """`sample_actions` conditioned on an executed prefix, for a model trained with
+    training-time real-time chunking (`FlowConfig.training_rtc`): the first `prefix_len[e]`
+    rows of example e are held at `prefix`'s rows with flow time 1 through every Euler step,
+    exactly as training showed them, and only the other rows are integrated. No guidance and
+    no backward pass: the model has learned to continue what it is given.
+
+    `prefix` has the chunk's shape; its rows from `prefix_len` on are ignored. `prefix_len` is
+    traced (one compilation serves every delay, per example) and clipped into [0, h - 1], the
+    range training draws from (a chunk keeps a row to sample); all zeros integrate every row
+    from noise, the field of `sample_actions` at per-token time. The prefix rows of the output
+    are `prefix`'s, bit for bit.
+    """
+    _check_step_count(num_steps, max_steps)
+    if prefix.shape != noise.shape:
+        raise ValueError(f"prefix has shape {prefix.shape}, expected the chunk shape "
+                         f"{noise.shape}")
+    batch, horizon = noise.shape[:2]
+    prefix_len = jnp.asarray(prefix_len)
+    if prefix_len.shape != (batch,) or not jnp.issubdtype(prefix_len.dtype, jnp.integer):
+        raise ValueError(f"prefix_len has shape {prefix_len.shape} and dtype {prefix_len.dtype}, "
+                         f"expected integers [batch] = ({batch},)")
+    prefix_len = jnp.clip(prefix_len.astype(jnp.int32), 0, horizon - 1)
+    steps = jnp.clip(jnp.asarray(num_steps, dtype=jnp.int32), 1, max_steps)
+    steps_f = steps.astype(FLOW_TIME_DTYPE)
+    step_size = 1.0 / steps_f
+    clean = prefix_token_mask(prefix_len, horizon)[:, :, None]
+    target = prefix.astype(noise.dtype)
+
+    def euler_step(i: Int[Array, ""], x: Float[Array, "b h a"]) -> Float[Array, "b h a"]:
+        tau = prefix_flow_time(jnp.full((batch,), i.astype(FLOW_TIME_DTYPE) / steps_f),
+                               prefix_len, horizon)
+        velocity = velocity_fn(x, tau)
+        stepped = x + step_size.astype(x.dtype) * velocity.astype(x.dtype)
+        # The prefix rows do not move: they are the clean actions at tau = 1 on every step.
+        return jnp.where(clean, x, stepped).astype(x.dtype)
+
+    return jax.lax.fori_loop(0, steps, euler_step, jnp.where(clean, target, noise))
+
+
 def sample_actions_from_key(
     velocity_fn: VelocityFn,
     key: PRNGKeyArray,
@@ -349,20 +459,31 @@ def sample_actions_from_key(
     prefix: Float[Array, "b h a"] | None = None,
     prefix_weights: Float[Array, " h"] | Float[Array, "b h"] | None = None,
     max_guidance_weight: float | None = None,
+    prefix_len: Int[Array, " b"] | None = None,
 ) -> Float[Array, "b h a"]:
     """Draw eps ~ N(0, I) of `shape` = (batch, horizon, action_dim) and run `sample_actions`,
     or, when a `prefix` and its `prefix_weights` are given, `sample_actions_inpainted`
     (Jacobian-free) or with `max_guidance_weight` `sample_actions_guided` (RTC's exact VJP
-    guidance capped at that weight); the same noise for the same key in every case."""
+    guidance capped at that weight), or, when a `prefix` and its length `prefix_len` per
+    example are given, `sample_actions_with_prefix` (training-time RTC: the prefix held clean);
+    the same noise for the same key in every case."""
     _check_step_count(num_steps, max_steps)
-    if (prefix is None) != (prefix_weights is None):
-        raise ValueError("prefix and prefix_weights go together: give both or neither")
+    if prefix_len is not None:
+        if prefix is None or prefix_weights is not None or max_guidance_weight is not None:
+            raise ValueError("prefix_len conditions on a clean prefix: give prefix with it, "
+                             "and neither prefix_weights nor max_guidance_weight")
+    elif (prefix is None) != (prefix_weights is None):
+        raise ValueError("prefix goes with prefix_weights (inpainting, guidance) or with "
+                         "prefix_len (a clean prefix): give one of them, or no prefix")
     if prefix is None and max_guidance_weight is not None:
         raise ValueError("max_guidance_weight guides towards a prefix: give prefix and "
                          "prefix_weights too")
     noise = jax.random.normal(key, shape, dtype=dtype)
     if prefix is None:
         return sample_actions(velocity_fn, noise, num_steps, max_steps)
+    if prefix_len is not None:
+        return sample_actions_with_prefix(velocity_fn, noise, prefix, prefix_len, num_steps,
+                                          max_steps)
     if max_guidance_weight is not None:
         return sample_actions_guided(velocity_fn, noise, prefix, prefix_weights, num_steps,
                                      max_steps, max_guidance_weight)

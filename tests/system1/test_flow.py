@@ -381,8 +381,197 @@ def test_inpainted_sampler_rejects_bad_shapes():
         flow.sample_actions_inpainted(field, noise, noise, jnp.zeros((B + 1, H)), 2, 4)
     with pytest.raises(ValueError, match="num_steps"):
         flow.sample_actions_inpainted(field, noise, noise, jnp.zeros(H), 5, 4)
-    with pytest.raises(ValueError, match="give both or neither"):
+    with pytest.raises(ValueError, match="prefix goes with prefix_weights"):
         flow.sample_actions_from_key(field, _key(), (B, H, A), 2, 4, prefix=noise)
+
+
+# ---------------------------------------------------------------- training-time RTC (loss)
+
+RTC = FlowConfig(training_rtc=True, rtc_max_delay=H - 1)
+
+
+def _token_time(t):
+    """Per-example [b] or per-token [b, h] flow time as [b, h or 1, 1], to scale a chunk."""
+    return t[:, None, None] if t.ndim == 1 else t[:, :, None]
+
+
+def _seen_by_the_model(actions, mask, key, config=RTC):
+    """The (x, t) the RTC loss hands its velocity_fn, and the prefix read back from t (the
+    uniform sampler's tau < 1, so tau = 1 marks exactly the clean prefix tokens)."""
+    seen = {}
+
+    def velocity_fn(x, t):
+        seen["x"], seen["t"] = np.asarray(x), np.asarray(t)
+        return jnp.zeros_like(x)
+
+    flow.flow_matching_loss(velocity_fn, actions, mask, key, config)
+    return seen["x"], seen["t"], seen["t"] == 1.0
+
+
+def test_rtc_delays_are_uniform_up_to_the_max_and_clipped_below_the_chunk():
+    delays = np.asarray(flow.draw_rtc_delays(_key(40), 36_000, 30, 8))
+    assert delays.dtype == np.int32 and delays.min() == 0 and delays.max() == 8
+    np.testing.assert_allclose(np.bincount(delays) / len(delays), 1 / 9, atol=0.01)
+    # A chunk of 4 keeps one action to learn, whatever the max.
+    assert np.asarray(flow.draw_rtc_delays(_key(41), 1000, 4, 8)).max() == 3
+    assert not np.asarray(flow.draw_rtc_delays(_key(42), 100, 4, 0)).any()
+    with pytest.raises(ValueError, match="max_delay"):
+        flow.draw_rtc_delays(_key(), 4, 4, -1)
+
+
+def test_rtc_loss_feeds_the_prefix_clean_at_time_one_and_the_rest_as_before():
+    actions, mask = _actions_and_mask()
+    key = _key(43)
+    noise, tau = (np.asarray(v) for v in flow.draw_flow_inputs(key, actions, RTC))
+    x, t, prefix = _seen_by_the_model(actions, mask, key)
+    assert t.shape == (B, H) and t.dtype == np.float32
+    delays = prefix.sum(axis=1)
+    # A leading run of d tokens per example, d over its whole range [0, H - 1].
+    np.testing.assert_array_equal(prefix, np.arange(H)[None, :] < delays[:, None])
+    assert set(delays) == set(range(H))
+    # The other tokens are at the example's own tau, from the same draw as without RTC.
+    np.testing.assert_array_equal(t[~prefix], np.broadcast_to(tau[:, None], (B, H))[~prefix])
+    np.testing.assert_array_equal(x[prefix], np.asarray(actions)[prefix])  # bit for bit
+    path = (1 - tau[:, None, None]) * noise + tau[:, None, None] * np.asarray(actions)
+    np.testing.assert_allclose(x[~prefix], path[~prefix], atol=1e-6)
+
+
+def test_rtc_loss_masks_exactly_the_prefix_tokens():
+    """Changing a prefix token's target leaves the loss as it is, changing any other token's
+    moves it; the loss is the mean over the real elements of the tokens kept."""
+    actions, mask = _actions_and_mask(real_dims=3)
+    key = _key(44)
+    noise, _ = flow.draw_flow_inputs(key, actions, RTC)
+    _, _, prefix = _seen_by_the_model(actions, mask, key)
+    zero_field = lambda x, t: jnp.zeros_like(x)
+    loss = lambda a: float(flow.flow_matching_loss(zero_field, a, mask, key, RTC)[0])
+    base = loss(actions)
+    kept = ~prefix[:, :, None] & np.asarray(mask)[:, None, :]
+    error = np.asarray(actions - noise)  # target a - eps, prediction 0
+    np.testing.assert_allclose(base, np.sum(np.square(error) * kept) / kept.sum(), rtol=1e-5)
+    example = int(np.argmax(prefix.sum(axis=1)))  # the longest prefix, H - 1 tokens
+    d = int(prefix[example].sum())
+    for token in range(H):
+        moved = loss(actions.at[example, token, 0].add(3.0))
+        if token < d:
+            assert moved == base, token
+        else:
+            assert abs(moved - base) > 1e-4, token
+    # Whatever the model predicts on the prefix, even NaN, reaches neither loss nor gradient.
+    junk = jnp.where(jnp.asarray(prefix)[:, :, None], jnp.nan, jnp.zeros_like(actions))
+    assert float(flow.flow_matching_loss(lambda x, t: junk, actions, mask, key, RTC)[0]) == base
+    grad = jax.grad(lambda s: flow.flow_matching_loss(lambda x, t: s * x + junk, actions, mask,
+                                                      key, RTC)[0])(0.5)
+    assert bool(jnp.isfinite(grad))
+
+
+def test_rtc_loss_with_zero_delay_is_the_plain_loss():
+    actions, mask = _actions_and_mask()
+    key = _key(45)
+    field = lambda x, t: 0.5 * x + _token_time(t)
+    plain, plain_metrics = flow.flow_matching_loss(field, actions, mask, key, FlowConfig())
+    zero, metrics = flow.flow_matching_loss(field, actions, mask, key,
+                                            dataclasses.replace(RTC, rtc_max_delay=0))
+    assert float(zero) == float(plain)
+    assert float(metrics["rtc_delay_mean"]) == 0.0 and "rtc_delay_mean" not in plain_metrics
+    np.testing.assert_allclose(float(metrics["velocity_norm"]),
+                               float(plain_metrics["velocity_norm"]), rtol=1e-6)
+
+
+def test_interpolate_with_per_token_time():
+    actions, _ = _actions_and_mask()
+    noise = jax.random.normal(_key(46), actions.shape)
+    tau = jax.random.uniform(_key(47), (B, H))
+    x = flow.interpolate(noise, actions, tau)
+    expected = (1 - tau[:, :, None]) * noise + tau[:, :, None] * actions
+    np.testing.assert_allclose(np.asarray(x), np.asarray(expected), rtol=1e-6, atol=1e-6)
+    prefix_time = flow.prefix_flow_time(jnp.full((B,), 0.3), jnp.arange(B) % H, H)
+    np.testing.assert_array_equal(np.asarray(prefix_time == 1.0),
+                                  np.arange(H)[None, :] < (np.arange(B) % H)[:, None])
+
+
+# ---------------------------------------------------------------- clean-prefix sampler
+
+
+def _per_token_mixing_field(seed: int = 48):
+    """`_row_mixing_field` for per-token time: every row depends on every other row."""
+    mixing = jax.random.normal(_key(seed), (H, H)) * 0.4
+    return lambda x, t: jnp.einsum("ij,bja->bia", mixing, x) * (1.0 + _token_time(t)) + jnp.sin(x)
+
+
+def test_prefix_sampler_keeps_the_prefix_exactly_and_integrates_the_rest():
+    noise, prefix = jax.random.normal(_key(49), (B, H, A)), jax.random.normal(_key(50), (B, H, A))
+    prefix_len = jnp.arange(B, dtype=jnp.int32) % H
+    field = _per_token_mixing_field()
+    out = np.asarray(flow.sample_actions_with_prefix(field, noise, prefix, prefix_len, 4, 8))
+    clean = np.arange(H)[None, :] < np.asarray(prefix_len)[:, None]
+    np.testing.assert_array_equal(out[clean], np.asarray(prefix)[clean])
+    assert np.isfinite(out).all()
+    # The field sees the prefix at tau = 1 and the rest at the step's tau_i = i / N: with v =
+    # the mean time over the chunk's rows, a free row moves by sum_i (d + (H - d) tau_i) / (H N).
+    mean_time = lambda x, t: jnp.broadcast_to(jnp.mean(t, axis=1)[:, None, None], x.shape)
+    moved = np.asarray(flow.sample_actions_with_prefix(mean_time, noise, prefix, prefix_len, 4,
+                                                       8) - noise)
+    d = np.asarray(prefix_len, np.float64)[:, None, None]
+    expected = np.broadcast_to((d + (H - d) * 3 / 8) / H, moved.shape)
+    np.testing.assert_allclose(moved[~clean], expected[~clean], rtol=1e-5)
+    # The free rows follow the prefix: another prefix moves them, the same prefix does not.
+    other = np.asarray(flow.sample_actions_with_prefix(_per_token_mixing_field(), noise,
+                                                       prefix + 1.0, prefix_len, 4, 8))
+    free = ~clean & (np.asarray(prefix_len) > 0)[:, None]
+    assert not np.allclose(out[free], other[free], atol=1e-3)
+    no_prefix = np.asarray(prefix_len) == 0
+    np.testing.assert_array_equal(out[no_prefix], other[no_prefix])
+
+
+def test_prefix_sampler_without_a_prefix_is_the_plain_sampler_bit_for_bit():
+    noise, prefix = jax.random.normal(_key(51), (B, H, A)), jax.random.normal(_key(52), (B, H, A))
+    field = lambda x, t: jnp.sin(x) - 0.5 * x  # reads no time: the same field either way
+    plain = flow.sample_actions(field, noise, 5, max_steps=8)
+    empty = flow.sample_actions_with_prefix(field, noise, prefix, jnp.zeros((B,), jnp.int32), 5,
+                                            max_steps=8)
+    np.testing.assert_array_equal(np.asarray(empty), np.asarray(plain))
+    # A prefix as long as the chunk is clipped: the last row is still sampled.
+    full = np.asarray(flow.sample_actions_with_prefix(field, noise, prefix,
+                                                      jnp.full((B,), H, jnp.int32), 5, 8))
+    np.testing.assert_array_equal(full[:, :-1], np.asarray(prefix)[:, :-1])
+    assert not np.allclose(full[:, -1], np.asarray(prefix)[:, -1])
+
+
+def test_prefix_sampler_compiles_once_for_any_step_count_and_prefix_lengths():
+    noise, prefix = jax.random.normal(_key(53), (B, H, A)), jax.random.normal(_key(54), (B, H, A))
+    sample = jax.jit(lambda n, d: flow.sample_actions_with_prefix(
+        _per_token_mixing_field(), noise, prefix, d, n, max_steps=8))
+    for steps, offset in ((2, 0), (5, 1), (8, 3)):
+        d = (jnp.arange(B, dtype=jnp.int32) + offset) % H
+        out = np.asarray(sample(jnp.int32(steps), d))
+        clean = np.arange(H)[None, :] < np.asarray(d)[:, None]
+        np.testing.assert_array_equal(out[clean], np.asarray(prefix)[clean])
+    assert sample._cache_size() == 1
+
+
+def test_prefix_sampler_from_key_and_its_refusals():
+    field = _per_token_mixing_field()
+    prefix = jax.random.normal(_key(55), (B, H, A))
+    d = jnp.ones((B,), jnp.int32)
+    out = flow.sample_actions_from_key(field, _key(56), (B, H, A), 3, 8, prefix=prefix,
+                                       prefix_len=d)
+    noise = jax.random.normal(_key(56), (B, H, A))
+    np.testing.assert_array_equal(np.asarray(out), np.asarray(
+        flow.sample_actions_with_prefix(field, noise, prefix, d, 3, 8)))
+    with pytest.raises(ValueError, match="prefix_len"):
+        flow.sample_actions_from_key(field, _key(), (B, H, A), 3, 8, prefix_len=d)
+    with pytest.raises(ValueError, match="prefix_len"):
+        flow.sample_actions_from_key(field, _key(), (B, H, A), 3, 8, prefix=prefix,
+                                     prefix_weights=jnp.ones((H,)), prefix_len=d)
+    with pytest.raises(ValueError, match="prefix goes with"):
+        flow.sample_actions_from_key(field, _key(), (B, H, A), 3, 8, prefix=prefix)
+    with pytest.raises(ValueError, match="prefix has shape"):
+        flow.sample_actions_with_prefix(field, noise, prefix[:, :2], d, 3, 8)
+    with pytest.raises(ValueError, match="prefix_len has shape"):
+        flow.sample_actions_with_prefix(field, noise, prefix, d[:2], 3, 8)
+    with pytest.raises(ValueError, match="prefix_len has shape"):
+        flow.sample_actions_with_prefix(field, noise, prefix, d.astype(jnp.float32), 3, 8)
 
 
 # ---------------------------------------------------------------- Gaussian mixture end to end
