@@ -7,7 +7,12 @@ Two token streams share one joint attention per block (SD3's MM-DiT):
 - the action stream holds the noisy action chunk (projected to `width`).
 
 Each stream keeps its own weights (adaLN-Zero modulation, LayerNorms, QKV, output projection, MLP);
-only the attention mixes them. Flow time tau conditions every block through adaLN. The last block
+only the attention mixes them. Flow time tau conditions every block through adaLN: one tau per
+example [b], or one per action token [b, h] (training-time real-time chunking gives an executed
+prefix tau = 1). Per-token time modulates each action token by its own time embedding, while the
+context stream keeps one modulation per example, from the time of the chunk's last action token
+(never part of a prefix, which is shorter than the chunk: the time of the actions still to be
+denoised; Psi-0's MM-DiT does the same). The last block
 is "pre-only" on the context side: context tokens still supply keys and values, but nothing reads
 their updated state, so the block skips their queries, output projection and MLP.
 
@@ -64,9 +69,10 @@ LAYOUT_SPECIFIC_PARAMS: tuple[tuple[str, ...], ...] = (
 
 
 def _modulated_layer_norm(
-    tokens: Float[Array, "b t d"], shift: Float[Array, "b 1 d"], scale: Float[Array, "b 1 d"]
+    tokens: Float[Array, "b t d"], shift: Float[Array, "b _ d"], scale: Float[Array, "b _ d"]
 ) -> Float[Array, "b t d"]:
-    """LayerNorm without learned affine; adaLN supplies shift and scale from the condition."""
+    """LayerNorm without learned affine; adaLN supplies shift and scale from the condition,
+    one per example ([b, 1, d]) or one per token ([b, t, d])."""
     x = tokens.astype(jnp.float32)
     mean = jnp.mean(x, axis=-1, keepdims=True)
     var = jnp.mean(jnp.square(x - mean), axis=-1, keepdims=True)
@@ -92,12 +98,30 @@ def apply_rope(
     return jnp.concatenate([x1 * cos - x2 * sin, x1 * sin + x2 * cos], axis=-1)
 
 
-def flow_time_features(flow_time: Float[Array, " b"], dim: int) -> Float[Array, "b dim"]:
-    """Sinusoidal features of flow time, float32."""
+def flow_time_features(flow_time: Float[Array, "*t"], dim: int) -> Float[Array, "*t dim"]:
+    """Sinusoidal features of flow time (per example [b] or per token [b, h]), float32."""
     half = dim // 2
     freqs = jnp.exp(-math.log(SINUSOID_MAX_PERIOD) * jnp.arange(half, dtype=jnp.float32) / half)
-    angles = (flow_time.astype(jnp.float32) * FLOW_TIME_SCALE)[:, None] * freqs[None, :]
+    angles = (flow_time.astype(jnp.float32) * FLOW_TIME_SCALE)[..., None] * freqs
     return jnp.concatenate([jnp.cos(angles), jnp.sin(angles)], axis=-1)
+
+
+# The condition a block reads: one vector per example [b, d] for both streams, or, with
+# per-token time, (context [b, d], action [b, h, d]).
+Conditioning = Array | tuple[Array, Array]
+
+
+def _stream_conditions(cond: Conditioning | None) -> tuple[Array | None, Array | None]:
+    """(context condition, action condition) of a block's `cond`."""
+    if isinstance(cond, tuple):
+        return cond
+    return cond, cond
+
+
+def _over_tokens(modulation: Float[Array, "b m"] | Float[Array, "b t m"]) -> Array:
+    """adaLN vectors broadcast over a stream's tokens: one per example [b, m] -> [b, 1, m];
+    one per token [b, t, m] as it is."""
+    return modulation[:, None, :] if modulation.ndim == 2 else modulation
 
 
 def _dense(config: MMDiTConfig, features: int, *, zero_init: bool = False,
@@ -181,12 +205,13 @@ class HeadRMSNorm(nn.Module):
 
 
 class FlowTimeEmbedding(nn.Module):
-    """Flow time tau -> conditioning vector of size `width` (sinusoids, then an MLP)."""
+    """Flow time tau -> conditioning vector of size `width` (sinusoids, then an MLP), per
+    example [b] -> [b, d] or per token [b, h] -> [b, h, d]."""
 
     config: MMDiTConfig
 
     @nn.compact
-    def __call__(self, flow_time: Float[Array, " b"]) -> Float[Array, "b d"]:
+    def __call__(self, flow_time: Float[Array, "*t"]) -> Float[Array, "*t d"]:
         features = flow_time_features(flow_time, self.config.time_embed_dim)
         hidden = nn.silu(_dense(self.config, self.config.width, name="hidden")(features))
         return _dense(self.config, self.config.width, name="out")(hidden)
@@ -217,25 +242,27 @@ class StreamLayers(nn.Module):
             self.mlp_hidden = _dense(cfg, int(width * cfg.mlp_ratio))
             self.mlp_out = _dense(cfg, width)
 
-    def modulation_of(self, cond: Float[Array, "b d"]) -> Float[Array, "b m"]:
-        """The adaLN shifts, scales and gates (concatenated) for conditioning vector `cond`."""
+    def modulation_of(self, cond: Float[Array, "*b d"]) -> Float[Array, "*b m"]:
+        """The adaLN shifts, scales and gates (concatenated) for conditioning vector `cond`
+        (one per example, or one per token)."""
         return self.modulation(nn.silu(cond))
 
     def attention_inputs(
         self,
         tokens: Float[Array, "b t d"],
-        cond: Float[Array, "b d"] | None,
+        cond: Float[Array, "b d"] | Float[Array, "b t d"] | None,
         rope: tuple[Array, Array] | None,
-        modulation: Float[Array, "b m"] | None = None,
+        modulation: Float[Array, "b m"] | Float[Array, "b t m"] | None = None,
     ) -> tuple[Array | None, Array, Array, tuple[Array, ...]]:
         """Queries (None when pre-only), keys and values as [b, t, heads, head_dim].
-        `modulation` (from `modulation_of`) replaces the computation from `cond`."""
+        `modulation` (from `modulation_of`) replaces the computation from `cond`; either is
+        one vector per example or one per token."""
         cfg = self.config
         dtype = jnp.dtype(cfg.dtype)
         num_chunks = 2 if self.pre_only else 6
         if modulation is None:
             modulation = self.modulation_of(cond)
-        modulation = jnp.split(modulation[:, None, :], num_chunks, axis=-1)
+        modulation = jnp.split(_over_tokens(modulation), num_chunks, axis=-1)
         normed = _modulated_layer_norm(tokens, shift=modulation[0], scale=modulation[1])
 
         heads_shape = (*tokens.shape[:2], cfg.num_heads, cfg.width // cfg.num_heads)
@@ -278,23 +305,27 @@ class JointBlock(nn.Module):
         context: Float[Array, "b n d"],
         action: Float[Array, "b h d"],
         key_mask: Bool[Array, "b s"],
-        cond: Float[Array, "b d"] | None,
+        cond: Conditioning | None,
         rope_cos: Float[Array, "h d2"],
         rope_sin: Float[Array, "h d2"],
         modulation: tuple[Array, Array] | None = None,
         modulation_only: bool = False,
     ):
         """The block's update of both streams; with `modulation_only`, just the (context,
-        action) adaLN vectors for `cond` (what `modulation` takes back in a later call)."""
+        action) adaLN vectors for `cond` (what `modulation` takes back in a later call).
+        `cond` is one vector per example or, with per-token time, (context [b, d], action
+        [b, h, d]); the action entry of `modulation` is likewise [b, m] or [b, h, m]."""
         context_layers = StreamLayers(self.config, pre_only=self.context_pre_only, name="context")
         action_layers = StreamLayers(self.config, name="action")
+        context_cond, action_cond = _stream_conditions(cond)
         if modulation_only:
-            return context_layers.modulation_of(cond), action_layers.modulation_of(cond)
+            return context_layers.modulation_of(context_cond), action_layers.modulation_of(
+                action_cond)
         context_mod_in, action_mod_in = (None, None) if modulation is None else modulation
         context_q, context_k, context_v, context_mod = context_layers.attention_inputs(
-            context, cond, rope=None, modulation=context_mod_in)
+            context, context_cond, rope=None, modulation=context_mod_in)
         action_q, action_k, action_v, action_mod = action_layers.attention_inputs(
-            action, cond, rope=(rope_cos, rope_sin), modulation=action_mod_in)
+            action, action_cond, rope=(rope_cos, rope_sin), modulation=action_mod_in)
 
         keys = jnp.concatenate([context_k, action_k], axis=1)
         values = jnp.concatenate([context_v, action_v], axis=1)
@@ -345,24 +376,41 @@ class PairedJointBlock(nn.Module):
         context: Float[Array, "b n d"] | None,
         action: Float[Array, "b h d"] | None,
         key_mask: Bool[Array, "b s"] | None,
-        cond: Float[Array, "b d"] | None,
+        cond: Conditioning | None,
         rope_cos: Float[Array, "h d2"] | None,
         rope_sin: Float[Array, "h d2"] | None,
         modulation: tuple[Array, Array] | None = None,
         modulation_only: bool = False,
     ):
-        if modulation is None or modulation_only:
-            stacked_modulation = self._streams("modulation_of", cond, in_axes=(None,))
-            if modulation_only:
-                return stacked_modulation[0], stacked_modulation[1]
-        else:
-            stacked_modulation = jnp.stack(modulation)
+        if modulation is None:
+            if isinstance(cond, tuple):
+                # Per-token time: one call over both streams needs one shape, so the context's
+                # per-example condition is broadcast over the action tokens and read back once.
+                context_cond, action_cond = cond
+                both = jnp.stack([jnp.broadcast_to(context_cond[:, None], action_cond.shape),
+                                  action_cond])
+                stacked = self._streams("modulation_of", both, in_axes=(0,))
+                modulation = (stacked[0][:, 0], stacked[1])
+            else:
+                stacked = self._streams("modulation_of", cond, in_axes=(None,))
+                modulation = (stacked[0], stacked[1])
+        if modulation_only:
+            return modulation
+        context_mod, action_mod = modulation
         num_context, chunk_len = context.shape[1], action.shape[1]
         length = max(num_context, chunk_len)
 
         def pad(x: Array) -> Array:
             return jnp.pad(x, [(0, 0), (0, length - x.shape[1])] + [(0, 0)] * (x.ndim - 2))
 
+        if action_mod.ndim == 2:
+            stacked_modulation = jnp.stack([context_mod, action_mod])
+        else:
+            # Per-token action modulation: both streams get one vector per (padded) token.
+            stacked_modulation = jnp.stack([
+                jnp.broadcast_to(context_mod[:, None], (context_mod.shape[0], length,
+                                                        context_mod.shape[-1])),
+                pad(action_mod)])
         tokens = jnp.stack([pad(context), pad(action)])
         # The context stream is unrotated: cos 1, sin 0 is the identity rotation.
         cos = jnp.stack([jnp.ones((length, rope_cos.shape[-1]), rope_cos.dtype),
@@ -399,7 +447,7 @@ class ScannedJointBlock(nn.Module):
         self,
         carry: tuple[Array, Array] | None,
         key_mask: Bool[Array, "b s"] | None,
-        cond: Float[Array, "b d"] | None,
+        cond: Conditioning | None,
         rope_cos: Float[Array, "h d2"] | None,
         rope_sin: Float[Array, "h d2"] | None,
         modulation: tuple[Array, Array] | None,
@@ -430,8 +478,9 @@ def _scanned_blocks(config: MMDiTConfig, *, remat: bool = False,
         # the remat's own CSE barrier would only cost speed (flax's advice for remat in scan).
         body = nn.remat(body, prevent_cse=False)
     # key_mask, cond and the RoPE tables are the same for every layer; the stacked modulations
-    # (when given) carry the layer on axis 1, behind the batch axis, as the table holds them,
-    # and the modulation-only outputs are stacked the same way.
+    # (when given) carry the layer on axis 1, behind the batch axis, as the table holds them
+    # (per-token action entries [b, layer, h, m]), and the modulation-only outputs are stacked
+    # the same way.
     scanned = nn.scan(
         body,
         variable_axes={"params": 0},
@@ -449,14 +498,18 @@ class FinalLayer(nn.Module):
     config: MMDiTConfig
 
     @nn.compact
-    def __call__(self, action: Float[Array, "b h d"] | None, cond: Float[Array, "b d"] | None,
-                 modulation: Float[Array, "b m"] | None = None, modulation_only: bool = False):
+    def __call__(self, action: Float[Array, "b h d"] | None, cond: Conditioning | None,
+                 modulation: Float[Array, "b m"] | Float[Array, "b h m"] | None = None,
+                 modulation_only: bool = False):
+        """Only the action stream reaches the output, so per-token time modulates each token
+        by its own condition here as well."""
         if modulation is None:
+            _, action_cond = _stream_conditions(cond)
             modulation = _dense(self.config, 2 * self.config.width, zero_init=True,
-                                name="modulation")(nn.silu(cond))
+                                name="modulation")(nn.silu(action_cond))
         if modulation_only:
             return modulation
-        shift, scale = jnp.split(modulation[:, None, :], 2, axis=-1)
+        shift, scale = jnp.split(_over_tokens(modulation), 2, axis=-1)
         normed = _modulated_layer_norm(action, shift=shift, scale=scale)
         return _dense(self.config, self.config.action_dim, zero_init=True, name="out")(normed)
 
@@ -473,23 +526,29 @@ class MMDiT(nn.Module):
         context_mask: Bool[Array, "b n"],
         proprio: Float[Array, "b p"],
         noisy_actions: Float[Array, "b h a"],
-        flow_time: Float[Array, " b"],
+        flow_time: Float[Array, " b"] | Float[Array, "b h"],
         modulations: dict[str, Any] | None = None,
         modulations_only: bool = False,
         paired_streams: bool = False,
     ):
         """The velocity [b, h, a] (float32).
 
+        `flow_time` is one tau per example [b] or one per action token [b, h] (module doc:
+        each action token is modulated by its own time, the context by the last token's).
+
         Flow time enters only through adaLN, so everything it conditions can be computed
-        apart: `modulations_only=True` returns just those vectors for `flow_time` (the other
-        inputs may be None) as {"block_i": (context, action), "final": ...}, and passing them
-        back as `modulations` skips their computation (`flow_time` is then unused). A sampler
-        computes them for every Euler step before its loop, reading their weights, about a
-        third of the model, once instead of once per step.
+        apart: `modulations_only=True` returns just those vectors for per-example `flow_time`
+        (the other inputs may be None) as {"block_i": (context, action), "final": ...}, and
+        passing them back as `modulations` skips their computation (`flow_time` is then
+        unused). A sampler computes them for every Euler step before its loop, reading their
+        weights, about a third of the model, once instead of once per step. For per-token
+        time, the action entries given back may be per token, [b, h, m]
+        (`token_modulations` builds them from the rows of two times).
 
         With `scan_layers`, the scanned blocks' entry is "blocks": (context [b, depth-1, m],
-        action [b, depth-1, m]), the layer axis behind the batch axis so that every leaf of
-        the table has the flow-time batch first; "block_{depth-1}" and "final" are as above.
+        action [b, depth-1, m] or per token [b, depth-1, h, m]), the layer axis behind the
+        batch axis so that every leaf of the table has the flow-time batch first;
+        "block_{depth-1}" and "final" are as above.
 
         `paired_streams=True` runs the full blocks as `PairedJointBlock`s, on params converted
         by `pair_stream_params` (the same function; fewer, larger kernels at small batch).
@@ -510,6 +569,10 @@ class MMDiT(nn.Module):
                 return PairedJointBlock(cfg, name=f"block_{index}")
             return block_cls(cfg, name=f"block_{index}")
         if modulations_only:
+            if flow_time.ndim != 1:
+                raise ValueError(f"modulations_only takes one flow time per table row [k], got "
+                                 f"shape {tuple(flow_time.shape)}; build per-token "
+                                 "modulations from the rows with token_modulations")
             cond = FlowTimeEmbedding(cfg, name="flow_time_embed")(flow_time)
             if cfg.scan_layers:
                 _, stacked = _scanned_blocks(cfg, modulation_only=True)(
@@ -529,8 +592,12 @@ class MMDiT(nn.Module):
         _attention_implementation(cfg)  # fail before any work if cuDNN cannot run here
         batch, chunk_len = noisy_actions.shape[:2]
 
-        cond = (None if modulations is not None
-                else FlowTimeEmbedding(cfg, name="flow_time_embed")(flow_time))
+        cond: Conditioning | None = None
+        if modulations is None:
+            time_embedding = FlowTimeEmbedding(cfg, name="flow_time_embed")(flow_time)
+            # Per-token time: the action tokens read their own rows, the context the last's.
+            cond = (time_embedding if flow_time.ndim == 1
+                    else (time_embedding[:, -1], time_embedding))
         context = _dense(cfg, cfg.width, name="context_in")(context_tokens)
         proprio_token = _dense(cfg, cfg.width, name="proprio_in")(proprio)[:, None, :]
         context = jnp.concatenate([context, proprio_token], axis=1)
@@ -589,8 +656,41 @@ def _check_input_shapes(config: MMDiTConfig, context_tokens: Array, context_mask
              context_mask.shape)
     if tuple(proprio.shape) != (batch, config.proprio_dim):
         fail("proprio", f"[batch={batch}, proprio_dim={config.proprio_dim}]", proprio.shape)
-    if tuple(flow_time.shape) != (batch,):
-        fail("flow_time", f"[batch={batch}]", flow_time.shape)
+    if tuple(flow_time.shape) not in ((batch,), (batch, chunk_len)):
+        fail("flow_time", f"[batch={batch}] or, per action token, [batch={batch}, "
+             f"chunk_len={chunk_len}]", flow_time.shape)
+
+
+def token_modulations(free: dict[str, Any], clean: dict[str, Any],
+                      clean_tokens: Bool[Array, "b h"]) -> dict[str, Any]:
+    """Per-token `modulations` for `MMDiT` from the table rows of two flow times (as
+    `modulations_only` makes them): action token j of example e is modulated with `clean`'s
+    vectors where `clean_tokens[e, j]` and with `free`'s elsewhere; the context keeps `free`'s,
+    the time of the last action token, which a prefix never reaches.
+
+    `free` has the batch axis b first, `clean` b or 1. Training-time real-time chunking needs
+    only these two times per chunk (its prefix at tau = 1, the rest at the step's tau), so a
+    sampler that hoisted both rows pays an elementwise select per step for its prefix instead
+    of a per-token pass through the modulation weights.
+    """
+    mask = jnp.asarray(clean_tokens, bool)
+
+    def per_token(free_rows: Array, clean_rows: Array, layer_axes: int) -> Array:
+        # [b, (layer,) m] -> [b, (layer,) h, m]: the token axis goes in front of the vector.
+        token_axis = 1 + layer_axes
+        shape = (mask.shape[0],) + (1,) * layer_axes + (mask.shape[1], 1)
+        return jnp.where(mask.reshape(shape), jnp.expand_dims(clean_rows, token_axis),
+                         jnp.expand_dims(free_rows, token_axis))
+
+    out: dict[str, Any] = {}
+    for name, entry in free.items():
+        if name == "final":
+            out[name] = per_token(entry, clean[name], 0)
+        else:
+            context, action = entry
+            layer_axes = 1 if name == SCANNED_BLOCKS else 0
+            out[name] = (context, per_token(action, clean[name][1], layer_axes))
+    return out
 
 
 # ----------------------------------------------------------------------------------------------
@@ -728,12 +828,15 @@ def get_model_preset(name: str) -> MMDiTConfig:
     return MODEL_PRESETS[name]
 
 
-def forward_flops_per_sample(config: MMDiTConfig, chunk_len: int, num_context_tokens: int) -> float:
+def forward_flops_per_sample(config: MMDiTConfig, chunk_len: int, num_context_tokens: int,
+                             per_token_time: bool = False) -> float:
     """Matmul FLOPs (2*m*k*n per [m,k]@[k,n]) of one forward pass for one sample.
 
     Counts every projection, the per-sample modulation and time MLP, and both attention matmuls
     over all tokens (padding included: it is computed). Elementwise work is left out. A training
-    step costs about 3x this (forward plus a backward of twice the forward).
+    step costs about 3x this (forward plus a backward of twice the forward). With
+    `per_token_time` (training-time real-time chunking) the time MLP, the action stream's
+    modulation and the final layer's run once per action token instead of once per sample.
     """
     width = config.width
     mlp_width = int(width * config.mlp_ratio)
@@ -743,18 +846,22 @@ def forward_flops_per_sample(config: MMDiTConfig, chunk_len: int, num_context_to
     def matmul(m: int, k: int, n: int) -> float:
         return 2.0 * m * k * n
 
-    def full_stream(num_tokens: int) -> float:
-        return (matmul(1, width, 6 * width)  # adaLN modulation, once per sample
+    # Per-sample time conditions once; per-token time once per action token.
+    action_conditions = chunk_len if per_token_time else 1
+
+    def full_stream(num_tokens: int, num_conditions: int = 1) -> float:
+        return (matmul(num_conditions, width, 6 * width)  # adaLN modulation
                 + matmul(num_tokens, width, 3 * width)  # q, k, v
                 + matmul(num_tokens, width, width)  # attention output
                 + 2 * matmul(num_tokens, width, mlp_width))  # MLP in and out
 
-    flops = matmul(1, config.time_embed_dim, width) + matmul(1, width, width)
+    flops = (matmul(action_conditions, config.time_embed_dim, width)
+             + matmul(action_conditions, width, width))
     flops += (matmul(num_context_tokens, config.context_dim, width)
               + matmul(1, config.proprio_dim, width)
               + matmul(chunk_len, config.action_dim, width))
     for index in range(config.depth):
-        flops += full_stream(chunk_len)
+        flops += full_stream(chunk_len, action_conditions)
         if index == config.depth - 1:  # pre-only context: modulation and k, v
             flops += matmul(1, width, 2 * width) + matmul(num_context, width, 2 * width)
             num_queries = chunk_len
@@ -763,5 +870,6 @@ def forward_flops_per_sample(config: MMDiTConfig, chunk_len: int, num_context_to
             num_queries = num_keys
         # scores q @ k^T and weighted sum p @ v, summed over heads (heads * head_dim = width)
         flops += 2 * matmul(num_queries, width, num_keys)
-    flops += matmul(1, width, 2 * width) + matmul(chunk_len, width, config.action_dim)
+    flops += (matmul(action_conditions, width, 2 * width)
+              + matmul(chunk_len, width, config.action_dim))
     return flops

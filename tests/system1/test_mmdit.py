@@ -21,6 +21,7 @@ from psi0_jax.system1.mmdit import (
     init_params,
     pair_stream_params,
     stack_block_params,
+    token_modulations,
     unpair_stream_params,
     unstack_block_params,
 )
@@ -281,11 +282,13 @@ def test_stack_and_unstack_block_params_are_inverse(depth):
         dataclasses.replace(scanned, scan_layers=False), CHUNK, NUM_CONTEXT)
 
 
-@pytest.mark.parametrize(("depth", "remat", "unroll_stacked"),
-                         [(3, False, False), (3, True, False), (3, False, True)])
-def test_scanned_blocks_give_the_unrolled_gradients(depth, remat, unroll_stacked):
+@pytest.mark.parametrize(("depth", "remat", "unroll_stacked", "training_rtc"),
+                         [(3, False, False, False), (3, True, False, False),
+                          (3, False, True, False), (3, True, False, True)])
+def test_scanned_blocks_give_the_unrolled_gradients(depth, remat, unroll_stacked, training_rtc):
     # unroll_stacked: the same stacked weights, run unrolled inside the loss; its gradient must
-    # come back stacked, as the optimizer holds them.
+    # come back stacked, as the optimizer holds them. training_rtc: per-token time through
+    # the scan and its remat.
     unrolled, scanned, params, stacked = unrolled_and_scanned(depth)
     scanned = dataclasses.replace(scanned, remat=remat, unroll_stacked=unroll_stacked)
     keys = jax.random.split(jax.random.key(7), 3)
@@ -298,7 +301,7 @@ def test_scanned_blocks_give_the_unrolled_gradients(depth, remat, unroll_stacked
                  [[30], [TINY.action_dim]])}
 
     def grads(config, p):
-        expert = ActionExpert(config, FlowConfig())
+        expert = ActionExpert(config, FlowConfig(training_rtc=training_rtc, rtc_max_delay=8))
         return jax.jit(jax.grad(lambda q: expert.loss(q, batch, keys[1])[0]))(p)
 
     expected = stack_block_params(grads(unrolled, params), depth)
@@ -359,3 +362,114 @@ def test_paired_streams_refuse_unconverted_params(tiny_params, inputs):
         MMDiT(TINY).apply({"params": tiny_params}, **inputs, paired_streams=True)
     with pytest.raises(KeyError, match="block_0 .. block_2"):
         pair_stream_params(tiny_params, depth=3)
+
+
+# ------------------------------------------------------------------ per-token flow time
+def _prefix_time(flow_time, prefix_len, chunk_len=CHUNK):
+    """tau = 1 on each example's first prefix_len action tokens, its own tau elsewhere."""
+    clean = jnp.arange(chunk_len)[None, :] < jnp.asarray(prefix_len)[:, None]
+    return jnp.where(clean, 1.0, flow_time[:, None])
+
+
+def _per_token(inputs):
+    """The same inputs with the per-example time repeated for every action token."""
+    chunk_len = inputs["noisy_actions"].shape[1]
+    return {**inputs, "flow_time": jnp.broadcast_to(inputs["flow_time"][:, None],
+                                                    (BATCH, chunk_len))}
+
+
+@functools.cache
+def jitted_table(config):
+    model = MMDiT(config)
+    return jax.jit(lambda params, flow_time: model.apply(
+        {"params": params}, None, None, None, None, flow_time, modulations_only=True))
+
+
+@functools.cache
+def jitted_apply_given(config):
+    model = MMDiT(config)
+    return jax.jit(lambda params, inputs, modulations: model.apply(
+        {"params": params}, **inputs, modulations=modulations))
+
+
+def test_per_token_time_of_equal_entries_is_the_per_example_velocity(perturbed_params, inputs,
+                                                                     perturbed_output):
+    got = np.asarray(jitted_apply(TINY)(perturbed_params, _per_token(inputs)))
+    np.testing.assert_allclose(got, perturbed_output, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("chunk_len", [16, 4])
+def test_per_token_time_through_scanned_and_paired_blocks(chunk_len):
+    """Scanned blocks and paired streams (actions padded to the context, or the context to
+    them) take per-token time too, and agree with the unrolled blocks on it."""
+    unrolled, scanned, params, stacked = unrolled_and_scanned(2)
+    inputs = make_inputs(unrolled, chunk_len=chunk_len, seed=5)
+    equal = _per_token(inputs)
+    prefixed = {**inputs, "flow_time": _prefix_time(inputs["flow_time"], [2, 0], chunk_len)}
+    expected = np.asarray(jitted_apply(unrolled)(params, inputs))
+    paired = pair_stream_params(params, unrolled.depth)
+    for per_token, reference in ((equal, expected), (prefixed, None)):
+        unrolled_out = np.asarray(jitted_apply(unrolled)(params, per_token))
+        if reference is not None:
+            np.testing.assert_allclose(unrolled_out, reference, rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(np.asarray(jitted_apply(scanned)(stacked, per_token)),
+                                   unrolled_out, rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(np.asarray(paired_apply(unrolled)(paired, per_token)),
+                                   unrolled_out, rtol=1e-5, atol=1e-5)
+
+
+def test_per_token_time_modulates_each_action_token_by_its_own_time(perturbed_params, inputs,
+                                                                    perturbed_output):
+    """A clean prefix (tau = 1 on the first tokens) gives the network of per-token
+    modulations built from the rows of the example's tau and of 1: every action token is
+    modulated by its own time, the context by the free tokens' (the last token's)."""
+    prefix_len = jnp.array([3, 0])
+    time = _prefix_time(inputs["flow_time"], prefix_len)
+    got = np.asarray(jitted_apply(TINY)(perturbed_params, {**inputs, "flow_time": time}))
+    table = jitted_table(TINY)
+    modulations = token_modulations(table(perturbed_params, inputs["flow_time"]),
+                                    table(perturbed_params, jnp.ones((1,))), time >= 1.0)
+    assert modulations["block_0"][1].shape == (BATCH, CHUNK, 6 * TINY.width)
+    assert modulations["block_0"][0].shape == (BATCH, 6 * TINY.width)
+    assert modulations["final"].shape == (BATCH, CHUNK, 2 * TINY.width)
+    given = np.asarray(jitted_apply_given(TINY)(perturbed_params, inputs, modulations))
+    np.testing.assert_allclose(given, got, rtol=1e-5, atol=1e-6)
+    # Example 1 has no prefix: the per-example velocity; example 0's has moved.
+    np.testing.assert_allclose(got[1], perturbed_output[1], rtol=1e-5, atol=1e-6)
+    assert not np.allclose(got[0], perturbed_output[0], atol=1e-4)
+
+    # The scanned layout's per-token table puts the token axis behind the layer axis.
+    _, scanned, _, stacked = unrolled_and_scanned(3)
+    scanned_table = token_modulations(jitted_table(scanned)(stacked, inputs["flow_time"]),
+                                      jitted_table(scanned)(stacked, jnp.ones((1,))),
+                                      time >= 1.0)
+    assert scanned_table["blocks"][1].shape == (BATCH, 2, CHUNK, 6 * TINY.width)
+    direct = jitted_apply(scanned)(stacked, {**inputs, "flow_time": time})
+    np.testing.assert_allclose(np.asarray(jitted_apply_given(scanned)(stacked, inputs,
+                                                                      scanned_table)),
+                               np.asarray(direct), rtol=1e-5, atol=1e-5)
+
+
+def test_flow_time_of_another_shape_names_the_input(perturbed_params, inputs):
+    bad = {**inputs, "flow_time": jnp.zeros((BATCH, CHUNK + 1))}
+    with pytest.raises(ValueError, match="flow_time.*per action token"):
+        MMDiT(TINY).apply({"params": perturbed_params}, **bad)
+    with pytest.raises(ValueError, match="modulations_only takes one flow time per table row"):
+        jitted_table(TINY)(perturbed_params, jnp.zeros((3, CHUNK)))
+
+
+def test_forward_flops_with_per_token_time(tiny_params, inputs):
+    """The time MLP and the action stream's and final layer's modulations run per token."""
+    width, depth = TINY.width, TINY.depth
+    per_example = forward_flops_per_sample(TINY, CHUNK, NUM_CONTEXT)
+    per_token = forward_flops_per_sample(TINY, CHUNK, NUM_CONTEXT, per_token_time=True)
+    once = 2 * (TINY.time_embed_dim * width + width * width + depth * width * 6 * width
+                + width * 2 * width)
+    assert per_token - per_example == (CHUNK - 1) * once
+    compiled = jax.jit(lambda p, x: MMDiT(TINY).apply({"params": p}, **x)).lower(
+        tiny_params, _per_token(inputs)).compile()
+    cost = compiled.cost_analysis()
+    cost = cost[0] if isinstance(cost, list) else cost
+    if not cost or "flops" not in cost:
+        pytest.skip("backend reports no cost analysis")
+    assert 0.95 < cost["flops"] / (BATCH * per_token) < 1.25
