@@ -11,11 +11,17 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Bool, Float
+from jaxtyping import Array, Bool, Float, Int
 
 from psi0_jax.configs.system1 import FlowConfig, MMDiTConfig
 from psi0_jax.system1 import flow
-from psi0_jax.system1.mmdit import MMDiT, init_params, pair_stream_params, unstack_block_params
+from psi0_jax.system1.mmdit import (
+    MMDiT,
+    init_params,
+    pair_stream_params,
+    token_modulations,
+    unstack_block_params,
+)
 
 Params = Any
 # What System-1 sees: System-2 feature tokens plus proprioception (normalised, padded).
@@ -38,7 +44,7 @@ class ActionExpert:
         return init_params(self.model_config, key, chunk_len, num_context_tokens)
 
     def _velocity(self, params: Params, observation: Observation,
-                  noisy_actions: Float[Array, "b h a"], flow_time: Float[Array, " b"],
+                  noisy_actions: Float[Array, "b h a"], flow_time: flow.FlowTime,
                   modulations: Any = None) -> Float[Array, "b h a"]:
         return self.network.apply(
             {"params": params},
@@ -52,7 +58,7 @@ class ActionExpert:
         )
 
     def velocity_fn(self, params: Params, observation: Observation) -> flow.VelocityFn:
-        def velocity(noisy_actions: Float[Array, "b h a"], flow_time: Float[Array, " b"]):
+        def velocity(noisy_actions: Float[Array, "b h a"], flow_time: flow.FlowTime):
             return self._velocity(params, observation, noisy_actions, flow_time)
 
         return velocity
@@ -64,7 +70,8 @@ class ActionExpert:
                                   modulations_only=True, paired_streams=self.paired_streams)
 
     def hoisted_velocity_fn(self, params: Params, observation: Observation,
-                            num_steps: int | Array) -> flow.VelocityFn:
+                            num_steps: int | Array, clean_prefix: bool = False
+                            ) -> flow.VelocityFn:
         """`velocity_fn` for an N-step Euler sampler, with the time conditioning hoisted.
 
         Flow time reaches the network only through adaLN, and a sampler visits the known
@@ -73,19 +80,37 @@ class ActionExpert:
         up; the modulation weights, about a third of the parameters, are then read once per
         chunk instead of once per step. The same velocity as `velocity_fn` at those times, for
         samplers that give every batch row the same tau (as `flow.sample_actions` does).
+
+        With `clean_prefix` the table has one row more, tau = 1, computed in the same pass,
+        and the field takes per-token time [b, h] whose tokens are either at the step's tau
+        or at 1 (`flow.sample_actions_with_prefix`): the prefix tokens then cost an
+        elementwise select per step (`mmdit.token_modulations`), nothing more.
         """
         max_steps = self.flow_config.max_sample_steps
         steps = jnp.clip(jnp.asarray(num_steps, jnp.int32), 1, max_steps).astype(
             flow.FLOW_TIME_DTYPE)
-        table = self.modulation_table(
-            params, jnp.arange(max_steps, dtype=flow.FLOW_TIME_DTYPE) / steps)
+        times = jnp.arange(max_steps, dtype=flow.FLOW_TIME_DTYPE) / steps
+        if clean_prefix:
+            times = jnp.concatenate([times, jnp.ones((1,), flow.FLOW_TIME_DTYPE)])
+        table = self.modulation_table(params, times)
 
-        def velocity(noisy_actions: Float[Array, "b h a"], flow_time: Float[Array, " b"]):
-            index = jnp.clip(jnp.round(flow_time[0] * steps).astype(jnp.int32), 0,
-                             max_steps - 1)
-            batch = noisy_actions.shape[0]
-            modulations = jax.tree.map(
+        def step_rows(step_time: Float[Array, ""], batch: int) -> Any:
+            index = jnp.clip(jnp.round(step_time * steps).astype(jnp.int32), 0, max_steps - 1)
+            return jax.tree.map(
                 lambda rows: jnp.broadcast_to(rows[index], (batch, *rows.shape[1:])), table)
+
+        def velocity(noisy_actions: Float[Array, "b h a"], flow_time: flow.FlowTime):
+            batch = noisy_actions.shape[0]
+            if flow_time.ndim == 1:
+                modulations = step_rows(flow_time[0], batch)
+            else:
+                if not clean_prefix:
+                    raise ValueError("per-token flow time needs the tau = 1 row: build the "
+                                     "field with clean_prefix=True")
+                # The last token is never in the prefix: its time is the step's.
+                clean_rows = jax.tree.map(lambda rows: rows[max_steps:], table)
+                modulations = token_modulations(step_rows(flow_time[0, -1], batch), clean_rows,
+                                                flow_time >= 1.0)
             return self._velocity(params, observation, noisy_actions, flow_time, modulations)
 
         return velocity
@@ -141,6 +166,7 @@ class ActionExpert:
         prefix: Float[Array, "b h a"] | None = None,
         prefix_weights: Float[Array, " h"] | Float[Array, "b h"] | None = None,
         max_guidance_weight: float | None = None,
+        prefix_len: Int[Array, " b"] | None = None,
     ) -> Float[Array, "b h a"]:
         """An action chunk in normalised units; padded dims carry no meaning.
 
@@ -150,13 +176,17 @@ class ActionExpert:
         the same as without, and all-zero weights give the plain sample. With
         `max_guidance_weight` the pull is RTC's exact guidance instead, a vector-Jacobian
         product through the network per step capped at that weight
-        (`flow.sample_actions_guided`).
+        (`flow.sample_actions_guided`). With `prefix` and `prefix_len` (per example, traced)
+        instead, the first `prefix_len` rows are given to the model clean at tau = 1 and kept,
+        and the rest is sampled conditioned on them (`flow.sample_actions_with_prefix`), as a
+        model trained with `flow.training_rtc` expects; no guidance.
         """
         batch = observation["proprio"].shape[0]
         steps = self.flow_config.num_sample_steps if num_steps is None else num_steps
         expert, params = self.sampling_layout(params)
         return flow.sample_actions_from_key(
-            expert.hoisted_velocity_fn(params, observation, steps),
+            expert.hoisted_velocity_fn(params, observation, steps,
+                                       clean_prefix=prefix_len is not None),
             key,
             (batch, chunk_len, self.model_config.action_dim),
             steps,
@@ -164,6 +194,7 @@ class ActionExpert:
             prefix=prefix,
             prefix_weights=prefix_weights,
             max_guidance_weight=max_guidance_weight,
+            prefix_len=prefix_len,
         )
 
 

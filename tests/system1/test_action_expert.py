@@ -233,3 +233,85 @@ def test_paired_stream_sampling_equals_the_plain_sample(unrolled_and_scanned, ob
     again = expert.sample(converted, observation, key, CHUNK, num_steps, prefix=prefix,
                           prefix_weights=prefix_weights)
     np.testing.assert_allclose(np.asarray(again), np.asarray(reference), rtol=1e-5, atol=1e-5)
+
+
+# ------------------------------------------------------------------ clean prefix (training-time RTC)
+@pytest.fixture(scope="module")
+def prefix_sample(expert_and_params):
+    expert, params = expert_and_params
+
+    @jax.jit
+    def run(observation, key, prefix, prefix_len):
+        return expert.sample(params, observation, key, CHUNK, STEPS, prefix=prefix,
+                             prefix_len=prefix_len)
+
+    return run
+
+
+def test_sample_with_a_clean_prefix_keeps_it_and_conditions_the_rest(sample, prefix_sample,
+                                                                     observation,
+                                                                     expert_and_params):
+    """The prefix rows come back bit for bit; the rest differs from the plain sample (the
+    model reads the prefix); one compilation serves every prefix length per example."""
+    width = expert_and_params[0].model_config.action_dim
+    prefix = jax.random.normal(jax.random.key(3), (BATCH, CHUNK, width))
+    plain, _ = sample(observation, jax.random.key(4), prefix, jnp.zeros((CHUNK,)))
+    for lengths in ([3, 5], [0, 7], [1, 1]):
+        prefix_len = jnp.asarray(lengths, jnp.int32)
+        chunk = np.asarray(prefix_sample(observation, jax.random.key(4), prefix, prefix_len))
+        assert chunk.shape == (BATCH, CHUNK, width) and np.isfinite(chunk).all()
+        for example, d in enumerate(lengths):
+            np.testing.assert_array_equal(chunk[example, :d], np.asarray(prefix[example, :d]))
+            if d:
+                assert not np.allclose(chunk[example, -1], np.asarray(plain[example, -1]),
+                                       atol=1e-4)
+    assert prefix_sample._cache_size() == 1
+
+
+def test_sample_with_an_empty_prefix_is_the_plain_sample(sample, prefix_sample, observation,
+                                                          expert_and_params):
+    width = expert_and_params[0].model_config.action_dim
+    prefix = jax.random.normal(jax.random.key(5), (BATCH, CHUNK, width))
+    plain, _ = sample(observation, jax.random.key(6), prefix, jnp.zeros((CHUNK,)))
+    empty = prefix_sample(observation, jax.random.key(6), prefix, jnp.zeros((BATCH,), jnp.int32))
+    np.testing.assert_allclose(np.asarray(empty), np.asarray(plain), rtol=1e-5, atol=1e-5)
+
+
+def test_hoisted_clean_prefix_sample_equals_the_per_step_network(prefix_sample,
+                                                                 expert_and_params,
+                                                                 observation):
+    """The table's tau = 1 row, selected per token, is the network called with per-token
+    time at every Euler step."""
+    from psi0_jax.system1 import flow
+
+    expert, params = expert_and_params
+    width = expert.model_config.action_dim
+    prefix = jax.random.normal(jax.random.key(7), (BATCH, CHUNK, width))
+    prefix_len = jnp.asarray([2, 6], jnp.int32)
+    reference = flow.sample_actions_from_key(
+        expert.velocity_fn(params, observation), jax.random.key(8), (BATCH, CHUNK, width), STEPS,
+        expert.flow_config.max_sample_steps, prefix=prefix, prefix_len=prefix_len)
+    hoisted = prefix_sample(observation, jax.random.key(8), prefix, prefix_len)
+    np.testing.assert_allclose(np.asarray(hoisted), np.asarray(reference), rtol=1e-5, atol=1e-5)
+    with pytest.raises(ValueError, match="clean_prefix=True"):
+        expert.hoisted_velocity_fn(params, observation, STEPS)(
+            prefix, jnp.ones((BATCH, CHUNK)))
+
+
+@pytest.mark.parametrize("layout", ["scanned", "paired"])
+def test_clean_prefix_sample_in_other_weight_layouts(unrolled_and_scanned, observation, layout):
+    """Scanned weights (unrolled for sampling) and paired streams (per-token action
+    modulation padded with the actions) sample the same conditioned chunk."""
+    unrolled, params, scanned, stacked = unrolled_and_scanned
+    source, weights = (scanned, stacked) if layout == "scanned" else (unrolled, params)
+    if layout == "paired":
+        source = dataclasses.replace(source, model_config=dataclasses.replace(
+            source.model_config, paired_stream_sampling=True))
+    prefix = jax.random.normal(jax.random.key(5), (BATCH, CHUNK, unrolled.model_config.action_dim))
+    prefix_len = jnp.asarray([3, 1], jnp.int32)
+    key, num_steps = jax.random.key(9), 3
+    reference = unrolled.sample(params, observation, key, CHUNK, num_steps, prefix=prefix,
+                                prefix_len=prefix_len)
+    got = source.sample(weights, observation, key, CHUNK, num_steps, prefix=prefix,
+                        prefix_len=prefix_len)
+    np.testing.assert_allclose(np.asarray(got), np.asarray(reference), rtol=1e-5, atol=1e-5)

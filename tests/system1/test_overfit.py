@@ -56,3 +56,41 @@ def test_tiny_model_overfits_eight_chunks(tmp_path):
                               batch["action_mask"]))
     print(f"loss {first:.4f} -> {last:.4f}; sample mse {error:.4f} vs spread {spread:.4f}")
     assert error < 0.05 * spread, (error, spread)
+
+
+def test_training_rtc_loss_is_finite_and_falls():
+    """A few dozen steps of the tiny model with training-time real-time chunking on: the
+    prefix-masked loss stays finite and falls, and the step reports the delays it drew."""
+    base = get_train_config("debug")
+    flow = dataclasses.replace(base.flow, training_rtc=True, rtc_max_delay=5)
+    config = dataclasses.replace(
+        base, flow=flow,
+        optim=OptimizerConfig(learning_rate=2e-3, schedule="constant", warmup_steps=5,
+                              weight_decay=0.0, ema_decay=0.0))
+    config.validate()
+    model, chunk, num_steps = config.model, config.data.chunk_len, 60
+    keys = jax.random.split(jax.random.key(4), 3)
+    phase = jax.random.uniform(keys[0], (8, 1, 1), maxval=6.0)
+    time = jnp.arange(chunk, dtype=jnp.float32)[None, :, None] / chunk
+    dims = jnp.arange(model.action_dim, dtype=jnp.float32)[None, None, :]
+    batch = {"actions": jnp.sin(phase + 3.0 * time + 0.3 * dims),  # smooth chunks, one per phase
+             "action_mask": jnp.ones((8, model.action_dim), bool),
+             "context_tokens": jax.random.normal(keys[1], (8, 4, model.context_dim)),
+             "context_mask": jnp.ones((8, 4), bool),
+             "proprio": jnp.sin(phase[:, 0] + 0.3 * dims[0])}
+
+    expert = ActionExpert(config.model, config.flow)
+    optimizer = make_optimizer(config.optim, num_steps)
+    state = create_train_state(expert.init(keys[2], chunk, 4), optimizer)
+    step = jax.jit(make_train_step(expert, optimizer, ema_decay=0.0), donate_argnums=0)
+
+    def run(state, _):
+        state, metrics = step(state, batch, jax.random.key(5))
+        return state, (metrics["loss"], metrics["rtc_delay_mean"])
+
+    _, (losses, delays) = jax.lax.scan(run, state, None, length=num_steps)
+    losses, delays = np.asarray(losses), np.asarray(delays)
+    assert np.all(np.isfinite(losses))
+    assert 0.0 < delays.mean() < 5.0  # U{0..5} over 8 examples, mean 2.5
+    first, last = losses[:10].mean(), losses[-10:].mean()
+    assert last < 0.5 * first, (first, last)
