@@ -146,7 +146,8 @@ def _posttrain_g1() -> TrainConfig:
 @TRAIN_CONFIGS.register("finetune_g1")
 def _finetune_g1() -> TrainConfig:
     # Psi-0's fine-tuning recipe: chunk 30, global batch 128, lr 1e-4 cosine, 40k steps, bf16
-    # compute (fp32 master weights). Same layout as post-training, so every weight carries over.
+    # compute (fp32 master weights), training-time real-time chunking with max delay 8. Same
+    # layout as post-training, so every weight carries over.
     return TrainConfig(
         name="finetune_g1",
         model=_model("psi0", dtype="bfloat16"),
@@ -154,7 +155,7 @@ def _finetune_g1() -> TrainConfig:
         data=DataConfig(source="lerobot", path="data/g1_finetune", action_layout="g1_36",
                         chunk_len=30, batch_size=128, num_context_tokens=16, prefetch=4,
                         scene_token=True),
-        flow=FlowConfig(time_sampler="uniform"),
+        flow=FlowConfig(time_sampler="uniform", training_rtc=True, rtc_max_delay=8),
         optim=OptimizerConfig(learning_rate=1e-4, schedule="cosine", warmup_steps=1000),
         num_steps=40_000,
         log_every=50,
@@ -222,6 +223,8 @@ def _finetune_debug() -> TrainConfig:
         posttrain,
         name="finetune_debug",
         data=dataclasses.replace(posttrain.data, chunk_len=30),
+        # As finetune_g1: training-time real-time chunking.
+        flow=dataclasses.replace(posttrain.flow, training_rtc=True, rtc_max_delay=8),
         optim=dataclasses.replace(posttrain.optim, schedule="cosine"),
         init_from="runs/posttrain_debug",
     )

@@ -40,6 +40,11 @@ def test_config_round_trips_through_json():
         (lambda c: dataclasses.replace(c, model=dataclasses.replace(c.model, num_heads=5)),
          "model.num_heads"),
         (lambda c: dataclasses.replace(c, num_steps=0), "num_steps"),
+        (lambda c: dataclasses.replace(c, flow=dataclasses.replace(c.flow, rtc_max_delay=-1)),
+         "flow.rtc_max_delay"),
+        # The debug chunk is 8 actions: a delay of 8 would leave none to learn.
+        (lambda c: dataclasses.replace(c, flow=dataclasses.replace(
+            c.flow, training_rtc=True, rtc_max_delay=c.data.chunk_len)), "flow.rtc_max_delay"),
     ],
 )
 def test_out_of_range_fields_are_named(replace, field):
@@ -51,11 +56,12 @@ def test_cli_overrides_any_field():
     config = config_from_cli(
         TRAIN_CONFIGS, "debug",
         ["--config", "debug", "--num-steps", "7", "--optim.learning-rate", "0.01",
-         "--flow.time-sampler", "beta"],
+         "--flow.time-sampler", "beta", "--flow.training-rtc", "--flow.rtc-max-delay", "3"],
     )
     assert config.num_steps == 7
     assert config.optim.learning_rate == 0.01
     assert config.flow.time_sampler == "beta"
+    assert config.flow.training_rtc and config.flow.rtc_max_delay == 3
     assert config.model == get_train_config("debug").model
 
 
@@ -74,6 +80,15 @@ def test_joint_space_stages_follow_psi0s_recipe():
     for config in (post, fine):
         assert config.data.action_layout == "g1_36" and config.data.source == "lerobot"
     assert post.init_from == "runs/pretrain_egodex" and fine.init_from == "runs/posttrain_g1"
+    # Training-time real-time chunking with max delay 8 in fine-tuning, as the debug chain's.
+    assert not post.flow.training_rtc
+    for config in (fine, get_train_config("finetune_debug")):
+        assert config.flow.training_rtc and config.flow.rtc_max_delay == 8
+    # The delay must stay below the chunk, but only matters with the flag on.
+    dataclasses.replace(get_train_config("debug"), flow=dataclasses.replace(
+        fine.flow, training_rtc=False)).validate()
+    with pytest.raises(ConfigError, match=r"flow\.rtc_max_delay.*below data\.chunk_len=8"):
+        dataclasses.replace(get_train_config("debug"), flow=fine.flow).validate()
     # The debug chain keeps the debug model, so each stage can start from the one before.
     debug = get_train_config("debug")
     for name, parent in (("posttrain_debug", "debug"), ("finetune_debug", "posttrain_debug")):
