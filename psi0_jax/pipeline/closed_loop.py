@@ -161,12 +161,15 @@ class Pipeline:
     def _sample_chunks(self, params: Any, observation: dict[str, Array],
                        keys: Key[Array, " b"], prefix: Float[Array, "b h a"] | None = None,
                        prefix_weights: Float[Array, " h"] | Float[Array, "b h"] | None = None,
-                       max_guidance_weight: float | None = None) -> Float[Array, "b h a"]:
+                       max_guidance_weight: float | None = None,
+                       prefix_len: Int[Array, " b"] | None = None) -> Float[Array, "b h a"]:
         """One chunk per episode, each from its own key (batch 1 inside, vmapped); with
         `prefix` (one per episode) and `prefix_weights` (per row, shared [h] or per episode
         [b, h], as the latency simulator's delays make them), inpainted towards
         the episode's prefix, or with `max_guidance_weight` guided towards it by RTC's exact
-        vector-Jacobian product (real-time chunking; `ActionExpert.sample`)."""
+        vector-Jacobian product (real-time chunking; `ActionExpert.sample`); with `prefix`
+        and `prefix_len` (per episode) conditioned on the episode's first `prefix_len` prefix
+        rows held clean, as training-time real-time chunking trained the model."""
         expert, horizon, steps = self.system1.expert, self.system1.chunk_len, self.num_sample_steps
 
         if prefix is None:
@@ -175,6 +178,15 @@ class Pipeline:
                 return expert.sample(params, batched, key, horizon, steps)[0]
 
             return jax.vmap(one)(observation, keys)
+
+        if prefix_len is not None:
+            def one_conditioned(single_obs, key, single_prefix, length):
+                batched = jax.tree.map(lambda x: x[None], single_obs)
+                return expert.sample(params, batched, key, horizon, steps,
+                                     prefix=single_prefix[None], prefix_len=length[None])[0]
+
+            return jax.vmap(one_conditioned)(observation, keys, prefix,
+                                             jnp.asarray(prefix_len, jnp.int32))
 
         def one_inpainted(single_obs, key, single_prefix, weights):
             batched = jax.tree.map(lambda x: x[None], single_obs)
@@ -220,7 +232,8 @@ class Pipeline:
         def control_step(carry, t):
             state, exec_state = carry
 
-            def sample_fn(prefix=None, prefix_weights=None, max_guidance_weight=None):
+            def sample_fn(prefix=None, prefix_weights=None, max_guidance_weight=None,
+                          prefix_len=None):
                 # Built here, under the executor's replan `cond`: steps that do not replan
                 # never normalise, project or gather the observation.
                 observation = self.observation(state.obs, instruction_id, context_tokens,
@@ -228,7 +241,7 @@ class Pipeline:
                 # fold_in per step: a replan at step t draws the same noise in every mode.
                 keys = jax.vmap(lambda k: jax.random.fold_in(k, t))(policy_keys)
                 return self._sample_chunks(params, observation, keys, prefix, prefix_weights,
-                                           max_guidance_weight)
+                                           max_guidance_weight, prefix_len)
 
             action_normalised, exec_state = self.executor.step(exec_state, t, sample_fn)
             action = self.to_physical(action_normalised)

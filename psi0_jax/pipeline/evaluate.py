@@ -2,7 +2,7 @@
 
     python -m psi0_jax.pipeline.evaluate --system1 runs/posttrain_debug [--system0 runs/rl/debug]
         [--task debug] [--episodes 64] [--seed 0] [--replan-every K] [--out-dir DIR]
-        [--executor sync|async|rtc] [--delay D] [--with-stance]
+        [--executor sync|async|rtc|rtc_guided|rtc_trained|ensemble] [--delay D] [--with-stance]
     make eval CKPT=runs/posttrain_debug ARGS="--episodes 16"
 
 System-1 is rebuilt from its run directory (`load_action_expert`, which refuses a checkpoint of
@@ -40,6 +40,7 @@ import json
 import math
 import os
 import time
+import warnings
 from collections.abc import Sequence
 from typing import Any
 
@@ -301,6 +302,22 @@ def evaluate(pipeline: Pipeline, info: RunInfo, num_episodes: int, seed: int, ou
                          render)[0]
 
 
+def check_trained_for_prefix(flow_config: Any, system1_path: str, max_delay: int) -> None:
+    """The "rtc_trained" executor hands the model its executed prefix clean at flow time 1,
+    which only a checkpoint trained with training-time real-time chunking has learned to
+    continue; refuse one without it, and warn about delays beyond those it was trained on."""
+    if not flow_config.training_rtc:
+        raise ValueError(
+            f"executor 'rtc_trained' conditions on the executed prefix as training-time "
+            f"real-time chunking teaches, but the System-1 checkpoint {system1_path!r} was "
+            "trained without flow.training_rtc; use executor 'rtc' or 'rtc_guided', or train "
+            "with --flow.training-rtc")
+    if max_delay > flow_config.rtc_max_delay:
+        warnings.warn(f"{system1_path}: delays up to {max_delay} control steps, beyond the "
+                      f"flow.rtc_max_delay={flow_config.rtc_max_delay} it was trained with",
+                      stacklevel=2)
+
+
 def default_out_dir(system1_path: str, task_config_name: str) -> str:
     """<System-1 run dir>/eval_pipeline/<task>."""
     run_dir = os.path.normpath(system1_path)
@@ -349,8 +366,11 @@ def evaluate_lower_bodies(system1_path: str, system0_paths: Sequence[str | None]
     task_config = get_task_config(task_config_name).task
     # Before any physics is compiled: a bad latency spec, or delays the chunk cannot cover.
     latency_config = parse_latency(latency) if latency else None
-    chunk_executor.validate(system1.chunk_len, None if latency_config is None else
-                            max_delay_steps(latency_config, task_config.robot.ctrl_dt, replan))
+    max_delay = (int(delay) if latency_config is None else
+                 max_delay_steps(latency_config, task_config.robot.ctrl_dt, replan))
+    chunk_executor.validate(system1.chunk_len, None if latency_config is None else max_delay)
+    if executor == "rtc_trained":
+        check_trained_for_prefix(system1.config.flow, system1_path, max_delay)
 
     system0s = [None if path is None else restore_policy(path) for path in system0_paths]
     task = make_task(task_config)
@@ -385,10 +405,12 @@ def main(argv: list[str] | None = None) -> None:
                         help="chunk execution: sync (wait for each chunk), async (inference "
                              "takes --delay steps, the old chunk plays on), rtc (async with "
                              "real-time chunking, Jacobian-free inpainting), rtc_guided (RTC "
-                             "with the paper's exact VJP guidance)")
+                             "with the paper's exact VJP guidance), rtc_trained (the executed "
+                             "rows given clean to a checkpoint trained with flow.training_rtc), "
+                             "ensemble (ACT's temporal ensembling)")
     parser.add_argument("--delay", type=int, default=None,
-                        help="inference latency in control steps for async/rtc (default: "
-                             "replan_every // 2); must be < replan_every")
+                        help="inference latency in control steps for every executor but "
+                             "sync (default: replan_every // 2); must be < replan_every")
     parser.add_argument("--latency", default="",
                         help="latency simulator instead of a constant --delay: constant:MS, "
                              "uniform:LOW:HIGH or histogram:EDGES:COUNTS (ms), @episode for one "

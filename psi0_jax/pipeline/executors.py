@@ -13,8 +13,10 @@ Both are pure and jittable; `exec_state` is a pytree (a struct dataclass) carrie
 pipeline's `lax.scan`, and `t` counts control steps from 0. `sample_fn()` returns a fresh chunk
 [B, H, A] (normalised, padded to the model's action width) for the observation of the current
 step; `sample_fn(prefix, prefix_weights)` returns one inpainted towards `prefix` [B, H, A] with
-per-row weights [H] (1: reproduce the row, 0: free; see `flow.sample_actions_inpainted`). Either
-costs a full flow-matching integration, so an executor calls it only under a `lax.cond` on the
+per-row weights [H] (1: reproduce the row, 0: free; see `flow.sample_actions_inpainted`), and
+`sample_fn(prefix, prefix_len=d)` one whose first d[e] rows are episode e's prefix rows, given
+to the model clean (`flow.sample_actions_with_prefix`). Each costs a full flow-matching
+integration, so an executor calls it only under a `lax.cond` on the
 step counter. The counter is the same for every episode of a rollout, so the condition is not
 batched and the sample really is skipped on the other steps (a batched predicate would turn the
 `cond` into a select that samples every step).
@@ -36,6 +38,11 @@ The modes, with s = `replan_every`, d = `delay` and chunk k requested at t_k = k
   by the identity (no backward pass).
 - `GuidedRealTimeChunkingExecutor` ("rtc_guided"): the same, with the paper's exact guidance
   (the vector-Jacobian product through the denoiser, weight capped at beta = 5).
+- `TrainedRealTimeChunkingExecutor` ("rtc_trained"): training-time RTC (Black et al. 2025,
+  "Training-Time Action Conditioning for Efficient Real-Time Chunking"; Psi-0's fine-tuning):
+  the d executed rows go to a model trained with `flow.training_rtc` as clean actions at flow
+  time 1, and it samples the rest conditioned on them: no guidance, no soft mask, no backward
+  pass, the plain sampler's cost.
 - `TemporalEnsemblingExecutor` ("ensemble"): ACT's exponential blending of every chunk that
   covers the step, a baseline that smooths without inpainting.
 
@@ -60,7 +67,8 @@ from psi0_jax.configs.base import check_choice
 from psi0_jax.system1.flow import DEFAULT_MAX_GUIDANCE_WEIGHT
 
 # sample_fn() -> chunk; sample_fn(prefix [b h a], prefix_weights [h]) -> inpainted chunk;
-# sample_fn(prefix, prefix_weights, max_guidance_weight=beta) -> chunk guided by RTC's VJP.
+# sample_fn(prefix, prefix_weights, max_guidance_weight=beta) -> chunk guided by RTC's VJP;
+# sample_fn(prefix, prefix_len=d [b]) -> chunk conditioned on the clean prefix rows i < d.
 SampleFn = Callable[..., Float[Array, "b h a"]]
 
 
@@ -112,6 +120,13 @@ def _current_delay(delays: Int[Array, "b k"], t: Int[Array, ""], replan_every: i
 def _rows(chunk: Float[Array, "b h a"], index: Int[Array, " b"]) -> Float[Array, "b a"]:
     """Row `index[e]` of episode e's chunk."""
     return jnp.take_along_axis(chunk, index[:, None, None], axis=1)[:, 0]
+
+
+def _shifted_prefix(chunk: Float[Array, "b h a"], replan_every: int) -> Float[Array, "b h a"]:
+    """The chunk playing, shifted up by s rows: row i is what it plays at t_k + i. Rows past
+    H - s have no counterpart and are zero filler."""
+    s = replan_every
+    return jnp.concatenate([chunk[:, s:], jnp.zeros_like(chunk[:, :s])], axis=1)
 
 
 @struct.dataclass
@@ -287,7 +302,7 @@ class RealTimeChunkingExecutor(AsynchronousExecutor):
                 ) -> tuple[Float[Array, "b h a"], Float[Array, "b h"]]:
         chunk, s = exec_state.chunk, self.replan_every
         # Rows past H - s have no counterpart; they carry weight 0, so zeros are only filler.
-        prefix = jnp.concatenate([chunk[:, s:], jnp.zeros_like(chunk[:, :s])], axis=1)
+        prefix = _shifted_prefix(chunk, s)
         weights = rtc_prefix_weights_per_episode(chunk.shape[1], s,
                                                  _current_delay(exec_state.delays, t, s),
                                                  self.soft_mask)
@@ -318,6 +333,28 @@ class GuidedRealTimeChunkingExecutor(RealTimeChunkingExecutor):
                  ) -> Float[Array, "b h a"]:
         prefix, weights = self._prefix(exec_state, t)
         return sample_fn(prefix, weights, max_guidance_weight=self.max_guidance_weight)
+
+
+@struct.dataclass
+class TrainedRealTimeChunkingExecutor(AsynchronousExecutor):
+    """Asynchronous execution for a model trained with training-time real-time chunking
+    (`FlowConfig.training_rtc`): at a request (step t_k, k >= 1) the rows the robot executes
+    while chunk k is computed, rows s..s+d-1 of chunk k-1 for each episode's delay d, are
+    handed to the sampler as a clean prefix of length d (`flow.sample_actions_with_prefix`),
+    and chunk k continues them. Its first d rows are then exactly what was executed, and it
+    plays from row d as the asynchronous executor does.
+
+    Only the executed rows condition the chunk (training showed the model nothing else), so
+    there is no soft mask over the rest of the overlap. The first request has no chunk to
+    continue: prefix length 0, the plain sample at per-token time. The model saw delays up to
+    its `flow.rtc_max_delay`; larger ones run but were never trained.
+    """
+
+    def _request(self, exec_state: AsynchronousState, t: Int[Array, ""], sample_fn: SampleFn
+                 ) -> Float[Array, "b h a"]:
+        s = self.replan_every
+        prefix_len = jnp.where(t == 0, 0, _current_delay(exec_state.delays, t, s))
+        return sample_fn(_shifted_prefix(exec_state.chunk, s), prefix_len=prefix_len)
 
 
 @struct.dataclass
@@ -397,12 +434,13 @@ class TemporalEnsemblingExecutor:
 
 EXECUTORS = {"sync": SynchronousExecutor, "async": AsynchronousExecutor,
              "rtc": RealTimeChunkingExecutor, "rtc_guided": GuidedRealTimeChunkingExecutor,
+             "rtc_trained": TrainedRealTimeChunkingExecutor,
              "ensemble": TemporalEnsemblingExecutor}
 
 
 def make_executor(mode: str, replan_every: int, delay: int = 0) -> ChunkExecutor:
     """The executor `mode` names (`EXECUTORS`: "sync", "async", "rtc", "rtc_guided",
-    "ensemble"), with a constant inference delay of `delay` control steps (the latency
-    simulator's per-episode table replaces it at `init`)."""
+    "rtc_trained", "ensemble"), with a constant inference delay of `delay` control steps (the
+    latency simulator's per-episode table replaces it at `init`)."""
     check_choice(mode, EXECUTORS, "executor")
     return EXECUTORS[mode](replan_every=replan_every, delay=delay)

@@ -453,6 +453,31 @@ def test_guided_rtc_rollout_runs_the_vjp_sampler_in_the_loop(async_pipeline, asy
     assert not np.allclose(late[:, first_arrival:], plain[:, first_arrival:], atol=1e-3)
 
 
+@pytest.mark.slow  # a rollout program of its own: minutes of MJX compile on a CPU
+def test_trained_rtc_rollout_conditions_the_chunks_after_the_first(async_pipeline, async_records):
+    """Training-time RTC's sampler (each episode's executed rows given clean at tau = 1, the
+    hoisted table's tau = 1 row selected per token, vmapped over episodes) compiles into the
+    rollout; the first chunk has no prefix and is the plain sample, later ones continue the
+    executed rows and differ. The fixture's checkpoint was trained without training-time RTC:
+    this checks the plumbing, not the policy."""
+    trained_pipeline = _mode_pipeline(async_pipeline, "rtc_trained")
+    trained = jax.device_get(trained_pipeline.rollout(jax.random.PRNGKey(1), NUM_EPISODES,
+                                                      NUM_STEPS))
+    _assert_finite_rollout(trained)
+    first_arrival = REPLAN_EVERY + DELAY
+    late, plain = trained["actions_normalised"], async_records["actions_normalised"]
+    np.testing.assert_allclose(late[:, :first_arrival], plain[:, :first_arrival], atol=1e-5)
+    assert not np.allclose(late[:, first_arrival:], plain[:, first_arrival:], atol=1e-3)
+
+
+def test_cli_refuses_rtc_trained_for_a_checkpoint_trained_without_it(system1_run, tmp_path):
+    out = tmp_path / "out"
+    with pytest.raises(SystemExit, match="trained without flow.training_rtc"):
+        eval_pipeline.main(["--system1", system1_run, "--episodes", "2", "--out-dir", str(out),
+                            "--executor", "rtc_trained"])
+    assert not out.exists()
+
+
 def test_latency_simulator_of_a_constant_delay_is_the_constant_executor(async_pipeline,
                                                                           async_records):
     """A simulated latency of DELAY control periods (in ms, rounded up) gives every episode

@@ -20,6 +20,7 @@ from psi0_jax.pipeline.executors import (
     RealTimeChunkingExecutor,
     SynchronousExecutor,
     TemporalEnsemblingExecutor,
+    TrainedRealTimeChunkingExecutor,
     make_executor,
     rtc_prefix_weights,
     rtc_prefix_weights_per_episode,
@@ -29,15 +30,18 @@ BATCH, HORIZON, WIDTH = 2, 8, 3
 NUM_STEPS = 14
 
 
-def _fake_sample_fn(t, requests, guided=None):
+def _fake_sample_fn(t, requests, guided=None, conditioned=None):
     """Row r of the chunk requested at step t holds t * 100 + r in dim 0 (so a played value
     names the step whose observation it came from, and its row). With a prefix it acts as a
     perfect inpainter (rows of weight 1 are the prefix's) and reports what it was given: dim 1
-    holds the prefix's dim 0, dim 2 the row weights. Each real call is counted in `requests`;
-    the guidance caps it was traced with go into `guided`."""
+    holds the prefix's dim 0, dim 2 the row weights. A clean prefix of `prefix_len` rows acts
+    as weights 1 on those rows and 0 elsewhere. Each real call is counted in `requests`;
+    the guidance caps it was traced with go into `guided`, and each trace with a clean
+    prefix adds an entry to `conditioned`."""
     guided = [] if guided is None else guided
+    conditioned = [] if conditioned is None else conditioned
 
-    def sample_fn(prefix=None, prefix_weights=None, max_guidance_weight=None):
+    def sample_fn(prefix=None, prefix_weights=None, max_guidance_weight=None, prefix_len=None):
         jax.debug.callback(lambda step: requests.append(int(step)), t)
         if max_guidance_weight is not None:
             guided.append(max_guidance_weight)
@@ -45,6 +49,10 @@ def _fake_sample_fn(t, requests, guided=None):
         chunk = jnp.broadcast_to(rows[None, :, None], (BATCH, HORIZON, WIDTH))
         if prefix is None:
             return chunk
+        if prefix_len is not None:
+            conditioned.append(prefix_len.shape)
+            prefix_weights = (jnp.arange(HORIZON)[None, :] < prefix_len[:, None]).astype(
+                jnp.float32)
         weights = jnp.broadcast_to(prefix_weights, (BATCH, HORIZON))
         chunk = jnp.where((weights >= 1.0)[..., None], prefix, chunk)
         chunk = chunk.at[..., 1].set(prefix[..., 0])
@@ -53,7 +61,7 @@ def _fake_sample_fn(t, requests, guided=None):
     return sample_fn
 
 
-def _run(executor, num_steps=NUM_STEPS, guided=None, delays=None):
+def _run(executor, num_steps=NUM_STEPS, guided=None, delays=None, conditioned=None):
     """Actions [T, B, A], the in-flight chunk after every step [T, B, H, A], requesting steps;
     `delays` [B, K] is a latency simulator's table."""
     requests: list[int] = []
@@ -62,7 +70,8 @@ def _run(executor, num_steps=NUM_STEPS, guided=None, delays=None):
     @jax.jit
     def run(state):
         def body(exec_state, t):
-            action, exec_state = executor.step(exec_state, t, _fake_sample_fn(t, requests, guided))
+            action, exec_state = executor.step(exec_state, t, _fake_sample_fn(
+                t, requests, guided, conditioned))
             in_flight = (exec_state.pending if hasattr(exec_state, "pending")
                          else getattr(exec_state, "chunk", action))
             return exec_state, (action, in_flight)
@@ -78,7 +87,7 @@ def _run(executor, num_steps=NUM_STEPS, guided=None, delays=None):
 def test_executors_follow_the_protocol():
     for executor in (SynchronousExecutor(4), AsynchronousExecutor(4, 2),
                      RealTimeChunkingExecutor(4, 2), GuidedRealTimeChunkingExecutor(4, 2),
-                     TemporalEnsemblingExecutor(4, 2)):
+                     TrainedRealTimeChunkingExecutor(4, 2), TemporalEnsemblingExecutor(4, 2)):
         assert isinstance(executor, ChunkExecutor)
 
 
@@ -187,6 +196,8 @@ def test_make_executor():
     assert make_executor("sync", 4, 2) == SynchronousExecutor(replan_every=4, delay=2)
     assert make_executor("ensemble", 4, 1) == TemporalEnsemblingExecutor(replan_every=4,
                                                                          delay=1)
+    assert make_executor("rtc_trained", 4, 2) == TrainedRealTimeChunkingExecutor(
+        replan_every=4, delay=2)
 
 
 def test_guided_rtc_hands_the_same_prefix_and_asks_for_the_vjp_guidance():
@@ -206,7 +217,30 @@ def test_guided_rtc_hands_the_same_prefix_and_asks_for_the_vjp_guidance():
     with pytest.raises(ValueError, match=r"max_guidance_weight=-1"):
         GuidedRealTimeChunkingExecutor(replan_every=4, delay=2,
                                        max_guidance_weight=-1.0).validate(8)
-    assert set(EXECUTORS) >= {"sync", "async", "rtc", "rtc_guided"}
+    assert set(EXECUTORS) >= {"sync", "async", "rtc", "rtc_guided", "rtc_trained"}
+
+
+def test_trained_rtc_hands_the_executed_rows_as_a_clean_prefix():
+    """"rtc_trained" plays the asynchronous schedule; at each request it hands the sampler
+    RTC's shifted chunk as a clean prefix of d rows (the rows the robot executes meanwhile),
+    per episode, with no soft mask over the rest; the first request has no prefix."""
+    s, d = 4, 2
+    conditioned: list = []
+    actions, pending, requests = _run(TrainedRealTimeChunkingExecutor(replan_every=s, delay=d),
+                                      conditioned=conditioned)
+    async_actions, _, _ = _run(AsynchronousExecutor(replan_every=s, delay=d))
+    np.testing.assert_array_equal(actions[..., 0], async_actions[..., 0])
+    assert requests == [0, 4, 8, 12]
+    assert conditioned and set(conditioned) == {(BATCH,)}  # a traced length per episode
+    np.testing.assert_array_equal(pending[0, :, :, 2], 0.0)  # the first chunk: no prefix
+    for request in (4, 8, 12):
+        committed = actions[request:request + d, :, 0]  # played while the chunk is computed
+        np.testing.assert_array_equal(pending[request, :, :d, 0], committed.T)
+        np.testing.assert_array_equal(pending[request, :, :, 2],
+                                      np.broadcast_to(np.arange(HORIZON) < d, (BATCH, HORIZON)))
+    # The prefix is RTC's: rows 6, 7 of the chunk before, then filler.
+    expected_prefix = [0] * 6 + [6, 7, 0, 0] + [406, 407, 0, 0]
+    np.testing.assert_array_equal(actions[:, 0, 1], expected_prefix)
 
 
 # ------------------------------------------------------------------ per-episode delays (latency)
@@ -250,6 +284,20 @@ def test_rtc_with_a_delay_per_episode_inpaints_each_episodes_executed_rows():
             # What the sampler got as weights, read back from dim 2 of the new chunk.
             np.testing.assert_allclose(pending[request, episode, :, 2],
                                        rtc_prefix_weights(HORIZON, s, int(d)), rtol=1e-6)
+
+
+def test_trained_rtc_with_a_delay_per_episode_conditions_on_each_episodes_executed_rows():
+    s = 4
+    actions, pending, _ = _run(TrainedRealTimeChunkingExecutor(replan_every=s), delays=DELAYS)
+    async_actions, _, _ = _run(AsynchronousExecutor(replan_every=s), delays=DELAYS)
+    np.testing.assert_array_equal(actions[..., 0], async_actions[..., 0])
+    for k, request in enumerate((4, 8, 12), start=1):
+        for episode in range(BATCH):
+            d = DELAYS[episode, k]
+            np.testing.assert_array_equal(pending[request, episode, :d, 0],
+                                          actions[request:request + d, episode, 0])
+            np.testing.assert_array_equal(pending[request, episode, :, 2],
+                                          np.arange(HORIZON) < d)
 
 
 @pytest.mark.parametrize("soft_mask", [True, False])
