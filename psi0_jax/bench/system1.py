@@ -41,6 +41,10 @@ def synthetic_batch(key, model_config, batch_size, chunk_len, num_context_tokens
     }
 
 
+# The executed prefix the clean-prefix sampling bench conditions on: a typical delay.
+RTC_BENCH_DELAY = 4
+
+
 def compile_ahead(fn, *args, **jit_kwargs):
     """`jax.jit(fn)` lowered and compiled for `args`: the executable (which takes the same
     arguments), its optimised HLO text (for the profile's source names) and the seconds spent."""
@@ -50,8 +54,10 @@ def compile_ahead(fn, *args, **jit_kwargs):
 
 
 def bench_train_step(model_config, batch_size, chunk_len, num_context_tokens, repeats,
-                     profile_dir: str | None = None):
-    expert = ActionExpert(model_config, FlowConfig())
+                     profile_dir: str | None = None, training_rtc: bool = False):
+    """One optimizer step; `training_rtc` trains with training-time real-time chunking (per
+    action token flow time, the modulation of the action stream per token)."""
+    expert = ActionExpert(model_config, FlowConfig(training_rtc=training_rtc))
     optimizer = make_optimizer(OptimizerConfig(warmup_steps=10), 1000)
     init = jax.jit(lambda k: create_train_state(
         expert.init(k, chunk_len, num_context_tokens), optimizer))
@@ -68,11 +74,13 @@ def bench_train_step(model_config, batch_size, chunk_len, num_context_tokens, re
         return metrics["loss"]
 
     timing = time_calls(one_step, warmup=3, repeats=repeats)
-    flops = 3.0 * forward_flops_per_sample(model_config, chunk_len, num_context_tokens) * batch_size
+    flops = 3.0 * forward_flops_per_sample(model_config, chunk_len, num_context_tokens,
+                                           per_token_time=training_rtc) * batch_size
     tflops = flops / timing["median_s"] / 1e12
     peaks = device_peaks()
     row = {
-        "bench": "train_step", "preset": model_config_name(model_config),
+        "bench": "train_step_rtc" if training_rtc else "train_step",
+        "preset": model_config_name(model_config),
         "num_params": count_params(holder["state"].params), "batch_size": batch_size,
         "chunk_len": chunk_len, "context_tokens": num_context_tokens,
         "compile_s": compile_s + timing["first_call_s"], "step_s": timing["median_s"],
@@ -120,11 +128,12 @@ def bench_step_breakdown(model_config, batch_size, chunk_len, num_context_tokens
 
 def bench_sampling(model_config, chunk_len, num_context_tokens, num_steps, repeats,
                    hoisted: bool = True, paired: bool = False,
-                   profile_dir: str | None = None):
+                   profile_dir: str | None = None, clean_prefix: bool = False):
     """10-step sampling latency at batch 1. `hoisted=False` is the baseline: every Euler step
     computes the time conditioning itself (`velocity_fn`) instead of looking it up. `paired`
     samples with paired streams, the weights converted once before timing, as a deployed
-    policy converts them at load."""
+    policy converts them at load. `clean_prefix` samples conditioned on an executed prefix of
+    RTC_BENCH_DELAY rows (training-time real-time chunking, the "rtc_trained" executor)."""
     if paired:
         model_config = dataclasses.replace(model_config, paired_stream_sampling=True)
     expert = ActionExpert(model_config, FlowConfig(num_sample_steps=num_steps))
@@ -137,7 +146,13 @@ def bench_sampling(model_config, chunk_len, num_context_tokens, num_steps, repea
     observation = {k: batch[k] for k in ("context_tokens", "context_mask", "proprio")}
     shape = (1, chunk_len, model_config.action_dim)
 
+    prefix = jnp.zeros(shape, jnp.float32)
+    prefix_len = jnp.full((1,), min(RTC_BENCH_DELAY, chunk_len - 1), jnp.int32)
+
     def sample(p, obs, k):
+        if hoisted and clean_prefix:
+            return expert.sample(p, obs, k, chunk_len, num_steps, prefix=prefix,
+                                 prefix_len=prefix_len)
         if hoisted:
             return expert.sample(p, obs, k, chunk_len, num_steps)
         return flow.sample_actions_from_key(expert.velocity_fn(p, obs), k, shape, num_steps,
@@ -150,8 +165,8 @@ def bench_sampling(model_config, chunk_len, num_context_tokens, num_steps, repea
     peaks = device_peaks()
     bound = param_bytes * num_steps / peaks["hbm_bytes_per_s"] if peaks else None
     row = {
-        "bench": ("sample_b1_paired" if paired else "sample_b1") if hoisted
-        else "sample_b1_per_step_time",
+        "bench": ("sample_b1_paired" if paired else "sample_b1") + (
+            "_prefix" if clean_prefix else "") if hoisted else "sample_b1_per_step_time",
         "preset": model_config_name(model_config),
         "num_params": count_params(params), "euler_steps": num_steps, "chunk_len": chunk_len,
         "compile_s": compile_s + timing["first_call_s"], "latency_s": timing["median_s"],
@@ -182,10 +197,13 @@ def main(argv: list[str] | None = None) -> list[dict]:
     parser.add_argument("--repeats", type=int, default=20 if on_gpu else 3)
     parser.add_argument("--attention", default="cudnn" if on_gpu else "xla")
     parser.add_argument("--parts", default="train,sample",
-                        help="which of train,sample,sample_baseline,sample_paired,breakdown "
-                             "to run (breakdown: forward, forward+backward and full step timed "
-                             "apart; sample_baseline: sampling without the hoisted time "
-                             "conditioning; sample_paired: with paired streams)")
+                        help="which of train,train_rtc,sample,sample_prefix,sample_baseline,"
+                             "sample_paired,breakdown to run (train_rtc: the step with "
+                             "training-time real-time chunking; sample_prefix: sampling "
+                             "conditioned on a clean executed prefix; breakdown: forward, "
+                             "forward+backward and full step timed apart; sample_baseline: "
+                             "sampling without the hoisted time conditioning; sample_paired: "
+                             "with paired streams)")
     parser.add_argument("--scan-layers", action="store_true",
                         help="run the MM-DiT's blocks as one nn.scan over stacked weights")
     parser.add_argument("--unroll-stacked", action="store_true",
@@ -197,7 +215,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
     parser.add_argument("--name", default="system1", help="results file stem")
     args = parser.parse_args(argv)
     parts = {p.strip() for p in args.parts.split(",") if p.strip()}
-    known = {"train", "sample", "sample_baseline", "sample_paired", "breakdown"}
+    known = {"train", "train_rtc", "sample", "sample_prefix", "sample_baseline",
+             "sample_paired", "breakdown"}
     if not parts or not parts <= known:
         parser.error(f"--parts takes some of {sorted(known)}, got {args.parts!r}")
     profile_dir = os.path.join(args.out, f"trace_{args.name}") if args.profile else None
@@ -213,12 +232,20 @@ def main(argv: list[str] | None = None) -> list[dict]:
     if "train" in parts:
         rows.append(bench_train_step(model_config, args.batch_size, args.chunk_len,
                                      args.context_tokens, args.repeats, profile_dir))
+    if "train_rtc" in parts:
+        rows.append(bench_train_step(model_config, args.batch_size, args.chunk_len,
+                                     args.context_tokens, args.repeats, profile_dir,
+                                     training_rtc=True))
     if "breakdown" in parts:
         rows += bench_step_breakdown(model_config, args.batch_size, args.chunk_len,
                                      args.context_tokens, args.repeats, profile_dir)
     if "sample" in parts:
         rows.append(bench_sampling(model_config, args.chunk_len, args.context_tokens,
                                    args.euler_steps, args.repeats, profile_dir=profile_dir))
+    if "sample_prefix" in parts:
+        rows.append(bench_sampling(model_config, args.chunk_len, args.context_tokens,
+                                   args.euler_steps, args.repeats, profile_dir=profile_dir,
+                                   clean_prefix=True))
     if "sample_baseline" in parts:
         rows.append(bench_sampling(model_config, args.chunk_len, args.context_tokens,
                                    args.euler_steps, args.repeats, hoisted=False,

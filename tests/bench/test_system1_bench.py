@@ -8,22 +8,23 @@ from psi0_jax.bench import system1
 
 
 def test_sample_rows_carry_latency(tmp_path):
-    rows = system1.main(["--parts", "sample,sample_paired", "--repeats", "2", "--out",
-                         str(tmp_path), "--name", "s1"])
-    assert [r["bench"] for r in rows] == ["sample_b1", "sample_b1_paired"]
+    rows = system1.main(["--parts", "sample,sample_paired,sample_prefix", "--repeats", "2",
+                         "--out", str(tmp_path), "--name", "s1"])
+    assert [r["bench"] for r in rows] == ["sample_b1", "sample_b1_prefix", "sample_b1_paired"]
     assert all(r["latency_s"] > 0 and r["euler_steps"] == 10 for r in rows)
     written = json.loads(next(tmp_path.glob("s1_*.json")).read_text())
     assert written["rows"][0]["latency_s"] == rows[0]["latency_s"]
 
 
 def test_train_row_reports_throughput(tmp_path):
-    rows = system1.main(["--parts", "train", "--repeats", "2", "--batch-size", "4",
+    rows = system1.main(["--parts", "train,train_rtc", "--repeats", "2", "--batch-size", "4",
                          "--scan-layers", "--out", str(tmp_path)])
-    (row,) = rows
-    assert row["bench"] == "train_step" and row["batch_size"] == 4
-    assert row["preset"].endswith("-scan")  # scanned blocks are named apart
-    assert row["samples_per_s"] > 0 and row["tflops"] > 0
-    assert "mfu" in row  # None on a CPU, whose peak is unknown
+    assert [row["bench"] for row in rows] == ["train_step", "train_step_rtc"]
+    for row in rows:
+        assert row["batch_size"] == 4
+        assert row["preset"].endswith("-scan")  # scanned blocks are named apart
+        assert row["samples_per_s"] > 0 and row["tflops"] > 0
+        assert "mfu" in row  # None on a CPU, whose peak is unknown
 
 
 def test_unknown_part_is_refused(tmp_path):
