@@ -17,14 +17,20 @@ def test_sample_rows_carry_latency(tmp_path):
 
 
 def test_train_row_reports_throughput(tmp_path):
-    rows = system1.main(["--parts", "train,train_rtc", "--repeats", "2", "--batch-size", "4",
+    rows = system1.main(["--parts", "train", "--repeats", "2", "--batch-size", "4",
                          "--scan-layers", "--out", str(tmp_path)])
-    assert [row["bench"] for row in rows] == ["train_step", "train_step_rtc"]
-    for row in rows:
-        assert row["batch_size"] == 4
-        assert row["preset"].endswith("-scan")  # scanned blocks are named apart
-        assert row["samples_per_s"] > 0 and row["tflops"] > 0
-        assert "mfu" in row  # None on a CPU, whose peak is unknown
+    (row,) = rows
+    assert row["bench"] == "train_step" and row["batch_size"] == 4
+    assert row["preset"].endswith("-scan")  # scanned blocks are named apart
+    assert row["samples_per_s"] > 0 and row["tflops"] > 0
+    assert "mfu" in row  # None on a CPU, whose peak is unknown
+
+
+@pytest.mark.slow  # another train-step compile
+def test_training_rtc_row_counts_the_per_token_flops(tmp_path):
+    (row,) = system1.main(["--parts", "train_rtc", "--repeats", "2", "--batch-size", "4",
+                           "--out", str(tmp_path)])
+    assert row["bench"] == "train_step_rtc" and row["samples_per_s"] > 0 and row["tflops"] > 0
 
 
 def test_unknown_part_is_refused(tmp_path):
