@@ -93,6 +93,12 @@ class DemoPlan:
         for name in ("demo_episodes", "demo_batch", "eval_episodes"):
             if getattr(self, name) < 1:
                 raise ValueError(f"--{name.replace('_', '-')}: must be >= 1")
+        # The closed loop would refuse it only after every stage has trained.
+        if (self.executor == "rtc_trained" and "closed_loop" in self.stages
+                and not TRAIN_CONFIGS.get(self.finetune_config).flow.training_rtc):
+            raise ValueError(f"--executor rtc_trained needs a System-1 trained with "
+                             f"flow.training_rtc; --finetune-config {self.finetune_config!r} "
+                             "trains without it")
 
 
 # ----------------------------------------------------------------------------------------------

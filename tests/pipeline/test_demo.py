@@ -30,6 +30,7 @@ def test_pretrain_stage_runs_reloads_and_evaluates(tmp_path, capsys):
 @pytest.mark.parametrize(("argv", "message"), [
     (["--stages", "pretrain,walk"], "unknown stage"),
     (["--eval-episodes", "0"], "--eval-episodes"),
+    (["--executor", "rtc_trained"], "finetune-config 'demo_finetune' trains without it"),
 ])
 def test_bad_plans_are_refused_before_any_work(tmp_path, argv, message, capsys):
     with pytest.raises(SystemExit, match=message):
