@@ -525,8 +525,8 @@ def test_cli_refuses_an_executor_that_does_not_fit_before_compiling(system1_run,
                                          rf"chunk_len={chunk}"):
         eval_pipeline.main(base + ["--executor", "rtc", "--replan-every", str(chunk - 2),
                                    "--delay", "3"])
-    with pytest.raises(SystemExit, match="takes no delay"):
-        eval_pipeline.main(base + ["--delay", "1"])
+    with pytest.raises(SystemExit, match=r"delay=-1 must lie in \[0, replan_every="):
+        eval_pipeline.main(base + ["--delay", "-1"])
     with pytest.raises(SystemExit):  # argparse: not one of sync, async, rtc
         eval_pipeline.main(base + ["--executor", "temporal_ensemble"])
     assert not out.exists()
