@@ -67,11 +67,12 @@ class ReferencePose:
         self.squat_direction = (mask(c.KNEE_JOINTS) - 0.5 * mask(c.HIP_PITCH_JOINTS)
                                 - 0.5 * mask(c.ANKLE_PITCH_JOINTS))
         self.waist_index = {joint: names.index(joint) for joint in c.WAIST_JOINTS}
-        heights = [self._pelvis_height(mj_model, qpos0, lower_qpos, dk) for dk in _SQUAT_KNEE_GRID]
+        heights = [self._pelvis_height(mj_model, qpos0, addr, dk) for dk in _SQUAT_KNEE_GRID]
         self.squat_heights = np.asarray(heights, np.float32)  # falls as dk grows
         self.standing_height = float(self.squat_heights[0])
 
-    def _pelvis_height(self, mj_model, qpos0, lower_qpos, knee_flexion: float) -> float:
+    def _pelvis_height(self, mj_model, qpos0, addr: c.G1Addresses, knee_flexion: float
+                       ) -> float:
         """Pelvis height with the lowest foot site where the default pose has it."""
         data = mujoco.MjData(mj_model)
         sites = c.site_ids(mj_model, c.FOOT_SITES)
@@ -79,10 +80,10 @@ class ReferencePose:
         mujoco.mj_kinematics(mj_model, data)
         floor = data.site_xpos[sites, 2].min()
         qpos = np.array(qpos0)
-        qpos[lower_qpos] += knee_flexion * self.squat_direction
+        qpos[addr.lower_qpos] += knee_flexion * self.squat_direction
         data.qpos[:] = qpos
         mujoco.mj_kinematics(mj_model, data)
-        return float(qpos0[2] - (data.site_xpos[sites, 2].min() - floor))
+        return float(qpos0[addr.root_qpos + 2] - (data.site_xpos[sites, 2].min() - floor))
 
     def knee_flexion(self, height: Float[Array, ""]) -> Float[Array, ""]:
         """Extra knee flexion of the squat whose pelvis height is `height` (0 at or above the

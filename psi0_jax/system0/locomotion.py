@@ -38,9 +38,13 @@ from psi0_jax.envs.g1 import constants as c
 from psi0_jax.envs.g1.interface import (
     ACTOR_FRAME,
     COMMANDS,
+    GaitClock,
+    LowerBodyActions,
     actor_frame,
+    is_moving_command,
     roll_pitch_yaw,
     rotation_z,
+    stack_frame,
     wrap_angle,
     yaw_of,
 )
@@ -121,37 +125,35 @@ class G1LocomotionEnv(MjxEnv):
         noise[frame.slice("upper_body_pos")] = r.joint_pos_noise
         noise[frame.slice("upper_body_vel")] = r.joint_vel_noise
         self._obs_noise = noise * r.obs_noise_level
-        self._reference = gait.ReferencePose(m, qpos0)
         self._upper_qvel = c.joint_indices(m, c.UPPER_BODY_JOINTS_G1_36, "qvel")
         if not config.per_joint_action_scales:
             scales = np.full(self.action_size, config.action_scale)
         else:
             scales = np.asarray(config.joint_action_scales.per_joint(c.LOWER_BODY_JOINTS))
-        self._action_scales = scales.astype(np.float32)
+        # Shared with the tasks that run the trained policy (rebuilt there from the checkpoint).
+        self.actions = LowerBodyActions.build(m, qpos0, config.reference_pose, scales,
+                                              config.action_clip)
+        self.gait_clock = GaitClock(config.gait.frequency, config.commands.moving_threshold,
+                                    self.dt)
 
     # ---------------------------------------------------------------- action parameterisation
     @property
     def action_scales(self) -> np.ndarray:
         """rad of target offset per unit action, `LOWER_BODY_JOINTS` order."""
-        return self._action_scales
+        return self.actions.scales
 
     def reference_pose(self, command: Float[Array, "8"]) -> Float[Array, "15"]:
         """The lower-body targets that zero actions ask for under `command`."""
-        if self.config.reference_pose == "default":
-            return jnp.asarray(self._default_lower)
-        return self._reference(command[COMMANDS.slice("torso_rpy")],
-                               command[COMMANDS.slice("base_height")][0])
+        return self.actions.reference_pose(command)
 
     def lower_body_target(self, command: Float[Array, "8"], action: Float[Array, "15"]
                           ) -> Float[Array, "15"]:
         """PD targets of the legs and waist for an (already clipped) action."""
-        return self.reference_pose(command) + jnp.asarray(self._action_scales) * action
+        return self.actions.target(command, action)
 
     def gait_phase(self, info: dict[str, Array]) -> Float[Array, "2"]:
         """The gait clock at `info`'s step, for its command (stance while standing)."""
-        time = info["step"].astype(jnp.float32) * self.dt
-        moving = self.is_moving_command(info["command"]).astype(jnp.float32)
-        return gait.gait_phase(time, self.config.gait.frequency, moving)
+        return self.gait_clock.phase(info["step"], info["command"])
 
     def disturbance_scale(self, progress: Float[Array, ""]) -> Float[Array, ""]:
         """Multiplier of arm-motion amplitude and push velocity at a run's `progress`."""
@@ -273,8 +275,8 @@ class G1LocomotionEnv(MjxEnv):
         upper = self._upper_body_target(upper_params, jnp.zeros(()),
                                         self.disturbance_scale(jnp.asarray(progress)))
         qpos = qpos.at[self._addr.lower_qpos].set(lower).at[self._addr.upper_qpos].set(upper)
-        if self.config.reference_pose == "commanded":  # lower the squatted pelvis onto its feet
-            ref = self._reference
+        ref = self.actions.reference
+        if ref is not None:  # lower the squatted pelvis onto its feet
             height = jnp.clip(command[COMMANDS.slice("base_height")][0],
                               float(ref.squat_heights.min()), ref.standing_height)
             qpos = qpos.at[self._addr.root_qpos + 2].add(height - ref.standing_height)
@@ -321,9 +323,7 @@ class G1LocomotionEnv(MjxEnv):
 
     def is_moving_command(self, command: Float[Array, "8"]) -> Bool[Array, ""]:
         """Whether a command asks to move (the gait rewards apply) rather than stand."""
-        velocity = command[COMMANDS.slice("base_velocity")]
-        threshold = self.config.commands.moving_threshold
-        return (jnp.linalg.norm(velocity[:2]) > threshold) | (jnp.abs(velocity[2]) > threshold)
+        return is_moving_command(command, self.config.commands.moving_threshold)
 
     # ---------------------------------------------------------------- step
     def step(self, state: State, action: Float[Array, "15"]) -> State:
@@ -332,9 +332,8 @@ class G1LocomotionEnv(MjxEnv):
         rng, k_push, k_interval, k_resample, k_command, k_noise, k_reset = jax.random.split(
             info["rng"], 7)
 
-        # NaN actions (a diverged policy) become zero offsets: hold the default pose.
-        action = jnp.clip(jnp.nan_to_num(action, nan=0.0, posinf=0.0, neginf=0.0),
-                          -cfg.action_clip, cfg.action_clip)
+        # NaN actions (a diverged policy) become zero offsets: hold the reference pose.
+        action = self.actions.clip_action(action)
         applied = info["last_action"] if cfg.randomization.action_delay_steps else action
         lower_target = self.lower_body_target(info["command"], applied)
         time = info["step"].astype(jnp.float32) * self.dt
@@ -438,9 +437,8 @@ class G1LocomotionEnv(MjxEnv):
             info[key] = tree_where(healthy, info[key], fresh_value)
 
         frame, privileged = self._observe(data, info, k_noise)
-        history = state.obs["state"].reshape(cfg.obs_history, ACTOR_FRAME.dim)
-        history = jnp.concatenate([history[1:], frame[None]], axis=0).reshape(-1)
-        history = jnp.where(healthy, history, jnp.tile(frame, cfg.obs_history))
+        history = jnp.where(healthy, stack_frame(state.obs["state"], frame),
+                            jnp.tile(frame, cfg.obs_history))
         obs = {"state": history, "privileged_state": privileged}
 
         metrics = dict(state.metrics)

@@ -1,9 +1,11 @@
-"""System-0's contract: the 8 commands, the actor frame, and the heading-frame kinematics.
+"""System-0's contract: the 8 commands, the actor frame, the gait clock, the mapping from its
+actions to joint targets, and the heading-frame kinematics.
 
 Everything that talks to the leg controller goes through this module: its environment
 (`system0.locomotion`), the loco-manipulation tasks that run it under System-1, its evaluation,
-its checkpoints and the closed loop. A change to what the policy reads is made here once, and a
-checkpoint whose recorded frame differs from `ACTOR_FRAME` is refused by name.
+its checkpoints and the closed loop. A change to what the policy reads or what its actions mean
+is made here once, and a checkpoint whose recorded frame differs from `ACTOR_FRAME` is refused
+by name.
 
 Frames: the *heading frame* is the pelvis frame turned about the world z axis only (x forward
 along the pelvis heading, z up); velocity commands are expressed in it, so they mean the same on
@@ -12,10 +14,15 @@ a slope or mid-step as on flat ground.
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax.numpy as jnp
-from jaxtyping import Array, Float
+import mujoco
+import numpy as np
+from jaxtyping import Array, Bool, Float, Int
 from mujoco import mjx
 
+from psi0_jax.configs.envs import REFERENCE_POSES
 from psi0_jax.data.layouts import G1_36, ActionLayout
 from psi0_jax.envs import gait
 from psi0_jax.envs.g1 import constants as c
@@ -101,3 +108,81 @@ def actor_frame(data: mjx.Data, addr: c.G1Addresses, pelvis_body: int,
         "gait_phase": gait.phase_features(gait_phase),
     }
     return jnp.nan_to_num(jnp.concatenate([blocks[name] for name in ACTOR_FRAME.field_names]))
+
+
+def stack_frame(history: Float[Array, " hf"], frame: Float[Array, " f"]) -> Float[Array, " hf"]:
+    """The stacked actor observation (oldest frame first) with `frame` appended and the oldest
+    frame dropped."""
+    frames = history.reshape(-1, frame.shape[-1])
+    return jnp.concatenate([frames[1:], frame[None]]).reshape(-1)
+
+
+def is_moving_command(command: Float[Array, "8"], threshold: float) -> Bool[Array, ""]:
+    """Whether a command asks to move (the gait clock runs) rather than stand: its planar speed
+    or its yaw rate above `threshold`."""
+    velocity = command[COMMANDS.slice("base_velocity")]
+    return (jnp.linalg.norm(velocity[:2]) > threshold) | (jnp.abs(velocity[2]) > threshold)
+
+
+@dataclasses.dataclass(frozen=True)
+class GaitClock:
+    """The gait clock the actor reads, on the controller's own steps since the episode began,
+    so that it reads the same in the locomotion env and in any task that runs the policy."""
+
+    frequency: float  # Hz, full gait cycles per second
+    moving_threshold: float  # m/s (planar) and rad/s (yaw) above which a command moves
+    ctrl_dt: float  # s per controller step
+
+    def phase(self, step: Int[Array, ""], command: Float[Array, "8"]) -> Float[Array, "2"]:
+        """Each foot's phase after `step` controller steps (stance while `command` stands)."""
+        time = jnp.asarray(step).astype(jnp.float32) * self.ctrl_dt
+        moving = is_moving_command(command, self.moving_threshold).astype(jnp.float32)
+        return gait.gait_phase(time, self.frequency, moving)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class LowerBodyActions:
+    """What a System-0 action means: the 15 leg and waist PD targets
+    reference_pose(command) + scales * clip(action), `LOWER_BODY_JOINTS` order."""
+
+    default: np.ndarray  # [15] standing pose, rad
+    scales: np.ndarray  # [15] rad of target offset per unit action
+    clip: float  # actions are clipped to +-clip (NaN and inf become 0)
+    reference: gait.ReferencePose | None  # the commanded reference; None: the standing pose
+
+    @classmethod
+    def build(cls, mj_model: mujoco.MjModel, qpos0: np.ndarray, reference_kind: str,
+              scales, clip: float) -> LowerBodyActions:
+        """The mapping on the G1 of `mj_model` standing in `qpos0`; `reference_kind` is one of
+        `REFERENCE_POSES`."""
+        if reference_kind not in REFERENCE_POSES:
+            raise ValueError(f"reference pose {reference_kind!r} is not one of "
+                             f"{REFERENCE_POSES}")
+        scales = np.asarray(scales, np.float32)
+        if scales.shape != (len(c.LOWER_BODY_JOINTS),):
+            raise ValueError(f"action scales of shape {scales.shape}, expected "
+                             f"({len(c.LOWER_BODY_JOINTS)},)")
+        default = np.asarray(qpos0[c.g1_addresses(mj_model).lower_qpos], np.float32)
+        reference = gait.ReferencePose(mj_model, qpos0) if reference_kind == "commanded" else None
+        return cls(default=default, scales=scales, clip=float(clip), reference=reference)
+
+    @property
+    def reference_kind(self) -> str:
+        return "default" if self.reference is None else "commanded"
+
+    def clip_action(self, action: Float[Array, "15"]) -> Float[Array, "15"]:
+        """The action as it is applied (and fed back to the actor as its last action)."""
+        action = jnp.nan_to_num(action, nan=0.0, posinf=0.0, neginf=0.0)
+        return jnp.clip(action, -self.clip, self.clip)
+
+    def reference_pose(self, command: Float[Array, "8"]) -> Float[Array, "15"]:
+        """The lower-body targets that zero actions ask for under `command`."""
+        if self.reference is None:
+            return jnp.asarray(self.default)
+        return self.reference(command[COMMANDS.slice("torso_rpy")],
+                              command[COMMANDS.slice("base_height")][0])
+
+    def target(self, command: Float[Array, "8"], action: Float[Array, "15"]
+               ) -> Float[Array, "15"]:
+        """PD targets of the legs and waist for an (already clipped) action."""
+        return self.reference_pose(command) + jnp.asarray(self.scales) * action
