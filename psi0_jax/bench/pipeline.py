@@ -66,7 +66,12 @@ from psi0_jax.configs.system1 import DataConfig, FlowConfig, TrainConfig
 from psi0_jax.configs.tasks import get_task_config
 from psi0_jax.data.layouts import G1_36, get_layout
 from psi0_jax.data.normalize import NormStats
-from psi0_jax.envs.tasks import G1ManipulationTask, LowerBodyPolicy, make_system0_policy, make_task
+from psi0_jax.envs.tasks import (
+    G1ManipulationTask,
+    LowerBodyController,
+    make_system0_policy,
+    make_task,
+)
 from psi0_jax.pipeline.closed_loop import Pipeline
 from psi0_jax.pipeline.executors import SynchronousExecutor
 from psi0_jax.runs.cli import run_main
@@ -88,21 +93,14 @@ COLUMNS = ["bench", "task", "num_episodes", "num_steps", "preset", "replan_every
 
 
 def make_system0(task: G1ManipulationTask, rl_config_name: str = "g1_locomotion", seed: int = 0
-                 ) -> tuple[LowerBodyPolicy, dict[str, Any]]:
+                 ) -> tuple[LowerBodyController, dict[str, Any]]:
     """A randomly initialised System-0 actor as `task`'s lower-body controller, and its assets.
 
     The assets are what `rl.checkpoint.make_assets` writes into a checkpoint for the RL config
-    (the G1 locomotion env built from it, observation shapes traced abstractly), with its
-    observation history set to the task's; the networks come back out of them as
-    `restore_policy` rebuilds them, and `make_system0_policy` checks them against the task."""
+    (the G1 locomotion env built from it, observation shapes traced abstractly); the networks
+    come back out of them as `restore_policy` rebuilds them, and `make_system0_policy` checks
+    them against the task."""
     config = get_rl_config(rl_config_name)
-    # The tasks apply System-0's actions around the default pose with one scale (issue 24 part
-    # 5 will have them read per-joint scales and the commanded reference from the assets).
-    g1 = dataclasses.replace(config.g1, obs_history=task.config.system0_obs_history,
-                             per_joint_action_scales=False, reference_pose="default",
-                             action_scale=task.config.system0_action_scale)
-    config = dataclasses.replace(config, g1=g1)
-    config.validate()
     assets = make_assets(config, G1LocomotionEnv(config.g1))
     networks = networks_from_assets(assets, f"bench assets of RL config {rl_config_name!r}")
     obs_spec = obs_spec_from_shapes(assets["obs_shapes"])

@@ -294,8 +294,7 @@ class G1LocomotionConfig:
     curriculum: CurriculumConfig = CurriculumConfig()
     obs_history: int = 3  # actor frames stacked, oldest first
     action_scale: float = 0.25  # rad of target offset per unit action, if not per_joint_action_scales
-    # False: `action_scale` for every joint (what the tasks' System-0 plug-in still expects).
-    per_joint_action_scales: bool = True  # use joint_action_scales
+    per_joint_action_scales: bool = True  # use joint_action_scales; False: action_scale for all
     joint_action_scales: JointActionScales = JointActionScales()  # rad per unit action, per joint
     # "commanded": actions offset a pose squatted to the commanded height with the waist at the
     # commanded torso angles (`envs.gait.ReferencePose`); "default": offsets of the standing pose.

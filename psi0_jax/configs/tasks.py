@@ -76,9 +76,8 @@ class G1TaskConfig:
     # 30 Hz control (the demo rate) with 10 physics steps each: 300 Hz physics, and System-0
     # every 6 physics steps (50 Hz), close to the 200 Hz physics it is trained at.
     robot: G1RobotConfig = G1RobotConfig(ctrl_dt=1.0 / 30.0, n_substeps=10)
+    # A plugged System-0 brings its observation history and action mapping in its checkpoint.
     system0_hz: int = 50  # lower-body controller rate (DESIGN: System-0 runs at 50 Hz)
-    system0_obs_history: int = 3  # System-0 actor frames stacked; must match a plugged checkpoint
-    system0_action_scale: float = 0.25  # rad per unit System-0 action; must match the checkpoint
     stance: StanceConfig = StanceConfig()  # the default lower-body controller
     hands: tuple[str, ...] = SIDES  # hands an episode may ask for, drawn uniformly
     init_arm_noise: float = 0.05  # rad, uniform, on the arm joints at reset (demo diversity)
@@ -110,8 +109,6 @@ class G1TaskConfig:
               f"multiple of system0_hz={self.system0_hz}, e.g. n_substeps=5 or 10 at 30 Hz")
         check(self.physics_hz >= self.system0_hz, f"{prefix}.system0_hz",
               "cannot exceed the physics rate")
-        check(self.system0_obs_history >= 1, f"{prefix}.system0_obs_history", "must be >= 1")
-        check(self.system0_action_scale > 0, f"{prefix}.system0_action_scale", "must be positive")
         self.stance.validate(f"{prefix}.stance")
         check(len(self.hands) >= 1, f"{prefix}.hands", "must name at least one hand")
         for hand in self.hands:

@@ -100,18 +100,11 @@ class DemoPlan:
 # ----------------------------------------------------------------------------------------------
 
 
-def run_system0(plan: DemoPlan, task_config: Any) -> dict[str, Any]:
+def run_system0(plan: DemoPlan) -> dict[str, Any]:
     config = get_rl_config(plan.rl_config)
-    # The closed loop plugs this policy into the reach task, which stacks its own number of
-    # System-0 observation frames: train with that history so the checkpoint fits the task.
-    # The tasks apply System-0's actions around the default pose with one scale (issue 24 part
-    # 5 will have them read per-joint scales and the commanded reference from the assets).
-    g1 = dataclasses.replace(config.g1, obs_history=task_config.system0_obs_history,
-                             per_joint_action_scales=False, reference_pose="default",
-                             action_scale=task_config.system0_action_scale)
     ppo = config.ppo if not plan.rl_updates else dataclasses.replace(
         config.ppo, num_updates=plan.rl_updates)
-    config = dataclasses.replace(config, g1=g1, ppo=ppo, run_dir=plan.run_dir("system0"),
+    config = dataclasses.replace(config, ppo=ppo, run_dir=plan.run_dir("system0"),
                                  overwrite=True, tensorboard=plan.tensorboard)
     result = train_rl(config)
     evaluation = json.load(open(result.eval_path)) if result.eval_path else {}
@@ -275,7 +268,7 @@ def run(plan: DemoPlan) -> dict[str, Any]:
         print(f"\n[demo] stage {number}/{len(stages)}: {stage}", flush=True)
         start = time.perf_counter()
         if stage == "system0":
-            results[stage] = run_system0(plan, task_entry.task)
+            results[stage] = run_system0(plan)
         elif stage == "pretrain":
             results[stage] = run_pretrain(plan)
         elif stage == "demos":

@@ -10,8 +10,10 @@ holds, for every saved update, three items:
   randomisation each world's model rides in its env state (`info["world_model"]`);
 - `params`: the deployment `PolicyParams` (actor weights + the actor input's mean/std);
 - `assets`: JSON with the resolved `RLConfig`, the env's name, observation shapes, action size
-  and, for the G1, the controlled joints in action order with their default pose and the action
-  scale, so that the three-tier pipeline can turn actions into joint targets.
+  and, for the G1, everything a task needs to run the policy as the env did: the controlled
+  joints in action order with their default pose, the per-joint action scales, clip and
+  reference pose (what an action means), the control period, the actor frame's layout and
+  history, and the gait clock (frequency and the speed above which it runs).
 
 `restore_policy(path)` rebuilds the networks from the assets alone (no env is constructed) and
 returns the pure, deterministic `policy(params, obs) -> action`; `load_policy(path)` binds the
@@ -35,7 +37,7 @@ from jaxtyping import Array
 from psi0_jax.configs.base import from_dict, to_dict
 from psi0_jax.configs.rl import RLConfig
 from psi0_jax.envs.g1 import constants as c
-from psi0_jax.envs.g1.interface import COMMANDS
+from psi0_jax.envs.g1.interface import ACTOR_FRAME, COMMANDS
 from psi0_jax.envs.g1.model import default_qpos
 from psi0_jax.envs.g1.randomize import CONFIG_FIELDS
 from psi0_jax.envs.wrappers import WORLD_MODEL, carries_world_models
@@ -72,22 +74,33 @@ def obs_spec_from_shapes(shapes: Mapping[str, Any] | list[int]) -> Observation:
 
 
 def _g1_assets(env: Any) -> dict[str, Any]:
-    """What turns a G1 action into joint targets, by joint name (never by index)."""
+    """What a task needs to run the policy as the env does, by joint name (never by index):
+    the actor's observation (frame layout, history, gait clock, the poses its joint positions
+    are relative to) and what its actions mean (`interface.LowerBodyActions`)."""
     config = env.config
+    addr = c.g1_addresses(env.mj_model)
     qpos0 = default_qpos(env.mj_model, config.robot)
-    qpos_index = c.joint_indices(env.mj_model, c.LOWER_BODY_JOINTS, "qpos")
-    return {
+    actions, clock = env.actions, env.gait_clock
+    assets = {
         "controlled_joints": list(c.LOWER_BODY_JOINTS),
-        "default_joint_pos": [float(x) for x in qpos0[qpos_index]],
-        "action_scale": float(config.action_scale),  # target = default + scale * clip(action)
-        "action_clip": float(config.action_clip),
-        # target = reference + action_scales * clip(action), LOWER_BODY_JOINTS order.
-        "action_scales": [float(x) for x in env.action_scales],
-        "reference_pose": config.reference_pose,
+        "default_joint_pos": [float(x) for x in qpos0[addr.lower_qpos]],
+        "default_upper_body_pos": [float(x) for x in qpos0[addr.upper_qpos]],  # g1_36 order
+        # target = reference_pose(command) + action_scales * clip(action, +-action_clip).
+        "action_scales": [float(x) for x in actions.scales],
+        "action_clip": float(actions.clip),
+        "reference_pose": actions.reference_kind,
         "ctrl_dt": float(env.dt),
         "obs_history": int(config.obs_history),
+        "actor_frame": [[name, width] for name, width in ACTOR_FRAME.fields],
         "commands": [[name, width] for name, width in COMMANDS.fields],
+        "gait_frequency": float(clock.frequency),
+        "moving_threshold": float(clock.moving_threshold),
     }
+    if actions.reference is not None:
+        # Pelvis height of each tabulated squat: a task rebuilds the reference from its own
+        # model and must find the same table, or its squats would differ from the trained ones.
+        assets["reference_squat_heights"] = [float(x) for x in actions.reference.squat_heights]
+    return assets
 
 
 def make_assets(config: RLConfig, env: Env) -> dict[str, Any]:

@@ -354,7 +354,7 @@ def test_interface_shapes(task):
     assert state.reward.shape == () and state.done.shape == ()
     for key, shape in (("target_world", (3,)), ("box_start", (3,)), ("standoff", (3,)),
                        ("last_action", (36,)), ("lower_target", (len(c.LOWER_BODY_JOINTS),)),
-                       ("system0_history", (task.system0_obs_size,)), ("success", ()),
+                       ("success", ()),
                        ("fallen", ()), ("box_dropped", ()), ("on_spot_steps", ())):
         assert state.info[key].shape == shape, key
     assert set(state.metrics) == {"distance", "success", "nonfinite_resets"}

@@ -28,12 +28,10 @@ from psi0_jax.configs.tasks import (
 from psi0_jax.data.episodes import JointEpisode
 from psi0_jax.data.layouts import G1_36, G1_LOCOMOTION_COMMANDS, G1_UPPER_BODY
 from psi0_jax.envs.g1 import constants as c
-from psi0_jax.envs.g1.interface import ACTOR_FRAME
 from psi0_jax.envs.tasks import (
     INSTRUCTION_TEMPLATES,
     INSTRUCTIONS,
     instruction_hand,
-    make_system0_policy,
     reach_predicate,
 )
 from psi0_jax.envs.tasks.reach_expert import demonstrations_to_episodes, pointing_pose
@@ -153,7 +151,7 @@ def test_reset_and_step_under_jit(task, compiled):
         assert s.obs["state"].shape == (NUM_WORLDS, 36)
         assert s.obs["target"].shape == (NUM_WORLDS, 3)
         assert s.reward.shape == (NUM_WORLDS,) and s.done.shape == (NUM_WORLDS,)
-        assert s.info["system0_history"].shape == (NUM_WORLDS, task.system0_obs_size)
+        assert s.info["lower_body_state"] == ((),)  # the stance keeps no state
         _assert_finite((s.obs, s.reward, s.metrics, s.pipeline_state.qpos))
     last = states[-1]
     assert np.all(np.asarray(last.done) == 0) and not np.any(np.asarray(last.info["fallen"]))
@@ -179,7 +177,7 @@ def test_interface_shapes(task):
     assert state.reward.shape == () and state.done.shape == ()
     assert state.info["target_world"].shape == (3,)
     assert state.info["last_action"].shape == (G1_36.dim,)
-    assert state.info["system0_history"].shape == (task.system0_obs_size,)
+    assert state.info["lower_body_state"] == ((),)  # the stance keeps no state
     assert state.info["lower_target"].shape == (len(c.LOWER_BODY_JOINTS),)
     assert set(state.metrics) == {"distance", "success", "nonfinite_resets"}
 
@@ -232,39 +230,6 @@ def test_predicate_in_sim(task, compiled):
     assert not any(s[1] for s in successes)
     distance = np.asarray(state.metrics["distance"])
     assert distance[0] < task.config.success_radius < distance[1]
-
-
-# ---------------------------------------------------------------------------- lower body
-def test_system0_adapter_maps_actions_to_targets_and_refuses_a_mismatch(task):
-    cfg = task.config
-    assets = {
-        "controlled_joints": list(c.LOWER_BODY_JOINTS),
-        "default_joint_pos": [float(x) for x in task.default_lower],
-        "action_scale": cfg.system0_action_scale,
-        "action_clip": 1.0,
-        "ctrl_dt": 1.0 / cfg.system0_hz,
-        "obs_history": cfg.system0_obs_history,
-        "commands": [["torso_rpy", 3], ["base_height", 1], ["base_velocity", 3],
-                     ["target_yaw", 1]],
-        "obs_shapes": {"state": [task.system0_obs_size], "privileged_state": [99]},
-        "actor_obs_key": "state",
-    }
-
-    def policy(params, obs):  # a stand-in network: one unit action on every joint
-        assert obs["state"].shape == (ACTOR_FRAME.dim * cfg.system0_obs_history,)
-        return jnp.full(len(c.LOWER_BODY_JOINTS), 2.0) * params
-
-    lower_body = make_system0_policy(task, policy, jnp.ones(()), assets)
-    obs = {"state": jnp.zeros(task.system0_obs_size)}
-    targets = lower_body(obs, jnp.zeros(G1_LOCOMOTION_COMMANDS.stop
-                                        - G1_LOCOMOTION_COMMANDS.start))
-    # Clipped to 1, scaled, added to the default pose.
-    np.testing.assert_allclose(np.asarray(targets),
-                               task.default_lower + cfg.system0_action_scale, atol=1e-6)
-    with pytest.raises(ValueError, match="obs_history"):
-        make_system0_policy(task, policy, None, dict(assets, obs_history=1))
-    with pytest.raises(ValueError, match="ctrl_dt"):
-        make_system0_policy(task, policy, None, dict(assets, ctrl_dt=0.025))
 
 
 # ---------------------------------------------------------------------------- expert demos

@@ -18,6 +18,8 @@ from psi0_jax.configs.tasks import PushTaskConfig, ReachTaskConfig
 from psi0_jax.envs.tasks.common import (
     G1ManipulationTask,
     LocoManipulationTask,
+    LowerBodyController,
+    LowerBodyInputs,
     LowerBodyPolicy,
     make_stance_policy,
     make_system0_policy,
@@ -62,6 +64,8 @@ __all__ = [
     "PUSH_INSTRUCTION_TEMPLATES",
     "G1ManipulationTask",
     "LocoManipulationTask",
+    "LowerBodyController",
+    "LowerBodyInputs",
     "LowerBodyPolicy",
     "PushTask",
     "ReachTask",

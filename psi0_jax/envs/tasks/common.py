@@ -9,6 +9,7 @@ rates and the conventions (which this module implements once for all tasks).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any, NamedTuple, Protocol, Self, runtime_checkable
@@ -20,23 +21,64 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int, Key
 from mujoco import mjx
 
-from psi0_jax.configs.envs import G1LocomotionConfig
 from psi0_jax.configs.tasks import G1TaskConfig
 from psi0_jax.data.layouts import G1_36, G1_LOCOMOTION_COMMANDS, G1_UPPER_BODY
-from psi0_jax.envs import gait
 from psi0_jax.envs.base import MjxEnv, State, physics_is_healthy, tree_where
 from psi0_jax.envs.g1 import constants as c
 from psi0_jax.envs.g1.interface import (
     ACTOR_FRAME,
     COMMANDS,
+    REFERENCE_POSES,
+    GaitClock,
+    LowerBodyActions,
     actor_frame,
     roll_pitch_yaw,
     rotation_z,
+    stack_frame,
     yaw_of,
 )
 from psi0_jax.envs.g1.model import default_qpos
 
-LowerBodyPolicy = Callable[[Mapping[str, Array], Float[Array, "8"]], Float[Array, "15"]]
+
+class LowerBodyInputs(NamedTuple):
+    """What a task hands its lower-body controller on each of the controller's ticks."""
+
+    data: mjx.Data  # the physics state now
+    step: Int[Array, ""]  # controller ticks since the episode began: the gait clock's time
+    com_offset: Float[Array, "2"]  # centre of mass over the feet vs. the default pose's, heading xy
+    com_velocity: Float[Array, "2"]  # pelvis velocity, heading frame xy
+
+
+def _no_state(inputs: LowerBodyInputs, command: Float[Array, "8"]) -> tuple[()]:
+    del inputs, command
+    return ()
+
+
+@dataclasses.dataclass(frozen=True)
+class LowerBodyController:
+    """A lower-body controller whose state the task carries from tick to tick (in
+    info["lower_body_state"]): `init(inputs, command) -> state` at reset, then
+    `act(inputs, command, state) -> (15 targets, state)` on every tick (legs, then waist)."""
+
+    act: Callable[[LowerBodyInputs, Float[Array, "8"], Any], tuple[Float[Array, "15"], Any]]
+    init: Callable[[LowerBodyInputs, Float[Array, "8"]], Any] = _no_state
+
+
+# What the tasks take: a controller, or a stateless `policy(inputs, command) -> 15 targets`.
+LowerBodyPolicy = (LowerBodyController
+                   | Callable[[LowerBodyInputs, Float[Array, "8"]], Float[Array, "15"]])
+
+
+def as_controller(policy: LowerBodyPolicy) -> LowerBodyController:
+    """`policy` as a `LowerBodyController` (a stateless function gets an empty state)."""
+    if isinstance(policy, LowerBodyController):
+        return policy
+
+    def act(inputs: LowerBodyInputs, command: Float[Array, "8"], state: Any
+            ) -> tuple[Float[Array, "15"], Any]:
+        return policy(inputs, command), state
+
+    return LowerBodyController(act=act)
 
 ARM_JOINTS_BY_SIDE = (c.LEFT_ARM_JOINTS, c.RIGHT_ARM_JOINTS)
 HAND_JOINTS_BY_SIDE = (c.LEFT_HAND_JOINTS, c.RIGHT_HAND_JOINTS)
@@ -146,8 +188,6 @@ class G1ManipulationTask(MjxEnv):
         self._qpos0 = qpos0.astype(np.float32)
         self._addr = c.g1_addresses(m)
         self._upper_qvel = c.joint_indices(m, c.UPPER_BODY_JOINTS_G1_36, "qvel")
-        # The plugged System-0's gait clock (the trained configs' frequency).
-        self._gait_frequency = G1LocomotionConfig().gait.frequency
         self.default_lower = self._qpos0[self._addr.lower_qpos]
         self.default_upper = self._qpos0[self._addr.upper_qpos]
         self.upper_range = m.jnt_range[c.joint_ids(m, c.UPPER_BODY_JOINTS_G1_36)].astype(
@@ -176,11 +216,11 @@ class G1ManipulationTask(MjxEnv):
         self._ticks = config.physics_steps_per_system0
         # Every world runs lower_body_policies[info["lower_body"]]; one controller unless the
         # task was built by `with_lower_body_policies` to compare several in one program.
-        self.lower_body_policies: tuple[LowerBodyPolicy, ...] = (
-            make_stance_policy(self) if lower_body_policy is None else lower_body_policy,)
+        self.lower_body_policies: tuple[LowerBodyController, ...] = (as_controller(
+            make_stance_policy(self) if lower_body_policy is None else lower_body_policy),)
 
     @property
-    def lower_body_policy(self) -> LowerBodyPolicy:
+    def lower_body_policy(self) -> LowerBodyController:
         """The controller of worlds whose info["lower_body"] is 0 (all, by default)."""
         return self.lower_body_policies[0]
 
@@ -198,25 +238,24 @@ class G1ManipulationTask(MjxEnv):
         if not policies:
             raise ValueError("with_lower_body_policies needs at least one controller")
         task = type(self)(self.config, mj_model=self.mj_model)
-        task.lower_body_policies = tuple(make_stance_policy(task) if p is None else p
-                                         for p in policies)
+        task.lower_body_policies = tuple(as_controller(make_stance_policy(task) if p is None
+                                                       else p) for p in policies)
         return task
 
-    def _lower_body_target(self, obs: Mapping[str, Array], command: Float[Array, "8"],
-                           index: Int[Array, ""]) -> Float[Array, "15"]:
-        if len(self.lower_body_policies) == 1:
-            return self.lower_body_policies[0](obs, command)
-        targets = jnp.stack([policy(obs, command) for policy in self.lower_body_policies])
-        return targets[index]
+    def _lower_body_act(self, inputs: LowerBodyInputs, command: Float[Array, "8"],
+                        states: tuple[Any, ...], index: Int[Array, ""]
+                        ) -> tuple[Float[Array, "15"], tuple[Any, ...]]:
+        """The world's controller's targets, and every controller's next state."""
+        acted = [policy.act(inputs, command, state)
+                 for policy, state in zip(self.lower_body_policies, states, strict=True)]
+        targets = [target for target, _ in acted]
+        target = targets[0] if len(targets) == 1 else jnp.stack(targets)[index]
+        return target, tuple(state for _, state in acted)
 
     # ---------------------------------------------------------------- interface sizes
     @property
     def action_size(self) -> int:
         return G1_36.dim
-
-    @property
-    def system0_obs_size(self) -> int:
-        return ACTOR_FRAME.dim * self.config.system0_obs_history
 
     @property
     def scene_dim(self) -> int:
@@ -276,32 +315,24 @@ class G1ManipulationTask(MjxEnv):
         state = state.at[G1_36.slice("target_yaw")].set(yaw)
         return jnp.nan_to_num(state)
 
-    def _system0_frame(self, data: mjx.Data, command: Float[Array, "8"],
-                       last_action: Float[Array, "15"]) -> Float[Array, " frame"]:
-        """One System-0 actor frame (the interface's, without noise). The gait clock runs on
-        physics time here (the env's runs on its own control steps)."""
-        phase = gait.gait_phase(data.time, self._gait_frequency, self._moving_command(command))
+    def system0_frame(self, data: mjx.Data, command: Float[Array, "8"],
+                      last_action: Float[Array, "15"], gait_phase: Float[Array, "2"]
+                      ) -> Float[Array, " frame"]:
+        """One System-0 actor frame of this robot (the interface's, without noise)."""
         return actor_frame(data, self._addr, self._pelvis, self.default_lower, self.default_upper,
-                           command, last_action, phase)
+                           command, last_action, gait_phase)
 
-    def _moving_command(self, command: Float[Array, "8"]) -> Float[Array, ""]:
-        """1.0 where a command asks to move (the gait clock runs), as the locomotion env says."""
-        velocity = command[COMMANDS.slice("base_velocity")]
-        threshold = G1LocomotionConfig().commands.moving_threshold
-        moving = (jnp.linalg.norm(velocity[:2]) > threshold) | (jnp.abs(velocity[2]) > threshold)
-        return moving.astype(jnp.float32)
-
-    def _system0_obs(self, data: mjx.Data, history: Float[Array, " hf"]) -> dict[str, Array]:
-        """What the lower-body controller sees: System-0's stacked actor frames ("state") and,
-        for the scripted stance, the centre-of-mass offset and pelvis velocity (heading frame,
-        xy) that a simulator knows."""
+    def lower_body_inputs(self, data: mjx.Data, step: Int[Array, ""]) -> LowerBodyInputs:
+        """What the lower-body controller reads at its `step`-th tick of the episode: the
+        physics state and, for the scripted stance, the centre-of-mass offset and pelvis
+        velocity (heading frame, xy) that a simulator knows."""
         _, heading = self._heading(data)
         feet = jnp.mean(data.site_xpos[self._foot_sites], axis=0)
         com = heading.T @ (data.subtree_com[self._pelvis] - feet)
         velocity = heading.T @ data.qvel[self._addr.root_qvel:self._addr.root_qvel + 3]
-        return {"state": history,
-                "com_offset": jnp.nan_to_num(com[:2] - self.default_com_offset),
-                "com_velocity": jnp.nan_to_num(velocity[:2])}
+        return LowerBodyInputs(data=data, step=jnp.asarray(step, jnp.int32),
+                               com_offset=jnp.nan_to_num(com[:2] - self.default_com_offset),
+                               com_velocity=jnp.nan_to_num(velocity[:2]))
 
     # ---------------------------------------------------------------- episodes
     def _start_qpos(self, yaw: Float[Array, ""], arm_key: Key[Array, ""]
@@ -341,16 +372,16 @@ class G1ManipulationTask(MjxEnv):
     def _start_controller_info(self, data: mjx.Data, upper: Float[Array, "28"],
                                command: Float[Array, "8"]) -> dict[str, Array]:
         """The info entries of the control loop at reset: the last action holds the start pose
-        with `command`, the lower-body controller its default targets and a full history."""
-        last_lower_action = jnp.zeros(len(c.LOWER_BODY_JOINTS))
-        frame = self._system0_frame(data, command, last_lower_action)
+        with `command`, the lower-body targets the default pose, and every lower-body
+        controller its initial state."""
+        inputs = self.lower_body_inputs(data, jnp.zeros((), jnp.int32))
         last_action = jnp.zeros(G1_36.dim).at[G1_UPPER_BODY].set(upper)
         last_action = last_action.at[G1_LOCOMOTION_COMMANDS].set(command)
         return {
             "last_action": last_action,
             "lower_target": jnp.asarray(self.default_lower),
-            "system0_last_action": last_lower_action,
-            "system0_history": jnp.tile(frame, self.config.system0_obs_history),
+            "lower_body_state": tuple(policy.init(inputs, command)
+                                      for policy in self.lower_body_policies),
             "physics_step": jnp.zeros((), jnp.int32),
             "step": jnp.zeros((), jnp.int32),
             "lower_body": jnp.zeros((), jnp.int32),  # index into lower_body_policies
@@ -426,36 +457,32 @@ class G1ManipulationTask(MjxEnv):
                  ) -> tuple[mjx.Data, dict]:
         """n_substeps physics steps; the lower-body controller acts on its own 50 Hz ticks.
 
-        The controller is evaluated every substep and its output kept only on ticks (a select,
-        which is what a `lax.cond` on a per-world flag becomes under vmap anyway); a trained
-        System-0 is a small MLP, cheap beside a physics step.
+        The controller is evaluated every substep and its output and state kept only on ticks
+        (a select, which is what a `lax.cond` on a per-world flag becomes under vmap anyway); a
+        trained System-0 is a small MLP, cheap beside a physics step. The physics step counter
+        starts at 0 with the episode, so the controller's tick count is its episode time.
         """
         command = action[G1_LOCOMOTION_COMMANDS]
         upper_target = action[G1_UPPER_BODY]
-        scale = self.config.system0_action_scale
-        history_shape = (self.config.system0_obs_history, ACTOR_FRAME.dim)
 
         def substep(carry, _):
-            data, lower_target, last_lower, history, counter = carry
+            data, lower_target, states, counter = carry
             tick = counter % self._ticks == 0
-            frame = self._system0_frame(data, command, last_lower)
-            stacked = jnp.concatenate([history.reshape(history_shape)[1:], frame[None]])
-            obs = self._system0_obs(data, stacked.reshape(-1))
-            new_target = self._lower_body_target(obs, command, info["lower_body"])
+            inputs = self.lower_body_inputs(data, counter // self._ticks)
+            new_target, new_states = self._lower_body_act(inputs, command, states,
+                                                          info["lower_body"])
             lower_target = jnp.where(tick, new_target, lower_target)
-            last_lower = jnp.where(tick, (new_target - self.default_lower) / scale, last_lower)
-            history = jnp.where(tick, stacked.reshape(-1), history)
+            states = tree_where(tick, new_states, states)
             ctrl = data.ctrl.at[self._addr.lower_act].set(lower_target)
             ctrl = ctrl.at[self._addr.upper_act].set(upper_target)
             data = mjx.step(self.sys, data.replace(ctrl=ctrl))
-            return (data, lower_target, last_lower, history, counter + 1), None
+            return (data, lower_target, states, counter + 1), None
 
-        carry = (data, info["lower_target"], info["system0_last_action"],
-                 info["system0_history"], info["physics_step"])
-        (data, lower_target, last_lower, history, counter), _ = jax.lax.scan(
+        carry = (data, info["lower_target"], info["lower_body_state"], info["physics_step"])
+        (data, lower_target, states, counter), _ = jax.lax.scan(
             substep, carry, None, length=self.config.robot.n_substeps)
-        info = dict(info, lower_target=lower_target, system0_last_action=last_lower,
-                    system0_history=history, physics_step=counter)
+        info = dict(info, lower_target=lower_target, lower_body_state=states,
+                    physics_step=counter)
         return data, info
 
     def _fallen(self, data: mjx.Data, fallen_before: Bool[Array, ""]) -> Bool[Array, ""]:
@@ -478,7 +505,8 @@ class G1ManipulationTask(MjxEnv):
 
 
 # ------------------------------------------------------------------------ lower-body policies
-def make_stance_policy(task: G1ManipulationTask) -> LowerBodyPolicy:
+def make_stance_policy(task: G1ManipulationTask
+                       ) -> Callable[[LowerBodyInputs, Float[Array, "8"]], Float[Array, "15"]]:
     """Hold the default leg and waist pose, balancing with the ankles; ignores the commands.
 
     The ankle-pitch targets move with the forward offset of the centre of mass over the feet
@@ -490,10 +518,10 @@ def make_stance_policy(task: G1ManipulationTask) -> LowerBodyPolicy:
     ankles = np.asarray([c.LOWER_BODY_JOINTS.index(j) for j in c.ANKLE_PITCH_JOINTS])
     pitch_mask = jnp.zeros(len(c.LOWER_BODY_JOINTS)).at[ankles].set(1.0)
 
-    def stance(obs: Mapping[str, Array], commands: Float[Array, "8"]) -> Float[Array, "15"]:
+    def stance(inputs: LowerBodyInputs, commands: Float[Array, "8"]) -> Float[Array, "15"]:
         del commands
-        lean = (gains.com_gain * obs["com_offset"][0]
-                + gains.com_velocity_gain * obs["com_velocity"][0])
+        lean = (gains.com_gain * inputs.com_offset[0]
+                + gains.com_velocity_gain * inputs.com_velocity[0])
         return default + lean * pitch_mask
 
     return stance
@@ -501,55 +529,98 @@ def make_stance_policy(task: G1ManipulationTask) -> LowerBodyPolicy:
 
 def make_system0_policy(task: G1ManipulationTask,
                         policy: Callable[[Any, Mapping[str, Array]], Array],
-                        params: Any, assets: Mapping[str, Any]) -> LowerBodyPolicy:
-    """A trained System-0 (`rl.checkpoint.restore_policy`) as the task's lower-body controller.
+                        params: Any, assets: Mapping[str, Any]) -> LowerBodyController:
+    """A trained System-0 (`system0.checkpoint.restore_policy`) as the task's lower-body
+    controller, observing and acting exactly as in its locomotion env: the same actor frames
+    (`interface.actor_frame`, stacked `obs_history` deep, the gait clock on the controller's
+    own ticks since the episode began), and the same targets from its actions
+    (`interface.LowerBodyActions`), all rebuilt from the checkpoint's assets.
 
-    Refuses a checkpoint whose joints, rates, history, action scale or default pose differ from
-    the task's, since its actions would then mean other joint targets.
+    Refuses, naming the field, a checkpoint whose joints, rate, commands, actor frame or
+    default pose differ from the task's, since its actions would then mean other targets.
     """
+    actions, clock, obs_history = system0_interface(task, assets)
+    actor_key = assets.get("actor_obs_key", "state")
+
+    def observe(inputs: LowerBodyInputs, command: Float[Array, "8"],
+                last_action: Float[Array, "15"]) -> Float[Array, " frame"]:
+        return task.system0_frame(inputs.data, command, last_action,
+                                  clock.phase(inputs.step, command))
+
+    def init(inputs: LowerBodyInputs, command: Float[Array, "8"]) -> dict[str, Array]:
+        last_action = jnp.zeros(len(c.LOWER_BODY_JOINTS))
+        frame = observe(inputs, command, last_action)
+        return {"history": jnp.tile(frame, obs_history), "last_action": last_action}
+
+    def act(inputs: LowerBodyInputs, command: Float[Array, "8"], state: dict[str, Array]
+            ) -> tuple[Float[Array, "15"], dict[str, Array]]:
+        history = stack_frame(state["history"], observe(inputs, command, state["last_action"]))
+        action = actions.clip_action(policy(params, {actor_key: history}))
+        return actions.target(command, action), {"history": history, "last_action": action}
+
+    return LowerBodyController(act=act, init=init)
+
+
+def system0_interface(task: G1ManipulationTask, assets: Mapping[str, Any]
+                      ) -> tuple[LowerBodyActions, GaitClock, int]:
+    """(what the checkpoint's actions mean on `task`'s robot, its gait clock, its number of
+    stacked actor frames), from System-0 checkpoint assets; a ValueError names any field that
+    does not fit the task, with both values."""
     cfg = task.config
-    task_name = type(task).__name__
+    where = f"System-0 checkpoint does not fit the {type(task).__name__}"
+
+    def field(name: str) -> Any:
+        if name not in assets:
+            raise ValueError(f"{where}: its assets have no {name!r} (not a G1 locomotion "
+                             "checkpoint?)")
+        return assets[name]
 
     def require(ok: bool, what: str) -> None:
         if not ok:
-            raise ValueError(f"System-0 checkpoint does not fit the {task_name}: {what}")
+            raise ValueError(f"{where}: {what}")
 
-    require(list(assets.get("controlled_joints", [])) == list(c.LOWER_BODY_JOINTS),
-            f"controlled_joints {assets.get('controlled_joints')} != {list(c.LOWER_BODY_JOINTS)}")
-    require(math.isclose(float(assets["ctrl_dt"]), 1.0 / cfg.system0_hz, rel_tol=1e-6),
-            f"ctrl_dt {assets['ctrl_dt']} != 1/system0_hz = {1.0 / cfg.system0_hz}")
-    require(int(assets["obs_history"]) == cfg.system0_obs_history,
-            f"obs_history {assets['obs_history']} != task.system0_obs_history "
-            f"{cfg.system0_obs_history}")
-    require(math.isclose(float(assets["action_scale"]), cfg.system0_action_scale),
-            f"action_scale {assets['action_scale']} != task.system0_action_scale "
-            f"{cfg.system0_action_scale}")
-    require([list(f) for f in assets["commands"]] == [list(f) for f in COMMANDS.fields],
-            f"command layout {assets['commands']} != {COMMANDS.fields}")
-    default = np.asarray(assets["default_joint_pos"], dtype=np.float32)
-    require(np.allclose(default, task.default_lower, atol=1e-5),
-            "default leg/waist pose differs (robot configs' standing pose must match)")
-    shapes = assets.get("obs_shapes", {})
+    def require_close(name: str, want: np.ndarray, what: str) -> None:
+        got = np.asarray(field(name), np.float32)
+        require(got.shape == want.shape and np.allclose(got, want, atol=1e-5),
+                f"{name} {got.tolist()} != the task's {what} {want.tolist()}")
+
+    joints = list(field("controlled_joints"))
+    require(joints == list(c.LOWER_BODY_JOINTS),
+            f"controlled_joints {joints} != {list(c.LOWER_BODY_JOINTS)}")
+    ctrl_dt = float(field("ctrl_dt"))
+    require(math.isclose(ctrl_dt, 1.0 / cfg.system0_hz, rel_tol=1e-6),
+            f"ctrl_dt {ctrl_dt} != 1/task.system0_hz = {1.0 / cfg.system0_hz}")
+    commands = [list(f) for f in field("commands")]
+    require(commands == [list(f) for f in COMMANDS.fields],
+            f"commands {commands} != {[list(f) for f in COMMANDS.fields]}")
+    frame = [list(f) for f in field("actor_frame")]
+    require(frame == [list(f) for f in ACTOR_FRAME.fields],
+            f"actor_frame {frame} != {[list(f) for f in ACTOR_FRAME.fields]}")
+    obs_history = int(field("obs_history"))
+    require(obs_history >= 1, f"obs_history {obs_history} must be >= 1")
+    shapes = field("obs_shapes")
     actor_key = assets.get("actor_obs_key", "state")
-    if isinstance(shapes, Mapping) and actor_key in shapes:
-        require(list(shapes[actor_key]) == [task.system0_obs_size],
-                f"actor observation {shapes[actor_key]} != [{task.system0_obs_size}]")
-    # Policies trained with per-joint scales or a commanded reference pose (issue 24) mean
-    # other targets than `default + scale * action`; the tasks do not build those yet.
-    require(assets.get("reference_pose", "default") == "default",
-            f"reference_pose {assets.get('reference_pose')!r}: the task applies actions around "
-            "the default pose only")
-    if "action_scales" in assets:
-        require(np.allclose(assets["action_scales"], cfg.system0_action_scale),
-                f"per-joint action_scales {assets['action_scales']} != task.system0_action_scale "
-                f"{cfg.system0_action_scale}")
-    scale, clip = float(assets["action_scale"]), float(assets["action_clip"])
-    default = jnp.asarray(default)
-
-    def system0(obs: Mapping[str, Array], commands: Float[Array, "8"]) -> Float[Array, "15"]:
-        del commands  # already inside obs["state"], as System-0 was trained to read them
-        action = policy(params, {actor_key: obs["state"]})
-        action = jnp.nan_to_num(action, nan=0.0, posinf=0.0, neginf=0.0)
-        return default + scale * jnp.clip(action, -clip, clip)
-
-    return system0
+    actor_shape = shapes.get(actor_key) if isinstance(shapes, Mapping) else shapes
+    actor_shape = None if actor_shape is None else list(actor_shape)
+    require(actor_shape == [ACTOR_FRAME.dim * obs_history],
+            f"obs_shapes[{actor_key!r}] {actor_shape} != [{ACTOR_FRAME.dim * obs_history}] "
+            f"({obs_history} actor frames of {ACTOR_FRAME.dim})")
+    # The actor reads joint positions relative to these poses (the robot configs' standing
+    # pose must match).
+    require_close("default_joint_pos", task.default_lower, "default leg/waist pose")
+    require_close("default_upper_body_pos", task.default_upper, "default upper-body pose")
+    kind = field("reference_pose")
+    require(kind in REFERENCE_POSES, f"reference_pose {kind!r} is not one of {REFERENCE_POSES}")
+    scales = np.asarray(field("action_scales"), np.float32)
+    require(scales.shape == (len(c.LOWER_BODY_JOINTS),) and bool(np.all(scales > 0)),
+            f"action_scales {scales.tolist()} must be {len(c.LOWER_BODY_JOINTS)} positive values")
+    clip = float(field("action_clip"))
+    require(clip > 0, f"action_clip {clip} must be positive")
+    qpos0 = default_qpos(task.mj_model, cfg.robot)
+    actions = LowerBodyActions.build(task.mj_model, qpos0, kind, scales, clip)
+    if actions.reference is not None:
+        require_close("reference_squat_heights", actions.reference.squat_heights,
+                      "reference squat heights (pelvis heights of its squat table)")
+    frequency, threshold = float(field("gait_frequency")), float(field("moving_threshold"))
+    require(frequency > 0, f"gait_frequency {frequency} must be positive")
+    return actions, GaitClock(frequency, threshold, ctrl_dt), obs_history

@@ -10,7 +10,8 @@ Interface (brax `Env`, pure `reset(rng)` / `step(state, action)`):
 - action: the g1_36 vector (`layouts.G1_36`): 14 hand + 14 arm joint position targets (rad),
   applied directly to the upper body's PD actuators, then the 8 System-0 commands (torso rpy,
   base height, vx, vy, yaw rate, target yaw), handed to a pluggable lower-body controller
-  `lower_body_policy(obs_for_system0, commands) -> 15 targets` (legs, then waist).
+  (`tasks.common.LowerBodyController`, or a stateless `policy(inputs, commands) -> 15
+  targets`, legs then waist).
 - obs: {"state": proprioception in the g1_36 layout [36] (current hand and arm joint positions,
   torso rpy vs. the pelvis heading frame, pelvis height, vx, vy in the heading frame, yaw rate,
   pelvis yaw), "target": the target in the robot frame [3] (pelvis origin, heading axes)}.
@@ -18,7 +19,7 @@ Interface (brax `Env`, pure `reset(rng)` / `step(state, action)`):
   "instruction_id"])`.
 - info: "hand" (0 left, 1 right), "instruction_id", "target_world" [3], "touch_steps",
   "success" (latched predicate), "fallen" (latched), "last_action" [36], plus the lower-body
-  controller's state ("lower_target", "system0_last_action", "system0_history",
+  controllers' state ("lower_target", "lower_body_state": one entry per controller,
   "physics_step", "lower_body": which of the task's controllers drives the world) and "rng".
 
 Rates. One `step` is one 30 Hz control step (`robot.ctrl_dt`), the rate the demos record, so
@@ -38,8 +39,11 @@ trained System-0. A trained System-0 plugs in through `make_system0_policy`:
     task = ReachTask(config)                                # builds the model once
     task = task.with_lower_body_policy(make_system0_policy(task, policy, params, assets))
 
-`obs_for_system0["state"]` is System-0's actor observation exactly as `G1LocomotionEnv` builds
-it (no noise), `obs_history` frames of `locomotion.ACTOR_FRAME`, so the policy reads it as is.
+The plugged System-0 observes and acts exactly as in `G1LocomotionEnv` (no noise), from what
+its checkpoint records: its `obs_history` frames of `interface.ACTOR_FRAME` (kept in its state,
+with its last action), its gait clock on its own ticks since the episode began, and its actions
+mapped to targets around its reference pose with its per-joint scales
+(`interface.LowerBodyActions`).
 
 Positions read from `mjx.Data` after a step (sites, centre of mass, Jacobians) are those the
 last physics substep computed, one physics step (3-7 ms) older than qpos: the same convention as
