@@ -34,10 +34,9 @@ Throughput does not depend on weight values, so neither tier is trained:
   still runtime inputs, so every matmul runs.
 - System-0 is a randomly initialised actor of the PPO networks of `--system0-config` (the
   `g1_locomotion` RL config: 512-256-128 silu MLP), built from assets made by
-  `rl.checkpoint.make_assets` for that config (as a checkpoint's would be, without writing one;
-  its history length set to the task's, as `make demo` trains it), rebuilt from those assets by
-  `networks_from_assets` and plugged in through `make_system0_policy`, which checks them
-  against the task.
+  `rl.checkpoint.make_assets` for that config (as a checkpoint's would be, without writing one),
+  rebuilt from those assets by `networks_from_assets` and plugged in through
+  `make_system0_policy`, which checks them against the task.
 
 An untrained System-0 lets the robot fall. MJX's programs have fixed shapes, and its solver
 iterates until every world of the batch converges (at large E, practically always to the

@@ -7,8 +7,9 @@
 
 System-1 is rebuilt from its run directory (`load_action_expert`, which refuses a checkpoint of
 another action layout, e.g. the egodex48 pretraining one, naming both layouts) and System-0 from
-its own (`restore_policy` + `make_system0_policy`, which refuses a controller whose joints,
-rates, history, action scale or standing pose differ from the task's, naming the field). Without
+its own (`restore_policy` + `make_system0_policy`, which runs it with the observation history,
+gait clock and action mapping its checkpoint records, and refuses one whose joints, rate,
+commands, actor frame or standing pose differ from the task's, naming the field). Without
 a System-0 the task's scripted stance holds the legs and ignores the 8 commands; the summary
 says so. Both refusals happen before any physics is compiled. `--with-stance` also runs the
 scripted stance on the same seeded episodes, in the same compiled program, into

@@ -15,6 +15,7 @@ a slope or mid-step as on flat ground.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Sequence
 
 import jax.numpy as jnp
 import mujoco
@@ -152,7 +153,7 @@ class LowerBodyActions:
 
     @classmethod
     def build(cls, mj_model: mujoco.MjModel, qpos0: np.ndarray, reference_kind: str,
-              scales, clip: float) -> LowerBodyActions:
+              scales: np.ndarray | Sequence[float], clip: float) -> LowerBodyActions:
         """The mapping on the G1 of `mj_model` standing in `qpos0`; `reference_kind` is one of
         `REFERENCE_POSES`."""
         if reference_kind not in REFERENCE_POSES:
