@@ -49,6 +49,9 @@ class System2Features(Protocol):
     num_tokens: int  # N, fixed
     feature_dim: int  # D, fixed
     image_hw: tuple[int, int]  # the one image size `encode` takes
+    # False for a blind source, whose `encode` ignores `images` (None is then fine), so a caller
+    # that would have to render a camera for it does not.
+    needs_images: bool
     text_buckets: tuple[int, ...]  # padded lengths `tokenize` produces (ascending)
     pad_id: int  # id of padding in token_ids
 
@@ -92,6 +95,7 @@ class TextTokenFeatures:
 
     name = "text_projection"
     pad_id = 0
+    needs_images = False
     EMPTY_ID = 1  # an instruction without words gets one valid <empty> token, as in the host class
 
     def __init__(self, host: TextProjectionFeatures, instructions: Sequence[str],
@@ -137,6 +141,7 @@ class SceneTokenFeatures:
     name = "scene_projection"
     num_tokens = 1
     pad_id = 0
+    needs_images = False
     text_buckets = (1,)
 
     def __init__(self, projection: SceneProjection, image_hw: tuple[int, int] = (64, 64)):
@@ -180,6 +185,7 @@ class ConcatFeatures:
         self.num_tokens = sum(p.num_tokens for p in parts)
         self.feature_dim = widths.pop()
         self.image_hw = sizes.pop()
+        self.needs_images = any(p.needs_images for p in parts)
         self.pad_id = parts[0].pad_id
         self._lengths = [p.text_buckets[0] for p in parts]
         self.text_buckets = (sum(self._lengths),)

@@ -74,6 +74,7 @@ class Qwen3VLFeatures:
     `pretrain_vlm` export) or `from_preset` (random weights, offline)."""
 
     name = "qwen3_vl"
+    needs_images = True
 
     def __init__(self, model_config: qconfig.Qwen3VLConfig, tokenizer: Tokenizer, chat_template: str,
                  image_config: processing.ImageProcessorConfig, load_weights: Callable[[], Params],
