@@ -3,14 +3,19 @@
 
 Per 30 Hz control step, inside one compiled program:
 
-1. System-2: the episode's context tokens. Instructions are strings, which never enter JAX, so
-   the feature source runs once on the host for every instruction the task can draw, into a
-   table [num_instructions, N, C]; the program indexes it by `info["instruction_id"]`. A
-   System-1 trained with a scene token also gets, every step, the task's scene state
-   (`task.scene_state(obs)`: target and object positions), normalised with the checkpoint's
-   scene statistics and frozen-projected (`system2.scene_features`) inside the program.
+1. System-2, at every new chunk: the episode's context tokens from the chosen feature source
+   (`pipeline.context`: "text", "oracle" or "qwen3_vl"; default what the checkpoint was trained
+   on) through its jittable `encode(params, images, token_ids, scene)`. Instructions are
+   strings, which never enter JAX, so they are tokenized once on the host into a table
+   [num_instructions, L] that the program indexes by `info["instruction_id"]`. "oracle" also
+   reads the task's scene state (`task.scene_state(obs)`: target and object positions),
+   normalised with the checkpoint's scene statistics; "qwen3_vl" reads the head camera's frame,
+   ray-cast (`envs.camera`) from the current physics state of every world. The context is
+   computed on the steps where the executor requests a chunk (every executor requests chunk k
+   at step k * replan_every), under a `cond` of its own, and carried in the scan: a blind source
+   renders nothing, and no source runs between requests.
 2. System-1: the task's g1_36 proprioception, normalised with the checkpoint's state statistics
-   and zero-padded to the model's proprio width, with the context tokens, is the observation.
+   and zero-padded to the model's proprio width, with the carried context, is the observation.
    The chunk executor decides whether to sample a new chunk (`ActionExpert.sample`) and which
    row to send; the row is un-normalised with the action statistics to physical g1_36.
 3. The task step: the 28 upper-body targets go to the PD actuators; the 8 commands go to the
@@ -40,18 +45,29 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Bool, Float, Int, Key
+from jaxtyping import Array, Float, Int, Key, UInt8
 
 from psi0_jax.data.layouts import G1_36
 from psi0_jax.data.normalize import normalize, unnormalize
 from psi0_jax.envs.base import State
+from psi0_jax.envs.camera import make_camera_renderer
+from psi0_jax.envs.g1 import constants as c
 from psi0_jax.envs.tasks.common import LocoManipulationTask, LowerBodyPolicy
+from psi0_jax.pipeline.context import (
+    LoopSystem2,
+    check_context_width,
+    make_loop_system2,
+    trained_choice,
+)
 from psi0_jax.pipeline.executors import ChunkExecutor
 from psi0_jax.pipeline.latency import LatencyConfig, draw_delay_steps, max_delay_steps, num_chunks
 from psi0_jax.system1.inference import LoadedExpert
+from psi0_jax.system2.features import ContextBatch
 
 REQUIRED_LAYOUT = G1_36.name  # the task's action vector; System-1 must speak it
 LATENCY_KEY_SALT = 0x1A7E  # folded into an episode's key for its simulated inference delays
+# Records of each lower-body block's episode 0 only ([B, ...] in the program's output).
+PER_BLOCK_RECORDS = ("episode0_qpos", "episode0_frames")
 
 
 class PipelineError(ValueError):
@@ -86,33 +102,39 @@ def check_system1_fits(system1: LoadedExpert, task: LocoManipulationTask) -> Non
             "; it was trained on another task's demonstrations")
 
 
-def instruction_token_table(system1: LoadedExpert, instructions: Sequence[str]
-                            ) -> tuple[Float[np.ndarray, "I N C"], Bool[np.ndarray, "I N"]]:
-    """System-2 features of every instruction the task can draw (`task.instructions`), indexed
-    by instruction id."""
-    tokens, masks = zip(*(system1.features(text) for text in instructions), strict=True)
-    return np.stack(tokens).astype(np.float32), np.stack(masks).astype(bool)
-
-
 class Pipeline:
     """System-2 features -> System-1 chunks (through `executor`) -> task with System-0 legs.
 
-    `lower_bodies` are the lower-body controllers to run, one block of episodes each (module
-    doc); None keeps the task's own (its scripted stance unless it was built with a System-0).
-    Other controllers rebuild the task around them, sharing its MuJoCo model.
+    `system2` is the context source (`context.make_loop_system2`); None builds the one the
+    checkpoint was trained on (`context.trained_choice`). `lower_bodies` are the lower-body
+    controllers to run, one block of episodes each (module doc); None keeps the task's own (its
+    scripted stance unless it was built with a System-0). Other controllers rebuild the task
+    around them, sharing its MuJoCo model.
     """
 
     def __init__(self, task: LocoManipulationTask, system1: LoadedExpert, executor: ChunkExecutor,
                  lower_bodies: Sequence[LowerBodyPolicy | None] = (None,),
-                 num_sample_steps: int | None = None, latency: LatencyConfig | None = None):
+                 num_sample_steps: int | None = None, latency: LatencyConfig | None = None,
+                 system2: LoopSystem2 | None = None):
         check_system1_fits(system1, task)
+        if system2 is None:
+            system2 = make_loop_system2(trained_choice(system1), system1, task.instructions)
+        check_context_width(system1, system2.source, system2.choice)
+        if system2.token_ids.shape[0] != len(task.instructions):
+            raise PipelineError(f"System-2 tokenized {system2.token_ids.shape[0]} instructions, "
+                                f"the task draws from {len(task.instructions)}")
+        if system2.scene_stats is not None and system2.scene_stats.dim != task.scene_dim:
+            raise PipelineError(f"System-2 {system2.choice!r} normalises a "
+                                f"{system2.scene_stats.dim}-dim scene state, the task "
+                                f"{type(task).__name__} gives {task.scene_dim}")
+        # System-2 runs on the steps that request a chunk, k * replan_every for every executor.
+        replan_every = getattr(executor, "replan_every", None)
+        if replan_every is None:
+            raise PipelineError(f"{type(executor).__name__} has no replan_every; System-2 runs "
+                                "when a chunk is requested, every replan_every steps")
         self.latency = latency
         if latency is not None:
             latency.validate()
-            replan_every = getattr(executor, "replan_every", None)
-            if replan_every is None:
-                raise PipelineError(f"{type(executor).__name__} has no replan_every; the "
-                                    "latency simulator clips delays to replan_every - 1")
             executor.validate(system1.chunk_len,
                               max_delay_steps(latency, float(task.dt), replan_every))
         else:
@@ -132,8 +154,10 @@ class Pipeline:
         self.executor = executor
         self.num_sample_steps = int(system1.config.flow.num_sample_steps
                                     if num_sample_steps is None else num_sample_steps)
-        self.context_tokens, self.context_mask = instruction_token_table(system1,
-                                                                         task.instructions)
+        self.system2 = system2
+        # Built on the host once: the scene of geoms to cast against, the camera resolved.
+        self._render = (None if system2.camera is None else
+                        make_camera_renderer(task.mj_model, system2.camera, c.HEAD_CAMERA))
         self._normalization = system1.config.data.normalization
         self._jitted_rollout = jax.jit(self._rollout, static_argnames=("num_episodes",
                                                                         "num_steps"))
@@ -142,21 +166,42 @@ class Pipeline:
     def control_dt(self) -> float:
         return float(self.task.dt)
 
+    # ------------------------------------------------------------------ System-2 context
+    def camera_frames(self, data: Any) -> UInt8[Array, "b h w 3"]:
+        """The head camera's RGB frame of every world of `data` (a batch of `mjx.Data`), at the
+        source's `image_hw`: rendered at the camera's size, resized here when they differ."""
+        if self._render is None:
+            raise PipelineError(f"System-2 {self.system2.choice!r} is blind; it has no camera")
+        frames = jax.vmap(lambda d: self._render(d)[0])(data)
+        height, width = self.system2.source.image_hw
+        if frames.shape[1:3] != (height, width):
+            resized = jax.image.resize(frames.astype(jnp.float32),
+                                       (frames.shape[0], height, width, 3), "linear")
+            frames = jnp.clip(jnp.round(resized), 0, 255).astype(jnp.uint8)
+        return frames
+
+    def context(self, system2_params: Any, token_ids: Int[Array, "b l"], data: Any,
+                obs: dict[str, Array]) -> tuple[ContextBatch, UInt8[Array, "b h w 3"] | None]:
+        """System-2 on a batch of worlds: the context tokens of each episode's token ids, its
+        camera frame (rendered only for a source that reads images) and, for the oracle, its
+        normalised scene state; with the frames System-2 saw (None for a blind source)."""
+        system2 = self.system2
+        frames = self.camera_frames(data) if system2.needs_images else None
+        scene = None
+        if system2.scene_stats is not None:
+            scene = normalize(self.task.scene_state(obs), system2.scene_stats,
+                              system2.normalization)
+        return system2.source.encode(system2_params, frames, token_ids, scene), frames
+
     # ------------------------------------------------------------------ System-1 observation
-    def observation(self, obs: dict[str, Array], instruction_id: Int[Array, " b"],
-                    context_tokens: Float[Array, "I N C"], context_mask: Bool[Array, "I N"]
-                    ) -> dict[str, Array]:
+    def observation(self, obs: dict[str, Array], context: ContextBatch) -> dict[str, Array]:
         """What `ActionExpert.sample` reads, built inside the program from a batch of task
-        observations (as `LoadedExpert.observe` does on the host)."""
+        observations and System-2's context (as `LoadedExpert.observe` does on the host)."""
         proprio_dim = self.system1.expert.model_config.proprio_dim
         state = normalize(obs["state"], self.system1.state_stats, self._normalization)
         proprio = jnp.pad(state, ((0, 0), (0, proprio_dim - G1_36.dim)))
-        tokens, mask = context_tokens[instruction_id], context_mask[instruction_id]
-        if self.system1.scene is not None:
-            scene_token = self.system1.scene_token(self.task.scene_state(obs))
-            tokens = jnp.concatenate([tokens, scene_token[:, None].astype(tokens.dtype)], axis=1)
-            mask = jnp.concatenate([mask, jnp.ones((mask.shape[0], 1), bool)], axis=1)
-        return {"context_tokens": tokens, "context_mask": mask, "proprio": proprio}
+        return {"context_tokens": context.tokens.astype(jnp.float32),
+                "context_mask": context.mask, "proprio": proprio}
 
     def _sample_chunks(self, params: Any, observation: dict[str, Array],
                        keys: Key[Array, " b"], prefix: Float[Array, "b h a"] | None = None,
@@ -192,7 +237,7 @@ class Pipeline:
                            self._normalization)
 
     # ------------------------------------------------------------------ rollout
-    def _rollout(self, params: Any, context_tokens: Array, context_mask: Array,
+    def _rollout(self, params: Any, system2_params: Any, instruction_token_ids: Int[Array, "I L"],
                  key: Key[Array, ""], num_episodes: int, num_steps: int) -> dict[str, Array]:
         task, blocks = self.task, self.num_lower_bodies
         # Block b (worlds b*E .. b*E+E-1) replays the E episodes under lower body b.
@@ -204,6 +249,7 @@ class Pipeline:
             lower_body = jnp.repeat(jnp.arange(blocks, dtype=jnp.int32), num_episodes)
             start = start.replace(info={**start.info, "lower_body": lower_body})
         instruction_id = start.info["instruction_id"]
+        token_ids = instruction_token_ids[instruction_id]
         delays = None
         if self.latency is not None:
             # A key of its own per episode (folded, so resets and sampling noise are those of a
@@ -216,15 +262,25 @@ class Pipeline:
         exec_state = self.executor.init(num_worlds, self.system1.chunk_len,
                                         self.system1.expert.model_config.action_dim, delays)
         step_task = jax.vmap(task.step)
+        replan_every = self.executor.replan_every
+
+        def system2(state: State) -> tuple[ContextBatch, UInt8[Array, "k h w 3"] | None]:
+            context, frames = self.context(system2_params, token_ids, state.pipeline_state,
+                                           state.obs)
+            # Each block's episode 0 alone, for the record of what System-2 saw.
+            return context, None if frames is None else frames[::num_episodes]
 
         def control_step(carry, t):
-            state, exec_state = carry
+            state, exec_state, (context, frames) = carry
+            # System-2 on the later steps that request a chunk (step 0's ran before the scan),
+            # under a real branch: t is shared by all worlds.
+            context, frames = jax.lax.cond((t > 0) & (t % replan_every == 0),
+                                           lambda: system2(state), lambda: (context, frames))
 
             def sample_fn(prefix=None, prefix_weights=None, max_guidance_weight=None):
                 # Built here, under the executor's replan `cond`: steps that do not replan
-                # never normalise, project or gather the observation.
-                observation = self.observation(state.obs, instruction_id, context_tokens,
-                                               context_mask)
+                # never normalise the observation.
+                observation = self.observation(state.obs, context)
                 # fold_in per step: a replan at step t draws the same noise in every mode.
                 keys = jax.vmap(lambda k: jax.random.fold_in(k, t))(policy_keys)
                 return self._sample_chunks(params, observation, keys, prefix, prefix_weights,
@@ -244,17 +300,21 @@ class Pipeline:
                 "next_states": after.obs["state"],
             }
             # Each block's episode 0 alone (not all worlds'), for the rollout videos.
-            return (after, exec_state), (record, after.pipeline_state.qpos[::num_episodes])
+            per_block = {"qpos": after.pipeline_state.qpos[::num_episodes], "frames": frames}
+            return (after, exec_state, (context, frames)), (record, per_block)
 
         steps = jnp.arange(num_steps, dtype=jnp.int32)
-        _, (trajectory, qpos0) = jax.lax.scan(control_step, (start, exec_state), steps)
+        _, (trajectory, per_block) = jax.lax.scan(control_step,
+                                                  (start, exec_state, system2(start)), steps)
         # Episode-major, like the demo recorder: [B*E, T, ...].
         trajectory = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), trajectory)
+        if per_block["frames"] is not None:  # [B, T, h, w, 3]
+            trajectory["episode0_frames"] = jnp.swapaxes(per_block["frames"], 0, 1)
         return {
             **trajectory,
             # [B, T + 1, nq]
             "episode0_qpos": jnp.swapaxes(jnp.concatenate(
-                [start.pipeline_state.qpos[None, ::num_episodes], qpos0]), 0, 1),
+                [start.pipeline_state.qpos[None, ::num_episodes], per_block["qpos"]]), 0, 1),
             "instruction_id": instruction_id,
             "hand": start.info["hand"],
             "target_robot": start.obs["target"],
@@ -280,6 +340,9 @@ class Pipeline:
         - instruction_id, hand [E] (int32); target_robot, target_world [E, 3] (the goal: the
           reach target or the push spot);
         - episode0_qpos [T + 1, nq]: episode 0's joint positions from its reset on (for video);
+        - episode0_frames [T, h, w, 3] (uint8), only for a System-2 that reads images: the head
+          camera frame System-2 last encoded for episode 0 at each step (the one of the latest
+          chunk request);
         - delay_steps [E, K] (int32): the inference delay of each chunk in control steps (with
           a `latency` simulator, K = ceil(T / replan_every); else one column, the executor's).
         """
@@ -297,17 +360,17 @@ class Pipeline:
                              "be >= 1")
         if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
             key = jax.random.key_data(key)  # the task carries raw uint32 keys in its info
-        records = self._jitted_rollout(self.system1.params, self.context_tokens,
-                                       self.context_mask, key, num_episodes=int(num_episodes),
-                                       num_steps=int(num_steps))
-        video = records.pop("episode0_qpos")
+        records = self._jitted_rollout(self.system1.params, self.system2.params,
+                                       jnp.asarray(self.system2.token_ids), key,
+                                       num_episodes=int(num_episodes), num_steps=int(num_steps))
+        per_block = {name: records.pop(name) for name in PER_BLOCK_RECORDS if name in records}
         if self.num_lower_bodies == 1:  # nothing to slice (and nothing added to a timed call)
-            return [{**records, "episode0_qpos": video[0]}]
+            return [{**records, **{name: value[0] for name, value in per_block.items()}}]
         blocks = []
         for block in range(self.num_lower_bodies):
             rows = slice(block * num_episodes, (block + 1) * num_episodes)
             blocks.append({**{name: value[rows] for name, value in records.items()},
-                           "episode0_qpos": video[block]})
+                           **{name: value[block] for name, value in per_block.items()}})
         return blocks
 
     def instructions_of(self, instruction_ids: Any) -> list[str]:

@@ -3,6 +3,7 @@
     python -m psi0_jax.pipeline.evaluate --system1 runs/posttrain_debug [--system0 runs/rl/debug]
         [--task debug] [--episodes 64] [--seed 0] [--replan-every K] [--out-dir DIR]
         [--executor sync|async|rtc] [--delay D] [--with-stance]
+        [--system2 text|oracle|qwen3_vl] [--system2-model-dir DIR]
     make eval CKPT=runs/posttrain_debug ARGS="--episodes 16"
 
 System-1 is rebuilt from its run directory (`load_action_expert`, which refuses a checkpoint of
@@ -13,6 +14,12 @@ a System-0 the task's scripted stance holds the legs and ignores the 8 commands;
 says so. Both refusals happen before any physics is compiled. `--with-stance` also runs the
 scripted stance on the same seeded episodes, in the same compiled program, into
 `<out-dir>_stance`: what System-0 adds to or takes from System-1's success, for one compile.
+
+`--system2` picks System-2 (`pipeline.context`): "text" (the instruction's words), "oracle" (the
+words and the privileged scene token) or "qwen3_vl" (the head camera, ray-cast inside the rollout
+at the source's image size, and the instruction through Qwen3-VL: `--system2-model-dir`, or the
+tiny preset with random weights); default what the System-1 checkpoint was trained on. A source
+whose token width is not System-1's context width is refused before anything is compiled.
 
 `num_episodes` seeded episodes run in parallel in one jitted program (`Pipeline.rollout`), each
 for the task's `episode_length` control steps. `out_dir` receives:
@@ -46,6 +53,7 @@ from typing import Any
 import jax
 import numpy as np
 
+from psi0_jax.configs.system2 import System2Config
 from psi0_jax.configs.tasks import get_task_config
 from psi0_jax.data.layouts import G1_LOCOMOTION_COMMANDS, G1_UPPER_BODY
 from psi0_jax.envs import render as rendering
@@ -53,6 +61,7 @@ from psi0_jax.envs.g1 import constants as c
 from psi0_jax.envs.g1.interface import wrap_angle
 from psi0_jax.envs.tasks import make_system0_policy, make_task
 from psi0_jax.pipeline.closed_loop import REQUIRED_LAYOUT, Pipeline
+from psi0_jax.pipeline.context import SYSTEM2_CHOICES, make_loop_system2, trained_choice
 from psi0_jax.pipeline.executors import EXECUTORS, make_executor
 from psi0_jax.pipeline.latency import max_delay_steps, parse_latency
 from psi0_jax.runs.checkpoints import CheckpointError
@@ -81,6 +90,8 @@ class RunInfo:
     executor: str = "sync"  # chunk execution mode (pipeline.executors.EXECUTORS)
     delay: int = 0  # modelled System-1 inference latency, control steps (async, rtc)
     latency: str = ""  # the latency simulator's spec (pipeline.latency); "" = constant `delay`
+    system2: str = "text"  # the context source (pipeline.context.SYSTEM2_CHOICES)
+    system2_trained: str = "text"  # the one System-1 was trained on
 
 
 # ------------------------------------------------------------------------------------ metrics
@@ -216,6 +227,8 @@ def format_summary(metrics: dict[str, Any], info: RunInfo, success_radius: float
         + (f", latency {info.latency}" if info.latency
            else f", delay {info.delay}" if info.executor != "sync" or info.delay else "")
         + f", {info.num_sample_steps} flow steps)",
+        f"  System-2  {info.system2}" + ("" if info.system2 == info.system2_trained else
+                                          f" (System-1 was trained on {info.system2_trained})"),
         f"  System-0  {system0}",
         f"  success          {m['successes']}/{m['num_episodes']} = {m['success_rate']:.1%}  "
         f"(95% Wilson CI {lo:.1%} - {hi:.1%})",
@@ -313,18 +326,21 @@ def evaluate_pipeline(system1_path: str, system0_path: str | None, task_config_n
                       num_episodes: int = 64, seed: int = 0, out_dir: str | None = None,
                       replan_every: int | None = None, num_steps: int | None = None,
                       quiet: bool = False, render: bool = True, executor: str = "sync",
-                      delay: int | None = None, latency: str = "") -> dict[str, Any]:
+                      delay: int | None = None, latency: str = "", system2: str | None = None,
+                      system2_config: System2Config | None = None) -> dict[str, Any]:
     """Rebuild System-1 (and System-0, or the scripted stance when `system0_path` is None) from
     their checkpoints, run the task's episodes in parallel and write the outputs (module doc).
     `out_dir` defaults to <system1_path>/eval_pipeline/<task>; `replan_every` to half a chunk;
     `executor` picks the chunk execution mode (`pipeline.executors.EXECUTORS`), whose
     modelled inference latency `delay` (control steps) defaults to 0 for "sync" and to half
-    the replan period for the others."""
+    the replan period for the others. `system2` picks the context source
+    (`pipeline.context.SYSTEM2_CHOICES`, None: the one System-1 was trained on), configured for
+    "qwen3_vl" by `system2_config`."""
     if out_dir is None:
         out_dir = default_out_dir(system1_path, task_config_name)
     return evaluate_lower_bodies(system1_path, [system0_path], [out_dir], task_config_name,
                                  num_episodes, seed, replan_every, num_steps, quiet, render,
-                                 executor, delay, latency)[0]
+                                 executor, delay, latency, system2, system2_config)[0]
 
 
 def evaluate_lower_bodies(system1_path: str, system0_paths: Sequence[str | None],
@@ -332,7 +348,9 @@ def evaluate_lower_bodies(system1_path: str, system0_paths: Sequence[str | None]
                           num_episodes: int = 64, seed: int = 0, replan_every: int | None = None,
                           num_steps: int | None = None, quiet: bool = False, render: bool = True,
                           executor: str = "sync", delay: int | None = None,
-                          latency: str = "") -> list[dict[str, Any]]:
+                          latency: str = "", system2: str | None = None,
+                          system2_config: System2Config | None = None
+                          ) -> list[dict[str, Any]]:
     """`evaluate_pipeline` for several lower bodies at once (System-0 run directories, None for
     the scripted stance), each writing into its `out_dirs` entry: one compiled program runs the
     same seeded episodes under each (`Pipeline.rollout_each`)."""
@@ -354,16 +372,21 @@ def evaluate_lower_bodies(system1_path: str, system0_paths: Sequence[str | None]
 
     system0s = [None if path is None else restore_policy(path) for path in system0_paths]
     task = make_task(task_config)
+    # Building the task compiles nothing; a System-2 of the wrong width is refused here.
+    trained = trained_choice(system1)
+    system2 = trained if system2 is None else system2
+    loop_system2 = make_loop_system2(system2, system1, task.instructions, system2_config)
     lower_bodies = [None if system0 is None else make_system0_policy(task, *system0)
                     for system0 in system0s]
-    pipeline = Pipeline(task, system1, chunk_executor, lower_bodies, latency=latency_config)
+    pipeline = Pipeline(task, system1, chunk_executor, lower_bodies, latency=latency_config,
+                        system2=loop_system2)
     infos = [RunInfo(
         task=task_config_name, system1=system1_path, system1_step=system1.step,
         system0=STANCE_NOTE if system0 is None else path,
         system0_step=None if system0 is None else int(system0[2]["checkpoint_step"]),
         replan_every=replan, chunk_len=system1.chunk_len,
         num_sample_steps=pipeline.num_sample_steps, executor=executor, delay=int(delay),
-        latency=latency)
+        latency=latency, system2=system2, system2_trained=trained)
         for path, system0 in zip(system0_paths, system0s, strict=True)]
     return evaluate_each(pipeline, infos, num_episodes, seed, out_dirs, num_steps, quiet, render)
 
@@ -399,6 +422,13 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--with-stance", action="store_true",
                         help="also run the scripted stance on the same episodes, in the same "
                              "program, into <out-dir>_stance (needs --system0)")
+    parser.add_argument("--system2", default=None, choices=SYSTEM2_CHOICES,
+                        help="System-2 context: text (the instruction's words), oracle (and the "
+                             "privileged scene token), qwen3_vl (the ray-cast head camera and "
+                             "Qwen3-VL); default: the one System-1 was trained on")
+    parser.add_argument("--system2-model-dir", default="",
+                        help="qwen3_vl weights (Hugging Face snapshot or pretrain_vlm export); "
+                             "default: the tiny preset with random weights")
     parser.add_argument("--no-render", action="store_true", help="skip rollout.mp4")
     args = parser.parse_args(argv)
     if args.with_stance and args.system0 is None:
@@ -412,7 +442,9 @@ def main(argv: list[str] | None = None) -> None:
         evaluate_lower_bodies(args.system1, system0s, out_dirs, args.task, args.episodes,
                               args.seed, args.replan_every, args.steps,
                               render=not args.no_render, executor=args.executor,
-                              delay=args.delay, latency=args.latency)
+                              delay=args.delay, latency=args.latency, system2=args.system2,
+                              system2_config=System2Config(source="qwen3_vl",
+                                                           model_dir=args.system2_model_dir))
     except (CheckpointError, ValueError, KeyError) as error:
         raise SystemExit(f"error: {error}") from None
 

@@ -1,0 +1,149 @@
+"""System-2 in the closed loop: which feature source gives System-1 its context tokens, and what
+the one jitted rollout needs from the host to run it (`--system2 text | oracle | qwen3_vl`).
+
+Every choice goes through the jittable `system2.features.System2Features.encode(params, images,
+token_ids, scene)`, so the rollout has one code path for all of them:
+
+- "text": the instruction's words through the checkpoint's own hashed stand-in
+  (`TextTokenFeatures` over its `feature_source`), blind;
+- "oracle": the same words, then the privileged scene token (`SceneTokenFeatures`): the task's
+  scene state (`task.scene_state`: target and object positions) normalised with the checkpoint's
+  scene statistics. What a System-1 trained with `data.scene_token` reads; it sees positions no
+  camera measures, hence the name;
+- "qwen3_vl": the head camera's frame, ray-cast inside the program (`envs.camera`), and the
+  instruction through Qwen3-VL (`system2.qwen3_vl_features`).
+
+Strings never enter JAX: every instruction the task can draw is tokenized once on the host into a
+table [I, L], padded to one of the source's buckets, and the program gathers each episode's row
+by its instruction id. Only a source that reads images gets a camera, so the blind ones pay
+nothing for it.
+
+A checkpoint records the context it was trained on (its `feature_source` asset and, with a scene
+token, its `scene` asset): `trained_choice` reads it back, and is what the loop uses unless told
+otherwise.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+from jaxtyping import Int
+
+from psi0_jax.configs.camera import CameraConfig
+from psi0_jax.configs.system2 import System2Config
+from psi0_jax.data.normalize import NormStats
+from psi0_jax.system1.inference import LoadedExpert
+from psi0_jax.system2.features import (
+    ConcatFeatures,
+    SceneTokenFeatures,
+    System2Features,
+    TextTokenFeatures,
+)
+from psi0_jax.system2.sources import make_system2
+from psi0_jax.system2.text_features import TextProjectionFeatures
+
+SYSTEM2_CHOICES = ("text", "oracle", "qwen3_vl")
+# Rows the camera casts together (`CameraConfig.rows_per_block`) when the loop sizes the camera
+# to the source: the largest divisor of the height up to this.
+MAX_ROWS_PER_BLOCK = 8
+
+
+class System2Error(ValueError):
+    """A System-2 choice that the System-1 checkpoint cannot read."""
+
+
+@dataclasses.dataclass(frozen=True)
+class LoopSystem2:
+    """A feature source with everything the rollout takes from the host."""
+
+    choice: str  # one of SYSTEM2_CHOICES
+    source: System2Features
+    params: Any  # the source's arrays, an argument of the jitted rollout (never a constant)
+    token_ids: Int[np.ndarray, "I L"]  # per task instruction, padded to one of source's buckets
+    # "oracle": normalises the task's scene state as the checkpoint's training data was.
+    scene_stats: NormStats | None = None
+    normalization: str = "zscore"
+    # The head camera's frames, for a source that reads images; None for a blind one. Frames of
+    # another size than `source.image_hw` are resized inside the program.
+    camera: CameraConfig | None = None
+
+    @property
+    def needs_images(self) -> bool:
+        return self.camera is not None
+
+
+def trained_choice(system1: LoadedExpert) -> str:
+    """The System-2 a checkpoint was trained on. System-1's data path reads host features only
+    (the text stand-in, plus the scene token when `data.scene_token` was on)."""
+    return "oracle" if system1.scene is not None else "text"
+
+
+def check_context_width(system1: LoadedExpert, source: System2Features, choice: str) -> None:
+    """System-1 reads tokens of exactly its `model.context_dim`; refuse another width."""
+    context_dim = system1.expert.model_config.context_dim
+    if source.feature_dim != context_dim:
+        raise System2Error(
+            f"System-2 {choice!r} ({source.name}) gives {source.feature_dim}-dim tokens, but "
+            f"System-1 reads {context_dim}-dim context (model.context_dim; it was trained on "
+            f"{trained_choice(system1)!r} features, {system1.features.name}): a System-1 "
+            f"cannot read another source's features without retraining on them")
+
+
+def camera_for(image_hw: tuple[int, int], base: CameraConfig | None = None) -> CameraConfig:
+    """`base` (default `CameraConfig()`) at the source's image size, so no resize is needed."""
+    height, width = image_hw
+    rows = math.gcd(height, MAX_ROWS_PER_BLOCK)
+    return dataclasses.replace(base or CameraConfig(), width=width, height=height,
+                               rows_per_block=rows)
+
+
+def _text_source(system1: LoadedExpert, instructions: Sequence[str]) -> TextTokenFeatures:
+    host = system1.features
+    if not isinstance(host, TextProjectionFeatures):
+        raise System2Error(f"System-1's feature source {host.name!r} has no jittable twin; "
+                           "'text' and 'oracle' need the text_projection stand-in")
+    return TextTokenFeatures(host, instructions)
+
+
+def make_loop_system2(choice: str, system1: LoadedExpert, instructions: Sequence[str],
+                      config: System2Config | None = None, camera: CameraConfig | None = None
+                      ) -> LoopSystem2:
+    """Build `choice` for `system1` over the task's `instructions`. `config` configures
+    "qwen3_vl" (default `System2Config(source="qwen3_vl")`: the tiny preset with random weights);
+    `camera` is the head camera's rendering (default: `CameraConfig()` at the source's
+    `image_hw`). Every refusal comes before the source's weights are loaded."""
+    if choice not in SYSTEM2_CHOICES:
+        raise System2Error(f"unknown System-2 {choice!r}; choose one of {SYSTEM2_CHOICES}")
+    instructions = tuple(instructions)
+    if not instructions:
+        raise System2Error("the task has no instructions to tokenize")
+    scene_stats = None
+    if choice == "qwen3_vl":
+        config = config or System2Config(source="qwen3_vl")
+        if config.source != "qwen3_vl":
+            raise System2Error(f"--system2 qwen3_vl with system2.source={config.source!r}")
+        source = make_system2(config, instructions)
+    else:
+        source = _text_source(system1, instructions)
+        if choice == "oracle":
+            if system1.scene is None:
+                raise System2Error(
+                    "System-2 'oracle' appends the scene token, but this System-1 was trained "
+                    "without one (data.scene_token off), so it has no scene statistics: use "
+                    "'text', or a System-1 trained with data.scene_token")
+            source = ConcatFeatures([source, SceneTokenFeatures(system1.scene)])
+            scene_stats = system1.scene_stats
+    check_context_width(system1, source, choice)
+    if source.needs_images:
+        camera = camera or camera_for(source.image_hw)
+        camera.validate()
+    else:
+        camera = None
+    return LoopSystem2(choice=choice, source=source, params=source.init_params(),
+                       token_ids=np.asarray(source.tokenize(instructions), np.int32),
+                       scene_stats=scene_stats,
+                       normalization=system1.config.data.normalization, camera=camera)
