@@ -18,16 +18,21 @@ import pathlib
 
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 import pytest
+from mujoco import mjx
 
 from psi0_jax.configs.registry import get_train_config
+from psi0_jax.configs.system2 import System2Config
 from psi0_jax.configs.tasks import get_task_config
 from psi0_jax.data.layouts import G1_36, G1_UPPER_BODY
 from psi0_jax.data.lerobot import write_lerobot_dataset
 from psi0_jax.envs.g1 import constants as c
+from psi0_jax.envs.g1.model import default_qpos
 from psi0_jax.envs.tasks.reach import INSTRUCTIONS
 from psi0_jax.envs.tasks.reach_expert import demonstrations_to_episodes
+from psi0_jax.pipeline import context
 from psi0_jax.pipeline import evaluate as eval_pipeline
 from psi0_jax.pipeline.closed_loop import Pipeline, PipelineError
 from psi0_jax.pipeline.executors import ChunkExecutor, SynchronousExecutor, make_executor
@@ -157,28 +162,82 @@ def test_rollout_is_seeded_and_compiled_once(pipeline, records):
     assert not np.allclose(other["actions"], records["actions"])
 
 
+def _context(pipeline, ids, obs):
+    """System-2 of a blind source (it reads no physics state) on host-given episodes, jitted as
+    in the rollout."""
+    system2 = pipeline.system2
+
+    @jax.jit
+    def run(params, token_ids, ids, obs):
+        return pipeline.context(params, token_ids[ids], None, obs)
+
+    context_batch, frames = run(system2.params, jnp.asarray(system2.token_ids), jnp.asarray(ids),
+                                obs)
+    assert frames is None  # a blind source renders nothing
+    return context_batch
+
+
+def _host_table_context(system1, ids, obs):
+    """The loop's context before System-2 went through the jittable interface: a host table of
+    `system1.features` per instruction gathered by id, then the scene token, jitted."""
+    tokens, masks = zip(*(system1.features(text) for text in INSTRUCTIONS), strict=True)
+    table, table_mask = jnp.asarray(np.stack(tokens)), jnp.asarray(np.stack(masks))
+
+    @jax.jit
+    def run(ids, target):
+        out, mask = table[ids], table_mask[ids]
+        if system1.scene is not None:
+            scene_token = system1.scene_token(target)
+            out = jnp.concatenate([out, scene_token[:, None].astype(out.dtype)], axis=1)
+            mask = jnp.concatenate([mask, jnp.ones((mask.shape[0], 1), bool)], axis=1)
+        return out, mask
+
+    return run(jnp.asarray(ids), obs["target"])
+
+
 def test_observation_matches_host_observe(pipeline, records):
-    """The in-program observation equals `LoadedExpert.observe` on the host."""
+    """The default System-2 is the checkpoint's own (the words and the scene token): bit for bit
+    the context of the host table the loop read before, and `LoadedExpert.observe`'s."""
     system1 = pipeline.system1
+    assert pipeline.system2.choice == "oracle" and not pipeline.system2.needs_images
     states = records["states"][:, 0]
     ids = records["instruction_id"]
     targets = records["target_robot"]  # the reach task's scene state at reset
-    host = system1.observe([INSTRUCTIONS[i] for i in ids], states, scene_states=targets)
     obs = {"state": jnp.asarray(states), "target": jnp.asarray(targets)}
-    device = pipeline.observation(obs, jnp.asarray(ids),
-                                  jnp.asarray(pipeline.context_tokens),
-                                  jnp.asarray(pipeline.context_mask))
+    device_context = _context(pipeline, ids, obs)
+    before = _host_table_context(system1, ids, obs)
+    np.testing.assert_array_equal(np.asarray(device_context.tokens), np.asarray(before[0]))
+    np.testing.assert_array_equal(np.asarray(device_context.mask), np.asarray(before[1]))
+    host = system1.observe([INSTRUCTIONS[i] for i in ids], states, scene_states=targets)
+    device = pipeline.observation(obs, device_context)
     for name in ("context_tokens", "context_mask", "proprio"):
         np.testing.assert_allclose(np.asarray(device[name]), np.asarray(host[name]), atol=1e-5)
     # The last context token is the scene: it moves with the target, the text ones do not.
     assert device["context_tokens"].shape[1] == system1.config.data.model_context_tokens
-    moved = pipeline.observation({**obs, "target": obs["target"] + 0.1}, jnp.asarray(ids),
-                                 jnp.asarray(pipeline.context_tokens),
-                                 jnp.asarray(pipeline.context_mask))
+    moved_obs = {**obs, "target": obs["target"] + 0.1}
+    moved = pipeline.observation(moved_obs, _context(pipeline, ids, moved_obs))
     delta = np.abs(np.asarray(moved["context_tokens"] - device["context_tokens"]))
     assert delta[:, -1].max() > 1e-3 and delta[:, :-1].max() == 0.0
     with pytest.raises(ValueError, match="scene_states"):
         system1.observe([INSTRUCTIONS[i] for i in ids], states)
+
+
+def test_text_system2_matches_the_host_table(pipeline, records):
+    """"text" through the jittable interface gives a System-1 trained without the scene token
+    exactly the host table's tokens; such a System-1 cannot be given the oracle's scene token."""
+    blind = dataclasses.replace(pipeline.system1, scene=None, scene_stats=None)
+    assert context.trained_choice(blind) == "text"
+    text = Pipeline(pipeline.task, blind, SynchronousExecutor(replan_every=REPLAN_EVERY))
+    assert text.system2.choice == "text" and text.system2.scene_stats is None
+    ids = records["instruction_id"]
+    obs = {"state": jnp.asarray(records["states"][:, 0]),
+           "target": jnp.asarray(records["target_robot"])}
+    device_context = _context(text, ids, obs)
+    before = _host_table_context(blind, ids, obs)
+    np.testing.assert_array_equal(np.asarray(device_context.tokens), np.asarray(before[0]))
+    np.testing.assert_array_equal(np.asarray(device_context.mask), np.asarray(before[1]))
+    with pytest.raises(context.System2Error, match="'oracle'.*without one"):
+        context.make_loop_system2("oracle", blind, INSTRUCTIONS)
 
 
 def test_scene_width_of_another_task_is_refused(pipeline):
@@ -516,3 +575,91 @@ def test_evaluate_pipeline_cli_with_rtc(system1_run, tmp_path):
     saved = json.loads((out / "metrics.json").read_text())
     assert saved["run"]["executor"] == "rtc" and saved["run"]["delay"] == 1
     assert saved["run"]["replan_every"] == 3 and saved["num_steps"] == 6
+
+
+# ------------------------------------------------------------------------------ camera + VLM
+# The tiny Qwen3-VL preset's smallest frame: one 2x2 block of its 16-pixel patches, one merged
+# image token; one bucket that holds the reach prompts (chat template, image, instruction).
+VLM_CONFIG = System2Config(source="qwen3_vl", image_height=32, image_width=32,
+                           text_buckets=(96,),
+                           feature_dim=get_train_config("posttrain_debug").model.context_dim)
+
+
+@pytest.fixture(scope="module")
+def vlm_pipeline(pipeline):
+    """The fixture's System-1 reading the tiny Qwen3-VL over the ray-cast head camera (random
+    weights and a System-1 trained on text features: the plumbing, not a policy)."""
+    system2 = context.make_loop_system2("qwen3_vl", pipeline.system1, pipeline.task.instructions,
+                                        VLM_CONFIG)
+    return Pipeline(pipeline.task, pipeline.system1,
+                    SynchronousExecutor(replan_every=REPLAN_EVERY), system2=system2)
+
+
+def _g1_worlds(task, arm_pitches):
+    """A batch of `mjx.Data`, one world per shoulder pitch of both arms, the robot standing."""
+    m = task.mj_model
+    shoulders = c.joint_indices(m, [f"{side}_shoulder_pitch_joint" for side in c.SIDES])
+    elbows = c.joint_indices(m, [f"{side}_elbow_joint" for side in c.SIDES])
+    worlds = []
+    for pitch in arm_pitches:
+        data = mujoco.MjData(m)
+        data.qpos[:] = default_qpos(m, task.config.robot)
+        data.qpos[shoulders] = pitch
+        data.qpos[elbows] = 0.4
+        mujoco.mj_forward(m, data)
+        worlds.append(mjx.put_data(m, data))
+    return jax.tree.map(lambda *xs: jnp.stack(xs), *worlds)
+
+
+def test_vlm_context_renders_the_head_camera_and_encodes_it(vlm_pipeline):
+    """The per-chunk System-2 alone: the head camera ray-cast at the source's size, then the
+    tiny Qwen3-VL over the frame and the instruction's token ids."""
+    system2 = vlm_pipeline.system2
+    assert system2.needs_images and (system2.camera.height, system2.camera.width) == (32, 32)
+    worlds = _g1_worlds(vlm_pipeline.task, [0.0, -0.9])  # the arms down, then raised forward
+    token_ids = jnp.asarray(system2.token_ids)[jnp.asarray([0, 0])]
+    run = jax.jit(lambda params, ids, data: vlm_pipeline.context(params, ids, data, {}))
+    (tokens, mask), frames = run(system2.params, token_ids, worlds)
+    frames = np.asarray(frames)
+    assert frames.shape == (2, 32, 32, 3) and frames.dtype == np.uint8
+    # Arms down, the camera sees the (evenly lit) floor; raised, the hands come into view.
+    assert len(np.unique(frames[1].reshape(-1, 3), axis=0)) > 1
+    assert not np.array_equal(frames[0], frames[1])
+    assert tokens.shape == (2, VLM_CONFIG.text_buckets[-1], VLM_CONFIG.feature_dim)
+    assert np.isfinite(np.asarray(tokens)).all()
+    real = int((system2.token_ids[0] != system2.source.pad_id).sum())
+    assert int(mask[0].sum()) == real
+    # Same words, other frames: the tokens after the image differ.
+    assert not np.allclose(np.asarray(tokens[0, real - 1]), np.asarray(tokens[1, real - 1]))
+
+
+def test_context_width_mismatch_is_refused_before_compiling(pipeline, system1_run, tmp_path):
+    narrow = dataclasses.replace(VLM_CONFIG, feature_dim=24)
+    with pytest.raises(context.System2Error,
+                       match=r"'qwen3_vl' \(qwen3_vl\) gives 24-dim tokens.*reads 64-dim.*"
+                             r"trained on 'oracle'.*without retraining"):
+        context.make_loop_system2("qwen3_vl", pipeline.system1, INSTRUCTIONS, narrow)
+    out = tmp_path / "out"
+    with pytest.raises(context.System2Error, match="24-dim"):
+        eval_pipeline.evaluate_pipeline(system1_run, None, "debug", 2, 0, str(out),
+                                        system2="qwen3_vl", system2_config=narrow)
+    assert not out.exists()
+    with pytest.raises(SystemExit):  # argparse: not a System-2 choice
+        eval_pipeline.main(["--system1", system1_run, "--system2", "clip"])
+
+
+@pytest.mark.slow
+def test_closed_loop_with_the_camera_and_the_vlm(vlm_pipeline):
+    """The whole loop, one compiled program: at every new chunk the head camera of every world is
+    ray-cast and encoded by Qwen3-VL, and System-1 samples from those tokens."""
+    recs = jax.device_get(vlm_pipeline.rollout(jax.random.PRNGKey(1), NUM_EPISODES, NUM_STEPS))
+    _assert_finite_rollout(recs)
+    assert vlm_pipeline._jitted_rollout._cache_size() == 1
+    frames = recs["episode0_frames"]
+    assert frames.shape == (NUM_STEPS, 32, 32, 3) and frames.dtype == np.uint8
+    requests = list(range(0, NUM_STEPS, REPLAN_EVERY))
+    for t in range(NUM_STEPS):  # System-2 runs at chunk rate: the frame of the latest request
+        np.testing.assert_array_equal(frames[t], frames[t - t % REPLAN_EVERY])
+    seen = frames[requests]
+    assert any(not np.array_equal(seen[0], later) for later in seen[1:]), \
+        "the robot moved, so later chunk requests should see other frames"
