@@ -29,6 +29,7 @@ def row():
                                    repeats=1)
 
 
+@pytest.mark.slow
 def test_env_step_row_has_its_keys_and_positive_rates(row):
     assert ROW_KEYS <= set(row)
     assert row["bench"] == "env_step" and row["impl"] == system0.OURS

@@ -485,6 +485,7 @@ def test_asynchronous_rollout_keeps_playing_the_first_chunk_through_the_delay(
     assert not np.allclose(late[:, delayed], sync[:, delayed], atol=1e-3)
 
 
+@pytest.mark.slow
 def test_rtc_rollout_inpaints_the_chunks_after_the_first(rtc_records, async_records,
                                                           rtc_pipeline):
     """RTC plays the asynchronous schedule. Its first chunk has nothing to continue (zero
@@ -498,6 +499,7 @@ def test_rtc_rollout_inpaints_the_chunks_after_the_first(rtc_records, async_reco
     assert rtc_pipeline._jitted_rollout._cache_size() == 1
 
 
+@pytest.mark.slow
 def test_guided_rtc_rollout_runs_the_vjp_sampler_in_the_loop(async_pipeline, async_records):
     """The exact RTC sampler (a VJP through the MM-DiT at every flow step, under the replan
     `cond`, vmapped over episodes) compiles into the rollout and, like "rtc", leaves the first
@@ -537,6 +539,7 @@ def test_cli_refuses_rtc_trained_for_a_checkpoint_trained_without_it(system1_run
     assert not out.exists()
 
 
+@pytest.mark.slow
 def test_latency_simulator_of_a_constant_delay_is_the_constant_executor(async_pipeline,
                                                                           async_records):
     """A simulated latency of DELAY control periods (in ms, rounded up) gives every episode
@@ -556,6 +559,7 @@ def test_latency_simulator_of_a_constant_delay_is_the_constant_executor(async_pi
                  latency=constant_latency(1000.0))
 
 
+@pytest.mark.slow
 def test_evaluate_records_the_executor(rtc_pipeline, rtc_records, tmp_path):
     info = eval_pipeline.RunInfo(task="debug", system1="system1", system1_step=POSTTRAIN_STEPS,
                                  system0=eval_pipeline.STANCE_NOTE, system0_step=None,

@@ -197,6 +197,7 @@ def test_ppo_beats_random_policy(toy_setup):
     assert float(np.mean(metrics["value/explained_variance"][-20:])) > 0.5
 
 
+@pytest.mark.slow
 def test_vmap_over_two_seeds_both_learn(toy_setup):
     env, config, _, threshold = toy_setup
     train = ppo.make_train(env, config)
@@ -283,6 +284,7 @@ def small_run():
     return env, config, key, state, metrics
 
 
+@pytest.mark.slow
 def test_hparam_sweep_member_equals_standalone_run(small_run):
     env, config, key, state, metrics = small_run
     hparams = ppo.sweep_hparams(config, learning_rate=[1e-3, 3e-3])
@@ -299,6 +301,7 @@ def test_hparam_sweep_member_equals_standalone_run(small_run):
                                                      strict=True))
 
 
+@pytest.mark.slow
 def test_desired_kl_sweep_steers_each_members_step_size(small_run):
     """The adaptive schedule reads its target KL from the traced hyperparameters: a member
     aiming at a tiny KL shrinks its step size, one aiming at a huge KL grows it, and each is the

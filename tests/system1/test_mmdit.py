@@ -283,8 +283,12 @@ def test_stack_and_unstack_block_params_are_inverse(depth):
 
 
 @pytest.mark.parametrize(("depth", "remat", "unroll_stacked", "training_rtc"),
-                         [(3, False, False, False), (3, True, False, False),
-                          (3, False, True, False), (3, True, False, True)])
+                         [(3, False, False, False),
+                          # Remat, unrolled stacks and per-token time compile the same scan
+                          # again; the plain case keeps the check in the fast suite.
+                          pytest.param(3, True, False, False, marks=pytest.mark.slow),
+                          pytest.param(3, False, True, False, marks=pytest.mark.slow),
+                          pytest.param(3, True, False, True, marks=pytest.mark.slow)])
 def test_scanned_blocks_give_the_unrolled_gradients(depth, remat, unroll_stacked, training_rtc):
     # unroll_stacked: the same stacked weights, run unrolled inside the loss; its gradient must
     # come back stacked, as the optimizer holds them. training_rtc: per-token time through
@@ -398,7 +402,7 @@ def test_per_token_time_of_equal_entries_is_the_per_example_velocity(perturbed_p
     np.testing.assert_allclose(got, perturbed_output, rtol=1e-5, atol=1e-6)
 
 
-@pytest.mark.parametrize("chunk_len", [16, 4])
+@pytest.mark.parametrize("chunk_len", [pytest.param(16, marks=pytest.mark.slow), 4])
 def test_per_token_time_through_scanned_and_paired_blocks(chunk_len):
     """Scanned blocks and paired streams (actions padded to the context, or the context to
     them) take per-token time too, and agree with the unrolled blocks on it."""
