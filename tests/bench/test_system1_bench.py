@@ -16,6 +16,7 @@ def test_sample_rows_carry_latency(tmp_path):
     assert written["rows"][0]["latency_s"] == rows[0]["latency_s"]
 
 
+@pytest.mark.slow
 def test_train_row_reports_throughput(tmp_path):
     rows = system1.main(["--parts", "train", "--repeats", "2", "--batch-size", "4",
                          "--scan-layers", "--out", str(tmp_path)])

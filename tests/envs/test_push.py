@@ -360,6 +360,7 @@ def test_interface_shapes(task):
     assert set(state.metrics) == {"distance", "success", "nonfinite_resets"}
 
 
+@pytest.mark.slow
 def test_reset_and_step_under_jit(task, compiled, config):
     _, step, state = compiled
     cfg = config.task

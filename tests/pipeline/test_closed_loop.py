@@ -272,6 +272,7 @@ def two_lower_bodies(pipeline):
     return both, blocks, knees
 
 
+@pytest.mark.slow
 def test_lower_bodies_share_episodes_in_one_program(two_lower_bodies, records, pipeline):
     both, (stance, crouched), knees = two_lower_bodies
     assert both.num_lower_bodies == 2 and both._jitted_rollout._cache_size() == 1
@@ -295,6 +296,7 @@ def test_lower_bodies_share_episodes_in_one_program(two_lower_bodies, records, p
         both.rollout(jax.random.PRNGKey(1), NUM_EPISODES, NUM_STEPS)
 
 
+@pytest.mark.slow
 def test_evaluate_each_writes_one_folder_per_lower_body(two_lower_bodies, tmp_path):
     both = two_lower_bodies[0]
     infos = [eval_pipeline.RunInfo(task="debug", system1="system1", system1_step=POSTTRAIN_STEPS,
@@ -473,6 +475,7 @@ def _assert_finite_rollout(recs):
     assert not recs["nonfinite"].any()
 
 
+@pytest.mark.slow
 def test_asynchronous_rollout_keeps_playing_the_first_chunk_through_the_delay(
         async_records, records):
     """Same key, same first chunk: the first REPLAN_EVERY actions are the synchronous ones.
