@@ -468,6 +468,15 @@ def rtc_records(rtc_pipeline):
     return jax.device_get(rtc_pipeline.rollout(jax.random.PRNGKey(1), NUM_EPISODES, NUM_STEPS))
 
 
+def _assert_plain_first_chunk_then_different(recs, async_recs) -> None:
+    """The first chunk (played until the second arrives at REPLAN_EVERY + DELAY) is the plain
+    async sample; the chunks after it are conditioned on the executed rows and differ."""
+    first_arrival = REPLAN_EVERY + DELAY
+    late, plain = recs["actions_normalised"], async_recs["actions_normalised"]
+    np.testing.assert_allclose(late[:, :first_arrival], plain[:, :first_arrival], atol=1e-5)
+    assert not np.allclose(late[:, first_arrival:], plain[:, first_arrival:], atol=1e-3)
+
+
 def _assert_finite_rollout(recs):
     for name in ("states", "next_states", "actions", "actions_normalised"):
         assert recs[name].shape == (NUM_EPISODES, NUM_STEPS, G1_36.dim), name
@@ -511,10 +520,7 @@ def test_guided_rtc_rollout_runs_the_vjp_sampler_in_the_loop(async_pipeline, asy
     guided = jax.device_get(guided_pipeline.rollout(jax.random.PRNGKey(1), NUM_EPISODES,
                                                     NUM_STEPS))
     _assert_finite_rollout(guided)
-    first_arrival = REPLAN_EVERY + DELAY
-    late, plain = guided["actions_normalised"], async_records["actions_normalised"]
-    np.testing.assert_allclose(late[:, :first_arrival], plain[:, :first_arrival], atol=1e-5)
-    assert not np.allclose(late[:, first_arrival:], plain[:, first_arrival:], atol=1e-3)
+    _assert_plain_first_chunk_then_different(guided, async_records)
 
 
 @pytest.mark.slow  # a rollout program of its own: minutes of MJX compile on a CPU
@@ -528,10 +534,7 @@ def test_trained_rtc_rollout_conditions_the_chunks_after_the_first(async_pipelin
     trained = jax.device_get(trained_pipeline.rollout(jax.random.PRNGKey(1), NUM_EPISODES,
                                                       NUM_STEPS))
     _assert_finite_rollout(trained)
-    first_arrival = REPLAN_EVERY + DELAY
-    late, plain = trained["actions_normalised"], async_records["actions_normalised"]
-    np.testing.assert_allclose(late[:, :first_arrival], plain[:, :first_arrival], atol=1e-5)
-    assert not np.allclose(late[:, first_arrival:], plain[:, first_arrival:], atol=1e-3)
+    _assert_plain_first_chunk_then_different(trained, async_records)
 
 
 def test_cli_refuses_rtc_trained_for_a_checkpoint_trained_without_it(system1_run, tmp_path):
