@@ -21,12 +21,16 @@ at the first `done` or at the time limit). The returned dict (and `eval.json`) h
   it, in the frames the env rewards (velocities in the pelvis heading frame, torso angles
   relative to it). The target-yaw error only counts heading-mode steps (elsewhere the target
   follows the robot); `tracking/heading_mode_fraction` says how many there were. NaN (null in
-  JSON) where no step qualified;
+  JSON) where no step qualified. Next to each, `still_error/<dim>`: the same mean absolute
+  error for a robot that holds its reset pose (zero velocity, its first heading and height), on
+  the same steps: a tracking error is only as good as its distance below this baseline;
 - G1 locomotion only, where the falls happen, each against how common that moment is among
   alive steps: `fall/count`, `fall/step_median`, `fall/within_1s_of_push_fraction` (falls whose
   last push came at most 1 s before) against `steps/within_1s_of_push_fraction`, and
   `fall/while_standing_fraction` (falls under a standing command) against
   `steps/standing_fraction`. A fall fraction well above its step fraction names the cause.
+  `fall/per_walking_minute` and `fall/per_standing_minute` are the falls under a moving and a
+  standing command per minute of alive time under one (NaN where there was none).
 """
 
 from __future__ import annotations
@@ -136,8 +140,18 @@ class G1CommandTracker:
 
     def error(self, command: Float[Array, "8"], data: Any) -> Float[Array, "8"]:
         """measured - commanded; angle differences wrapped into [-pi, pi]."""
-        difference = self.measure(data) - command
+        return self.difference(self.measure(data), command)
+
+    def difference(self, measured: Float[Array, "8"], command: Float[Array, "8"]
+                   ) -> Float[Array, "8"]:
+        difference = measured - command
         return jnp.where(self.angle_mask, wrap_angle(difference), difference)
+
+    def still(self, data: Any) -> Float[Array, "8"]:
+        """What a robot that holds the pose of `data` measures: its torso angles, height and
+        heading, at zero velocity."""
+        velocity = np.isin(np.array(COMMAND_DIMS), ("vx", "vy", "yaw_rate"))
+        return jnp.where(velocity, 0.0, self.measure(data))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -171,6 +185,7 @@ def make_rollout(env: Env, apply_fn: Callable[[Any, Any], Array], episode_length
     @jax.jit
     def run(params: Any, reset_keys: Array) -> dict[str, Array]:
         state = reset(reset_keys)
+        still = None if tracker is None else jax.vmap(tracker.still)(state.pipeline_state)
 
         def body(carry, _):
             state, alive, since_push = carry
@@ -185,6 +200,7 @@ def make_rollout(env: Env, apply_fn: Callable[[Any, Any], Array], episode_length
                 # The command in force during the step, against what the step produced.
                 record["command_error"] = jax.vmap(tracker.error)(
                     state.info["command"], next_state.pipeline_state)
+                record["still_error"] = jax.vmap(tracker.difference)(still, state.info["command"])
                 record["heading_mode"] = state.info["heading_mode"]
                 record["moving"] = jax.vmap(env.is_moving_command)(state.info["command"])
                 # Seconds from the latest push (made at the start of a step) to this step's end.
@@ -220,8 +236,10 @@ def _masked_mean(values: np.ndarray, mask: np.ndarray) -> float:
     return float((values * mask).sum() / count) if count > 0 else math.nan
 
 
-def summarize_episodes(records: dict[str, Any], episode_length: int, seed: int
-                       ) -> dict[str, float]:
+def summarize_episodes(records: dict[str, Any], episode_length: int, seed: int,
+                       step_s: float = math.nan) -> dict[str, float]:
+    """The module docstring's keys from per-step records [T, N]; `step_s` (seconds per env
+    step) turns fall counts into rates per minute."""
     alive = records["alive"].astype(np.float64)  # [T, N]
     num_episodes = alive.shape[1]
     ended = (records["done"] > 0) & (alive > 0)
@@ -255,14 +273,18 @@ def summarize_episodes(records: dict[str, Any], episode_length: int, seed: int
             mean_square = _masked_mean(error[..., i] ** 2, mask)
             results[f"tracking_rmse/{dim}"] = math.sqrt(mean_square) if mean_square >= 0 \
                 else math.nan
+            if "still_error" in records:
+                results[f"still_error/{dim}"] = _masked_mean(
+                    np.abs(records["still_error"][..., i]), mask)
         results["tracking/heading_mode_fraction"] = _masked_mean(heading, alive)
     if "since_push" in records:
-        results.update(_where_falls_happen(records, alive, ended, terminated & ~nonfinite))
+        results.update(_where_falls_happen(records, alive, ended, terminated & ~nonfinite,
+                                           step_s))
     return results
 
 
 def _where_falls_happen(records: dict[str, Any], alive: np.ndarray, ended: np.ndarray,
-                        fell: np.ndarray) -> dict[str, float]:
+                        fell: np.ndarray, step_s: float) -> dict[str, float]:
     """The `fall/` and `steps/` keys of the module docstring: each fall's moment (its push
     history and command) against the share of alive steps with the same property."""
     fall_step = np.argmax(ended, axis=0)[fell]  # first ending step of each fallen episode
@@ -271,11 +293,19 @@ def _where_falls_happen(records: dict[str, Any], alive: np.ndarray, ended: np.nd
     standing = records["moving"] == 0
     count = len(fallen)
     share = lambda flags: float(flags[fall_step, fallen].mean()) if count else math.nan
+
+    def per_minute(flags: np.ndarray) -> float:
+        minutes = (flags * alive).sum() * step_s / 60.0
+        falls = flags[fall_step, fallen].sum() if count else 0
+        return float(falls / minutes) if minutes > 0 else math.nan
+
     return {
         "fall/count": count,
         "fall/step_median": float(np.median(fall_step)) if count else math.nan,
         "fall/within_1s_of_push_fraction": share(after_push),
         "fall/while_standing_fraction": share(standing),
+        "fall/per_walking_minute": per_minute(~standing),
+        "fall/per_standing_minute": per_minute(standing),
         "steps/within_1s_of_push_fraction": _masked_mean(after_push, alive),
         "steps/standing_fraction": _masked_mean(standing, alive),
     }
@@ -289,7 +319,7 @@ def evaluate(env: Env, policy_fn: PolicyFn, num_episodes: int, seed: int,
         raise ValueError(f"num_episodes must be >= 1, got {num_episodes}")
     episode_length = default_episode_length(env) if episode_length is None else episode_length
     records = rollout_episodes(env, policy_fn, num_episodes, episode_length, seed)
-    return summarize_episodes(records, episode_length, seed)
+    return summarize_episodes(records, episode_length, seed, getattr(env, "dt", math.nan))
 
 
 def write_eval(path: str, results: dict[str, Any]) -> str:
@@ -341,7 +371,7 @@ def evaluate_run(run_dir: str, env: Env | None = None, step: int | None = None,
     reuse = view is not None and settings.video_steps <= episode_length
     records = rollout_episodes(env, policy_fn, num_episodes, episode_length, seed,
                                to_qpos=view[1] if reuse else None)
-    results = summarize_episodes(records, episode_length, seed)
+    results = summarize_episodes(records, episode_length, seed, getattr(env, "dt", math.nan))
     results["checkpoint_update"] = assets["checkpoint_step"]
     results["env_name"] = assets["env_name"]
     results["disturbances"] = "none" if nominal else "training"
@@ -356,6 +386,10 @@ def evaluate_run(run_dir: str, env: Env | None = None, step: int | None = None,
               f"({results['steps/within_1s_of_push_fraction']:.0%} of steps), "
               f"{results['fall/while_standing_fraction']:.0%} while standing "
               f"({results['steps/standing_fraction']:.0%} of steps)", flush=True)
+    if "still_error/vx" in results:
+        print("[psi0_jax.system0] tracking error (standing-still baseline): " + ", ".join(
+            f"{dim} {results[f'tracking_error/{dim}']:.3f} ({results[f'still_error/{dim}']:.3f})"
+            for dim in COMMAND_DIMS), flush=True)
     video_path = None
     if view is not None:
         path = os.path.join(run_dir, "rollout_nominal.mp4" if nominal else "rollout.mp4")

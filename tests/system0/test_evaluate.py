@@ -88,13 +88,19 @@ def test_tracking_errors_hand_computed():
     records = {"alive": np.ones((2, 1), bool), "reward": np.zeros((2, 1)),
                "done": np.zeros((2, 1)), "metrics": {}, "command_error": error,
                "heading_mode": np.array([[0.0], [1.0]])}
+    still = np.zeros((2, 1, 8))
+    still[:, 0, COMMAND_DIMS.index("vx")] = [-0.5, -0.5]  # a 0.5 m/s command, robot at rest
+    records["still_error"] = still
     results = summarize_episodes(records, episode_length=2, seed=0)
     assert results["tracking_error/vx"] == pytest.approx(0.2)
+    assert results["still_error/vx"] == pytest.approx(0.5)
+    assert results["still_error/vy"] == 0.0
     assert results["tracking_rmse/vx"] == pytest.approx(math.sqrt((0.01 + 0.09) / 2))
     assert results["tracking_error/target_yaw"] == pytest.approx(2.0)  # heading-mode step only
     assert results["tracking/heading_mode_fraction"] == pytest.approx(0.5)
     for dim in COMMAND_DIMS:
         assert f"tracking_error/{dim}" in results and f"tracking_rmse/{dim}" in results
+        assert f"still_error/{dim}" in results
 
 
 def test_where_falls_happen_hand_computed():
@@ -112,7 +118,7 @@ def test_where_falls_happen_hand_computed():
                                 [0.54, 5.06, 0.04]]),
         "moving": np.array([[1, 0, 1], [1, 0, 1], [1, 0, 0], [1, 0, 0]]),
     }
-    results = summarize_episodes(records, episode_length=4, seed=0)
+    results = summarize_episodes(records, episode_length=4, seed=0, step_s=0.02)
     assert results["fall/count"] == 2
     assert results["fall/step_median"] == pytest.approx(1.5)
     assert results["fall/within_1s_of_push_fraction"] == pytest.approx(0.5)
@@ -120,6 +126,9 @@ def test_where_falls_happen_hand_computed():
     # 9 alive steps: 4 within a second of a push (world 0 twice, world 2 twice), 5 standing.
     assert results["steps/within_1s_of_push_fraction"] == pytest.approx(4 / 9)
     assert results["steps/standing_fraction"] == pytest.approx(5 / 9)
+    # One fall in 4 moving alive steps, one in 5 standing ones, at 0.02 s per step.
+    assert results["fall/per_walking_minute"] == pytest.approx(1 / (4 * 0.02 / 60))
+    assert results["fall/per_standing_minute"] == pytest.approx(1 / (5 * 0.02 / 60))
 
     survived = dict(records, done=np.zeros((4, 3)), alive=np.ones((4, 3), bool))
     results = summarize_episodes(survived, episode_length=4, seed=0)
@@ -156,6 +165,11 @@ def test_g1_tracker_measures_heading_frame_quantities():
     command = jnp.zeros(8).at[COMMAND_DIMS.index("target_yaw")].set(yaw - 2 * np.pi + 0.1)
     error = np.asarray(tracker.error(command, data))
     assert error[COMMAND_DIMS.index("target_yaw")] == pytest.approx(-0.1, abs=1e-5)  # wrapped
+    # The standing-still baseline keeps the pose's height and heading but never moves.
+    still = np.asarray(tracker.still(data))
+    assert [still[COMMAND_DIMS.index(d)] for d in ("vx", "vy", "yaw_rate")] == [0.0, 0.0, 0.0]
+    assert still[COMMAND_DIMS.index("base_height")] == pytest.approx(0.71, abs=1e-6)
+    assert still[COMMAND_DIMS.index("target_yaw")] == pytest.approx(yaw, abs=1e-5)
 
 
 def test_write_eval_writes_strict_json(tmp_path):
