@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import os
 import warnings
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
@@ -42,6 +43,7 @@ from psi0_jax.envs.g1.model import default_qpos
 from psi0_jax.envs.g1.randomize import CONFIG_FIELDS
 from psi0_jax.envs.wrappers import WORLD_MODEL, carries_world_models
 from psi0_jax.runs.checkpoints import Checkpointer, CheckpointError, checkpoint_dir_of
+from psi0_jax.runs.provenance import git_revision
 from psi0_jax.system0.networks import ActorCritic, Observation, PolicyParams, make_actor_critic
 from psi0_jax.system0.ppo import PPOHParams
 
@@ -112,6 +114,7 @@ def make_assets(config: RLConfig, env: Env) -> dict[str, Any]:
         "action_size": int(env.action_size),
         "actor_obs_key": config.ppo.actor_obs_key,
         "hparams_fields": list(HPARAMS_FIELDS),
+        "git_revision": git_revision(),  # of the code that saved this checkpoint
     }
     if config.env_name == "g1_locomotion":
         assets.update(_g1_assets(env))
@@ -315,11 +318,37 @@ def make_policy(networks: ActorCritic) -> Policy:
     return policy
 
 
+# Trained policies that ship inside the package (`system0.export` output, one folder per name),
+# so that a machine without a GPU runs a walking System-0 without training one.
+SHIPPED_POLICIES_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "policies")
+
+
+def shipped_policies() -> tuple[str, ...]:
+    """Names of the policies shipped with the package (`--system0 NAME`)."""
+    if not os.path.isdir(SHIPPED_POLICIES_DIR):
+        return ()
+    return tuple(sorted(name for name in os.listdir(SHIPPED_POLICIES_DIR)
+                        if os.path.isdir(os.path.join(SHIPPED_POLICIES_DIR, name))
+                        and not name.startswith((".", "_"))))
+
+
+def policy_path(path_or_name: str) -> str:
+    """A run or export directory as given, else the shipped policy of that name; refuses a
+    string that is neither, listing the shipped names."""
+    if os.path.exists(path_or_name):
+        return path_or_name
+    if path_or_name in shipped_policies():
+        return os.path.join(SHIPPED_POLICIES_DIR, path_or_name)
+    raise CheckpointError(f"System-0 policy {path_or_name!r} is neither a directory nor a "
+                          f"shipped policy (shipped: {list(shipped_policies())})")
+
+
 def restore_policy(path: str, step: int | None = None
                    ) -> tuple[Policy, PolicyParams, dict[str, Any]]:
-    """(pure `policy(params, obs)`, its params, the assets) from a run directory or its
-    `checkpoints/` folder; `step=None` takes the newest complete checkpoint."""
-    directory = checkpoint_dir_of(path)
+    """(pure `policy(params, obs)`, its params, the assets) from a run directory, its
+    `checkpoints/` folder, an export or the name of a shipped policy (`shipped_policies`);
+    `step=None` takes the newest complete checkpoint."""
+    directory = checkpoint_dir_of(policy_path(path))
     ckpt = Checkpointer(directory, read_only=True)
     try:
         step = ckpt.latest_step() if step is None else step
