@@ -6,7 +6,9 @@ A training checkpoint's `train_state` item holds every world's physics state and
 moments (hundreds of MB at 8,192 worlds); the policy needs only the `params` item (actor weights
 and observation statistics) and `assets` (config, shapes, joint names). The copy is a complete
 orbax checkpoint of that one step with those two items, so `load_policy`, `make eval` and the
-closed loop read it like the original; it cannot be resumed from, on purpose.
+closed loop read it like the original; it cannot be resumed from, on purpose. Beside the step go
+the run's `RUN_RECORDS` that exist (its config, training summary and evaluations), so an export
+says what it is and how well it does; the assets name the git revision that trained it.
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ from psi0_jax.runs.cli import run_main
 from psi0_jax.system0.checkpoint import restore_policy
 
 POLICY_ITEMS = ("params", "assets")
+RUN_RECORDS = ("config.json", "summary.json", "eval.json", "eval_nominal.json")
 
 
 def export_policy(run_dir: str, out_dir: str, step: int | None = None) -> str:
@@ -53,6 +56,10 @@ def export_policy(run_dir: str, out_dir: str, step: int | None = None) -> str:
         (shutil.copytree if os.path.isdir(src) else shutil.copy2)(src, os.path.join(staging, name))
     final = os.path.join(out_dir, str(step))
     os.rename(staging, final)
+    for name in RUN_RECORDS:
+        record = os.path.join(run_dir, name)
+        if os.path.isfile(record):
+            shutil.copy2(record, os.path.join(out_dir, name))
     restore_policy(out_dir, step)  # proof that it loads on its own
     return final
 

@@ -20,6 +20,7 @@ from psi0_jax.envs.wrappers import WORLD_MODEL
 from psi0_jax.runs.checkpoints import Checkpointer
 from psi0_jax.runs.cli import config_from_cli
 from psi0_jax.runs.metrics import read_metrics
+from psi0_jax.runs.provenance import git_revision
 from psi0_jax.system0 import checkpoint as rl_checkpoint
 from psi0_jax.system0 import export as rl_export
 from psi0_jax.system0 import ppo
@@ -164,6 +165,7 @@ def test_run_writes_metrics_checkpoints_assets_and_plot(full_run):
     assert assets["action_size"] == 2
     assert assets["controlled_joints"] == ["force_x", "force_y"]
     assert assets["update"] == 4
+    assert assets["git_revision"] == git_revision()
     assert from_dict(RLConfig, assets["config"]) == config
 
 
@@ -407,7 +409,10 @@ def test_exported_policy_loads_without_the_train_state(full_run, tmp_path):
     _, result = full_run
     out = str(tmp_path / "exported")
     step_dir = rl_export.export_policy(result.run_dir, out)
-    assert sorted(os.listdir(out)) == [str(NUM_UPDATES)]
+    records = [name for name in rl_export.RUN_RECORDS
+               if os.path.isfile(os.path.join(result.run_dir, name))]
+    assert "config.json" in records and "summary.json" in records
+    assert sorted(os.listdir(out)) == sorted([str(NUM_UPDATES), *records])
     assert "train_state" not in os.listdir(step_dir)
     _, exported, assets = rl_checkpoint.restore_policy(out)
     _, original, _ = rl_checkpoint.restore_policy(result.run_dir)
