@@ -8,7 +8,7 @@ CKPT   ?=
 STAMP  := $(VENV)/.installed-stamp
 config_flag = $(if $(CONFIG),--config $(CONFIG),)
 
-.PHONY: install test test-all demo demos pretrain pretrain-vlm posttrain finetune rl rl-sweep eval-rl eval serve bench lint clean
+.PHONY: install test test-all demo demos pretrain pretrain-vlm posttrain finetune rl rl-sweep eval-rl sim2sim eval serve bench lint clean
 
 $(STAMP): pyproject.toml constraints.txt
 	python3 -m venv $(VENV)
@@ -63,6 +63,11 @@ rl-sweep: install
 # Evaluate a System-0 run (default runs/rl/<CONFIG>; ARGS="--run-dir DIR" for another).
 eval-rl: install
 	$(PY) -m psi0_jax.system0.evaluate $(config_flag) $(ARGS)
+
+# A System-0 policy in plain MuJoCo (mj_step) through a fixed command schedule, e.g.
+# make sim2sim POLICY=runs/rl/g1_locomotion
+sim2sim: install
+	$(PY) -m psi0_jax.system0.sim2sim --policy $(POLICY) $(ARGS)
 
 # Closed-loop eval of System-1 (+ System-0 with ARGS="--system0 DIR") on a reach task, e.g.
 # make eval CKPT=runs/posttrain_debug ARGS="--task debug --episodes 16".

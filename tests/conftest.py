@@ -16,6 +16,7 @@ from psi0_jax.runs.cli import configure_process
 configure_process()  # before any test's first JAX computation, as every entry point does
 
 import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
 import pytest  # noqa: E402
 from jax.experimental.compilation_cache import compilation_cache  # noqa: E402
 
@@ -54,3 +55,52 @@ def reach_demos(reach_task):
     recording = get_task_config("debug").recording
     return record_demonstrations(reach_task, recording.num_episodes, recording.episode_steps,
                                  jax.random.PRNGKey(REACH_DEMO_KEY))
+
+
+@pytest.fixture(scope="session")
+def debug_rl_config():
+    """The `debug` RL config (per-joint scales around the commanded pose, 2 stacked frames)."""
+    from psi0_jax.configs.rl import get_rl_config
+
+    return get_rl_config("debug")
+
+
+@pytest.fixture(scope="session")
+def debug_locomotion_env(debug_rl_config):
+    from psi0_jax.system0.locomotion import G1LocomotionEnv
+
+    return G1LocomotionEnv(debug_rl_config.g1)
+
+
+@pytest.fixture(scope="session")
+def random_system0_checkpoint(debug_rl_config, debug_locomotion_env, tmp_path_factory):
+    """(policy, params, assets) read back from a debug-config System-0 checkpoint of a random
+    actor, written through `save_checkpoint` (no training, nothing compiled)."""
+    from brax.training.acme import running_statistics
+
+    from psi0_jax.runs.checkpoints import Checkpointer
+    from psi0_jax.system0 import checkpoint as rl_checkpoint
+    from psi0_jax.system0.ppo import PPOHParams, TrainState
+
+    assets = rl_checkpoint.make_assets(debug_rl_config, debug_locomotion_env)
+    networks = rl_checkpoint.networks_from_assets(assets)
+    obs_spec = rl_checkpoint.obs_spec_from_shapes(assets["obs_shapes"])
+    zeros = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), obs_spec)
+    params = networks.init(jax.random.PRNGKey(0), zeros)
+    # Larger weights than the init's near-zero last layer, so actions reach the clip.
+    leaves, treedef = jax.tree.flatten(params)
+    keys = jax.random.split(jax.random.PRNGKey(1), len(leaves))
+    params = treedef.unflatten([leaf + 0.3 * jax.random.normal(key, leaf.shape)
+                                for leaf, key in zip(leaves, keys, strict=True)])
+    # As arrays, the way a jitted PPO update leaves them (init_state gives a float std_eps).
+    stats = jax.tree.map(jnp.asarray,
+                         running_statistics.init_state(networks.normalizer_inputs(obs_spec)))
+    learner = TrainState(params=params, opt_state=(), obs_stats=stats, env_state=None,
+                         hparams=PPOHParams.from_config(debug_rl_config.ppo),
+                         key=jax.random.PRNGKey(2), update_step=jnp.zeros((), jnp.int32))
+    directory = str(tmp_path_factory.mktemp("system0") / "checkpoints")
+    ckpt = Checkpointer(directory)
+    rl_checkpoint.save_checkpoint(ckpt, 1, learner, networks.policy_params(params, stats),
+                                  assets, with_worlds=False)
+    ckpt.close()
+    return rl_checkpoint.restore_policy(directory)

@@ -16,58 +16,30 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
-from brax.training.acme import running_statistics
 from mujoco import mjx
 
-from psi0_jax.configs.rl import get_rl_config
 from psi0_jax.data.layouts import G1_LOCOMOTION_COMMANDS
 from psi0_jax.envs import gait
 from psi0_jax.envs.g1 import constants as c
 from psi0_jax.envs.g1.interface import ACTOR_FRAME, COMMANDS
 from psi0_jax.envs.tasks import LowerBodyController, make_system0_policy
-from psi0_jax.runs.checkpoints import Checkpointer
-from psi0_jax.system0 import checkpoint as rl_checkpoint
-from psi0_jax.system0.locomotion import G1LocomotionEnv
-from psi0_jax.system0.ppo import PPOHParams, TrainState
 
 NUM_LOWER = len(c.LOWER_BODY_JOINTS)
 
 
 @pytest.fixture(scope="module")
-def rl_config():
-    return get_rl_config("debug")
+def rl_config(debug_rl_config):
+    return debug_rl_config
 
 
 @pytest.fixture(scope="module")
-def env(rl_config):
-    return G1LocomotionEnv(rl_config.g1)
+def env(debug_locomotion_env):
+    return debug_locomotion_env
 
 
 @pytest.fixture(scope="module")
-def restored(rl_config, env, tmp_path_factory):
-    """(policy, params, assets) read back from a debug-config checkpoint of a random actor."""
-    assets = rl_checkpoint.make_assets(rl_config, env)
-    networks = rl_checkpoint.networks_from_assets(assets)
-    obs_spec = rl_checkpoint.obs_spec_from_shapes(assets["obs_shapes"])
-    zeros = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), obs_spec)
-    params = networks.init(jax.random.PRNGKey(0), zeros)
-    # Larger weights than the init's near-zero last layer, so actions reach the clip.
-    leaves, treedef = jax.tree.flatten(params)
-    keys = jax.random.split(jax.random.PRNGKey(1), len(leaves))
-    params = treedef.unflatten([leaf + 0.3 * jax.random.normal(key, leaf.shape)
-                                for leaf, key in zip(leaves, keys, strict=True)])
-    # As arrays, the way a jitted PPO update leaves them (init_state gives a float std_eps).
-    stats = jax.tree.map(jnp.asarray,
-                         running_statistics.init_state(networks.normalizer_inputs(obs_spec)))
-    learner = TrainState(params=params, opt_state=(), obs_stats=stats, env_state=None,
-                         hparams=PPOHParams.from_config(rl_config.ppo),
-                         key=jax.random.PRNGKey(2), update_step=jnp.zeros((), jnp.int32))
-    directory = str(tmp_path_factory.mktemp("system0") / "checkpoints")
-    ckpt = Checkpointer(directory)
-    rl_checkpoint.save_checkpoint(ckpt, 1, learner, networks.policy_params(params, stats),
-                                  assets, with_worlds=False)
-    ckpt.close()
-    return rl_checkpoint.restore_policy(directory)
+def restored(random_system0_checkpoint):
+    return random_system0_checkpoint
 
 
 def _command(height: float, rpy=(0.0, 0.0, 0.0), velocity=(0.0, 0.0, 0.0), target_yaw=0.0):
