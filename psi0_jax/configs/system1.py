@@ -16,6 +16,8 @@ DTYPES = ("float32", "bfloat16")
 TIME_SAMPLERS = ("uniform", "logit_normal", "beta")
 SCHEDULES = ("cosine", "constant")
 ATTENTION_IMPLS = ("xla", "cudnn")
+# Who an action token may attend to (MMDiTConfig.action_attention).
+ACTION_ATTENTION_MASKS = ("full", "lambda", "prefix")
 # Task-space sources give EgoDex poses (actions = future states); joint-space sources give
 # LeRobot episodes whose `action` column holds the commanded targets.
 TASK_SPACE_SOURCES = ("synthetic", "egodex")
@@ -59,6 +61,27 @@ class MMDiTConfig:
     # weights (action tokens padded to the context's length): half the kernels, each twice as
     # large, for small-batch latency; the same function. Training is unaffected.
     paired_stream_sampling: bool = False
+    # Real-time chunking options of Xiaomi-Robotics-0 (2026; its public XR0 model code). All
+    # off by default, which leaves the network, its params and its outputs as they were.
+    # Attention within the action stream: "full", every token sees every token; "lambda",
+    # XR0's mask: action token i sees the context and action tokens i - lambda_window .. i
+    # only, and the context sees no action token. A clean prefix is then never told what
+    # follows it, and tokens further than the window from the prefix cannot copy it but must
+    # read the context (XR0's cure for the prefix shortcut of training-time RTC). "prefix":
+    # prefix tokens (flow time 1) see the context and the prefix only, the tokens still to be
+    # denoised see everything, the context no action token.
+    action_attention: str = "full"
+    lambda_window: int = 4  # with "lambda": how many earlier action tokens each one sees (XR0: 4)
+    # RoPE positions of the tokens still to be denoised are shifted by this many steps beyond
+    # their index (XR0 shifts them by 10), so the model can tell an executed prefix from the
+    # rest by position as well as by flow time; with no prefix every action token shifts
+    # (their offset to the unrotated context changes). 0: positions 0 .. h-1 as before.
+    rope_noisy_offset: int = 0
+    # A learned attention sink in every block: one extra key and value per head, which every
+    # query may attend to, so a head can put its attention somewhere when no token is
+    # relevant (XR0 prepends a learned sink token to its DiT's sequence; here its key and value
+    # are learned directly, independent of flow time).
+    attention_sink: bool = False
 
     def validate(self, prefix: str = "model") -> None:
         for name in ("width", "depth", "num_heads", "context_dim", "proprio_dim", "action_dim",
@@ -79,6 +102,11 @@ class MMDiTConfig:
               f"{self.depth}; set scan_layers=False")
         check(not self.unroll_stacked or self.scan_layers, f"{prefix}.unroll_stacked",
               "runs stacked weights unrolled, so it needs scan_layers=True")
+        check_choice(self.action_attention, ACTION_ATTENTION_MASKS, f"{prefix}.action_attention")
+        check(self.lambda_window >= 0, f"{prefix}.lambda_window",
+              f"must be >= 0 (earlier action tokens each token sees), got {self.lambda_window}")
+        check(self.rope_noisy_offset >= 0, f"{prefix}.rope_noisy_offset",
+              f"must be >= 0 (RoPE steps), got {self.rope_noisy_offset}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -99,6 +127,12 @@ class FlowConfig:
     # continue an executed prefix without any guidance at inference (executor "rtc_trained").
     training_rtc: bool = False
     rtc_max_delay: int = 8  # largest simulated inference delay, control steps (< chunk_len)
+    # With training_rtc: the loss weight of the clean prefix tokens, in [0, 1], against 1 for
+    # the others (the loss is the weighted mean over real elements). 0 leaves the prefix out
+    # of the loss. A prefix token's input is the clean action, which carries no trace of the
+    # noise, so its velocity target a - eps can only be learned as far as the action goes: the
+    # best prediction is a, with an error floor of w per element from the noise.
+    rtc_prefix_loss_weight: float = 0.0
 
     def validate(self, prefix: str = "flow") -> None:
         check_choice(self.time_sampler, TIME_SAMPLERS, f"{prefix}.time_sampler")
@@ -111,6 +145,17 @@ class FlowConfig:
               f"must lie in [1, max_sample_steps={self.max_sample_steps}], got {self.num_sample_steps}")
         check(self.rtc_max_delay >= 0, f"{prefix}.rtc_max_delay",
               f"must be >= 0 (a delay in control steps), got {self.rtc_max_delay}")
+        check_prefix_loss_weight(self, prefix)
+
+
+def check_prefix_loss_weight(config: FlowConfig, prefix: str = "flow") -> None:
+    """`rtc_prefix_loss_weight` lies in [0, 1] and weighs a prefix only training_rtc makes."""
+    weight = config.rtc_prefix_loss_weight
+    check(0.0 <= weight <= 1.0, f"{prefix}.rtc_prefix_loss_weight",
+          f"must lie in [0, 1] (0: the prefix leaves the loss), got {weight!r}")
+    check(weight == 0.0 or config.training_rtc, f"{prefix}.rtc_prefix_loss_weight",
+          f"{weight} weighs the clean prefix that flow.training_rtc gives, but training_rtc is "
+          "off; set training_rtc=True or the weight to 0")
 
 
 @dataclasses.dataclass(frozen=True)

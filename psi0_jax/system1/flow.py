@@ -28,7 +28,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 
 from psi0_jax.configs.base import check_choice
-from psi0_jax.configs.system1 import TIME_SAMPLERS, FlowConfig
+from psi0_jax.configs.system1 import TIME_SAMPLERS, FlowConfig, check_prefix_loss_weight
 
 # Flow time per example [b] or per action token [b, h].
 FlowTime = Float[Array, " b"] | Float[Array, "b h"]
@@ -166,8 +166,12 @@ def flow_matching_loss(
     delay d (`draw_rtc_delays`): its first d action tokens get flow time 1, so the model sees
     them clean, as the executed prefix it will be given at inference, and they leave the loss
     (masked per token like padded dims, the sum divided by the real elements of the tokens
-    kept). The model is called with per-token time [b, h].
+    kept). The model is called with per-token time [b, h]. With
+    `config.rtc_prefix_loss_weight` w > 0 the prefix tokens stay in the loss with weight w
+    against 1 for the others: the loss is sum(weight * error^2) / sum(weight) over the real
+    elements, and w = 0 is the masked loss above.
     """
+    check_prefix_loss_weight(config)
     if action_mask.shape != (actions.shape[0], actions.shape[-1]):
         raise ValueError(
             f"action_mask has shape {action_mask.shape}, expected [batch, action_dim] = "
@@ -193,6 +197,17 @@ def flow_matching_loss(
             f"expected the action shape {actions.shape}"
         )
     mask = jnp.broadcast_to(action_mask[:, None, :], actions.shape)
+    if learned_tokens is not None and config.rtc_prefix_loss_weight > 0.0:
+        loss = _prefix_weighted_loss(predicted, target, mask, learned_tokens,
+                                     config.rtc_prefix_loss_weight)
+        mask = mask & learned_tokens[:, :, None]
+        return loss, {
+            "loss": loss,
+            "velocity_norm": _masked_row_norm(predicted, mask, learned_tokens),
+            "target_norm": _masked_row_norm(target, mask, learned_tokens),
+            "flow_time_mean": jnp.mean(flow_time),
+            "rtc_delay_mean": jnp.mean(delays.astype(jnp.float32)),
+        }
     if learned_tokens is not None:
         mask = mask & learned_tokens[:, :, None]
     # Accumulate in float32 whatever the compute dtype: bf16 sums over a large batch lose the
@@ -213,6 +228,21 @@ def flow_matching_loss(
     if learned_tokens is not None:
         metrics["rtc_delay_mean"] = jnp.mean(delays.astype(jnp.float32))
     return loss, metrics
+
+
+def _prefix_weighted_loss(predicted: Float[Array, "b h a"], target: Float[Array, "b h a"],
+                          real: Bool[Array, "b h a"], learned_tokens: Bool[Array, "b h"],
+                          prefix_weight: float) -> Float[Array, ""]:
+    """sum(weight * error^2) / sum(weight) over the real elements, weight 1 on learned tokens
+    and `prefix_weight` on the prefix (float32 sums, padded dims removed by `where` as in
+    `flow_matching_loss`)."""
+    weight = jnp.where(learned_tokens, 1.0, jnp.float32(prefix_weight))[:, :, None]
+    weight = jnp.where(real, weight, 0.0)
+    error = jnp.where(real, predicted.astype(jnp.float32) - target.astype(jnp.float32), 0.0)
+    total = jnp.sum(weight)
+    # An all-padding batch has no weight; its loss is defined as 0.
+    return jnp.where(total > 0.0, jnp.sum(weight * jnp.square(error)) / jnp.where(
+        total > 0.0, total, 1.0), 0.0)
 
 
 def _check_step_count(num_steps: int | Int[Array, ""], max_steps: int) -> None:

@@ -22,6 +22,11 @@ identity). The System-2 features already carry their own positional information 
 the action output is invariant to the order of context tokens, and every action query sees the
 whole context at relative offset equal to its own index in the chunk.
 
+Real-time chunking options (Xiaomi-Robotics-0's; each a config flag, off by default): a
+Λ-shaped mask of the action stream's attention, or one that hides what follows a clean prefix
+from it (`attention_mask`); RoPE positions of the tokens still to be denoised shifted beyond
+the prefix's (`rope_positions`); a learned attention sink per block (`joint_attention`).
+
 Apply with `MMDiT(config).apply({"params": params}, ...)` where `params = init_params(...)`.
 With `config.scan_layers`, the depth - 1 full blocks run as one `nn.scan` over stacked weights
 (params["blocks"]["block"], leading axis depth - 1) and the last block stays `block_{depth-1}`;
@@ -39,7 +44,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Bool, Float
+from jaxtyping import Array, Bool, Float, Int
 
 from psi0_jax.configs.base import check
 from psi0_jax.configs.system1 import MMDiTConfig
@@ -88,14 +93,64 @@ def rope_tables(max_len: int, head_dim: int, theta: float) -> tuple[np.ndarray, 
     return np.cos(angles).astype(np.float32), np.sin(angles).astype(np.float32)
 
 
+def rope_at(positions: Int[Array, "b t"], head_dim: int, theta: float
+            ) -> tuple[Float[Array, "b t d2"], Float[Array, "b t d2"]]:
+    """cos and sin of the RoPE angles at per-example positions (any integers), float32."""
+    inv_freq = (theta ** (-np.arange(0, head_dim, 2, dtype=np.float64) / head_dim)).astype(
+        np.float32)
+    angles = jnp.asarray(positions, jnp.float32)[..., None] * inv_freq
+    return jnp.cos(angles), jnp.sin(angles)
+
+
 def apply_rope(
-    x: Float[Array, "b t n d"], cos: Float[Array, "t d2"], sin: Float[Array, "t d2"]
+    x: Float[Array, "b t n d"],
+    cos: Float[Array, "t d2"] | Float[Array, "b t d2"],
+    sin: Float[Array, "t d2"] | Float[Array, "b t d2"],
 ) -> Float[Array, "b t n d"]:
-    """Rotate pairs (x[i], x[i + d/2]) by position-dependent angles (the "rotate half" form)."""
+    """Rotate pairs (x[i], x[i + d/2]) by position-dependent angles (the "rotate half" form);
+    the angles are shared by the batch [t, d2] or per example [b, t, d2]."""
     x1, x2 = jnp.split(x, 2, axis=-1)
-    cos = cos[None, :, None, :]
-    sin = sin[None, :, None, :]
+    cos = cos[None, :, None, :] if cos.ndim == 2 else cos[:, :, None, :]
+    sin = sin[None, :, None, :] if sin.ndim == 2 else sin[:, :, None, :]
     return jnp.concatenate([x1 * cos - x2 * sin, x1 * sin + x2 * cos], axis=-1)
+
+
+def rope_positions(prefix_tokens: Bool[Array, "b h"], noisy_offset: int) -> Int[Array, "b h"]:
+    """RoPE position of each action token: its index in the chunk, plus `noisy_offset` on the
+    tokens still to be denoised (every token that is not part of the clean prefix)."""
+    index = jnp.arange(prefix_tokens.shape[1], dtype=jnp.int32)[None, :]
+    return index + jnp.where(prefix_tokens, 0, noisy_offset).astype(jnp.int32)
+
+
+def attention_mask(
+    mode: str, lambda_window: int, key_mask: Bool[Array, "b n"], prefix_tokens: Bool[Array, "b h"]
+) -> Bool[Array, "b t s"]:
+    """Which key each query of the joint attention sees, queries and keys both [context
+    (`key_mask` marks the valid ones); action tokens], for `MMDiTConfig.action_attention`
+    "lambda" or "prefix" (its comment has the definitions).
+
+    In both the context sees no action token: it feeds every action token in the next block,
+    so what it read from a token still to be denoised would reach the prefix that way.
+    """
+    batch, chunk_len = prefix_tokens.shape
+    context_cols = jnp.broadcast_to(key_mask[:, None, :], (batch, key_mask.shape[1],
+                                                           key_mask.shape[1]))
+    context_rows = jnp.concatenate(
+        [context_cols, jnp.zeros((batch, key_mask.shape[1], chunk_len), bool)], axis=2)
+    query = jnp.arange(chunk_len)[:, None]
+    key = jnp.arange(chunk_len)[None, :]
+    if mode == "lambda":
+        # Causal within a window: the mask's band below the diagonal (XR0's local causal mask).
+        visible = (key <= query) & (key >= query - lambda_window)
+        action_action = jnp.broadcast_to(visible[None], (batch, chunk_len, chunk_len))
+    elif mode == "prefix":
+        action_action = ~prefix_tokens[:, :, None] | prefix_tokens[:, None, :]
+    else:
+        raise ValueError(f"attention_mask: mode must be 'lambda' or 'prefix', got {mode!r}")
+    action_context = jnp.broadcast_to(key_mask[:, None, :], (batch, chunk_len,
+                                                             key_mask.shape[1]))
+    action_rows = jnp.concatenate([action_context, action_action], axis=2)
+    return jnp.concatenate([context_rows, action_rows], axis=1)
 
 
 def flow_time_features(flow_time: Float[Array, "*t"], dim: int) -> Float[Array, "*t dim"]:
@@ -165,12 +220,25 @@ def joint_attention(
     queries: Float[Array, "b t heads dh"],
     keys: Float[Array, "b s heads dh"],
     values: Float[Array, "b s heads dh"],
-    key_mask: Bool[Array, "b s"],
+    key_mask: Bool[Array, "b s"] | Bool[Array, "b t s"],
     implementation: str,
     pad_multiple: int | None = None,
+    sink: tuple[Float[Array, "heads dh"], Float[Array, "heads dh"]] | None = None,
 ) -> Float[Array, "b t heads dh"]:
     """Attention of `queries` over the valid `keys`, in the [B, T, N, H] layout; both sequence
-    lengths are padded to `pad_multiple` first (default: what the implementation needs)."""
+    lengths are padded to `pad_multiple` first (default: what the implementation needs).
+
+    `key_mask` marks the valid keys for every query [b, s], or per query [b, t, s]. A `sink`
+    (key, value) per head is one more key that every query sees, in the same softmax: the
+    weights over the keys and the sink sum to one."""
+    if sink is not None:
+        batch, heads, head_dim = keys.shape[0], keys.shape[2], keys.shape[3]
+        sink_key, sink_value = (jnp.broadcast_to(x.astype(keys.dtype)[None, None],
+                                                 (batch, 1, heads, head_dim)) for x in sink)
+        keys = jnp.concatenate([sink_key, keys], axis=1)
+        values = jnp.concatenate([sink_value.astype(values.dtype), values], axis=1)
+        key_mask = jnp.concatenate(
+            [jnp.ones(key_mask.shape[:-1] + (1,), bool), key_mask.astype(bool)], axis=-1)
     num_queries = queries.shape[1]
     if pad_multiple is None:
         pad_multiple = CUDNN_SEQ_MULTIPLE if implementation == "cudnn" else 1
@@ -180,10 +248,16 @@ def joint_attention(
         queries = jnp.pad(queries, ((0, 0), (0, pad_q), (0, 0), (0, 0)))
         keys = jnp.pad(keys, ((0, 0), (0, pad_k), (0, 0), (0, 0)))
         values = jnp.pad(values, ((0, 0), (0, pad_k), (0, 0), (0, 0)))
-        key_mask = jnp.pad(key_mask, ((0, 0), (0, pad_k)))
+        key_mask = jnp.pad(key_mask, ((0, 0),) * (key_mask.ndim - 1) + ((0, pad_k),))
+        if key_mask.ndim == 3:
+            # Padded queries are dropped; seeing the keys keeps their rows finite.
+            key_mask = jnp.pad(key_mask, ((0, 0), (0, pad_q), (0, 0)), constant_values=True)
     batch, padded_queries = queries.shape[:2]
-    mask = jnp.broadcast_to(key_mask[:, None, None, :],
-                            (batch, 1, padded_queries, key_mask.shape[1]))
+    if key_mask.ndim == 3:
+        mask = key_mask[:, None]
+    else:
+        mask = jnp.broadcast_to(key_mask[:, None, None, :],
+                                (batch, 1, padded_queries, key_mask.shape[1]))
     attended = jax.nn.dot_product_attention(queries, keys, values, mask=mask,
                                             implementation=implementation)
     return attended[:, :num_queries]
@@ -332,8 +406,11 @@ class JointBlock(nn.Module):
         # Nothing reads a pre-only context's new state, so only action tokens need to query.
         queries = action_q if self.context_pre_only else jnp.concatenate(
             [context_q, action_q], axis=1)
+        if self.context_pre_only and key_mask.ndim == 3:
+            key_mask = key_mask[:, -action.shape[1]:]
         attended = joint_attention(queries, keys, values, key_mask,
-                                   _attention_implementation(self.config))
+                                   _attention_implementation(self.config),
+                                   sink=attention_sink_params(self, self.config))
 
         num_context = context.shape[1]
         action_out = action_layers.residual_update(action, attended[:, -action.shape[1]:],
@@ -343,6 +420,23 @@ class JointBlock(nn.Module):
         context_out = context_layers.residual_update(context, attended[:, :num_context],
                                                      context_mod)
         return context_out, action_out
+
+
+# Names of a block's attention-sink params (with `MMDiTConfig.attention_sink`), [heads, dh].
+SINK_PARAMS = ("sink_key", "sink_value")
+
+
+def attention_sink_params(block: nn.Module, config: MMDiTConfig
+                          ) -> tuple[Array, Array] | None:
+    """The block's learned sink key and value, declared on first use; None without a sink.
+    The key starts at the scale of the normalised keys (unit RMS per feature) and the value
+    at zero, so a fresh sink only takes attention away from the tokens."""
+    if not config.attention_sink:
+        return None
+    shape = (config.num_heads, config.width // config.num_heads)
+    dtype = jnp.dtype(config.param_dtype)
+    return (block.param(SINK_PARAMS[0], nn.initializers.normal(1.0), shape, dtype),
+            block.param(SINK_PARAMS[1], nn.initializers.zeros_init(), shape, dtype))
 
 
 class PairedJointBlock(nn.Module):
@@ -412,11 +506,15 @@ class PairedJointBlock(nn.Module):
                                                         context_mod.shape[-1])),
                 pad(action_mod)])
         tokens = jnp.stack([pad(context), pad(action)])
-        # The context stream is unrotated: cos 1, sin 0 is the identity rotation.
-        cos = jnp.stack([jnp.ones((length, rope_cos.shape[-1]), rope_cos.dtype),
-                         jnp.pad(rope_cos, ((0, length - chunk_len), (0, 0)))])
-        sin = jnp.stack([jnp.zeros((length, rope_sin.shape[-1]), rope_sin.dtype),
-                         jnp.pad(rope_sin, ((0, length - chunk_len), (0, 0)))])
+        # The context stream is unrotated: cos 1, sin 0 is the identity rotation. The action
+        # angles are shared [h, d2] or per example [b, h, d2].
+        token_axis = rope_cos.ndim - 2
+        lead = rope_cos.shape[:token_axis]
+        rope_pad = ((0, 0),) * token_axis + ((0, length - chunk_len), (0, 0))
+        cos = jnp.stack([jnp.ones((*lead, length, rope_cos.shape[-1]), rope_cos.dtype),
+                         jnp.pad(rope_cos, rope_pad)])
+        sin = jnp.stack([jnp.zeros((*lead, length, rope_sin.shape[-1]), rope_sin.dtype),
+                         jnp.pad(rope_sin, rope_pad)])
         query, key, value, chunks = self._streams(
             "attention_inputs", tokens, None, (cos, sin), stacked_modulation,
             in_axes=(0, None, 0, 0))
@@ -424,8 +522,11 @@ class PairedJointBlock(nn.Module):
         def unpadded(x: Array) -> Array:  # [2, b, L, ...] -> [b, n + h, ...]
             return jnp.concatenate([x[0][:, :num_context], x[1][:, :chunk_len]], axis=1)
 
+        sink = None
+        if self.config.attention_sink:
+            sink = tuple(self.get_variable("params", name) for name in SINK_PARAMS)
         attended = joint_attention(unpadded(query), unpadded(key), unpadded(value), key_mask,
-                                   _attention_implementation(self.config))
+                                   _attention_implementation(self.config), sink=sink)
         attended = jnp.stack([pad(attended[:, :num_context]), pad(attended[:, num_context:])])
         out = self._streams("residual_update", tokens, attended, chunks, in_axes=(0, 0, 0))
         return out[0][:, :num_context], out[1][:, :chunk_len]
@@ -530,6 +631,7 @@ class MMDiT(nn.Module):
         modulations: dict[str, Any] | None = None,
         modulations_only: bool = False,
         paired_streams: bool = False,
+        action_positions: Int[Array, "b h"] | None = None,
     ):
         """The velocity [b, h, a] (float32).
 
@@ -552,6 +654,12 @@ class MMDiT(nn.Module):
 
         `paired_streams=True` runs the full blocks as `PairedJointBlock`s, on params converted
         by `pair_stream_params` (the same function; fewer, larger kernels at small batch).
+
+        The clean prefix, which `action_attention="prefix"` and `rope_noisy_offset` single
+        out, is read from per-token flow time: the tokens at tau = 1 (no sampler draws 1 for a
+        token still to be denoised; per-example time has no prefix). `action_positions`
+        replaces the action tokens' RoPE positions (default: `rope_positions` of the
+        prefix and `rope_noisy_offset`).
         """
         cfg = self.config
         last = cfg.depth - 1
@@ -606,10 +714,25 @@ class MMDiT(nn.Module):
         # Keys: [context tokens; proprio; actions]. Only context tokens can be padding.
         key_mask = jnp.concatenate(
             [context_mask.astype(bool), jnp.ones((batch, 1 + chunk_len), dtype=bool)], axis=1)
-        rope_cos, rope_sin = rope_tables(cfg.max_action_len, cfg.width // cfg.num_heads,
+        prefix_tokens = (flow_time >= 1.0 if flow_time.ndim == 2
+                         else jnp.zeros((batch, chunk_len), bool))
+        if cfg.action_attention != "full":
+            key_mask = attention_mask(cfg.action_attention, cfg.lambda_window,
+                                      key_mask[:, :-chunk_len], prefix_tokens)
+        if action_positions is None and cfg.rope_noisy_offset == 0:
+            rope_cos, rope_sin = rope_tables(cfg.max_action_len, cfg.width // cfg.num_heads,
+                                             cfg.rope_theta)
+            rope_cos = jnp.asarray(rope_cos[:chunk_len])
+            rope_sin = jnp.asarray(rope_sin[:chunk_len])
+        else:
+            if action_positions is None:
+                action_positions = rope_positions(prefix_tokens, cfg.rope_noisy_offset)
+            if tuple(action_positions.shape) != (batch, chunk_len):
+                raise ValueError(f"MMDiT input 'action_positions': expected shape "
+                                 f"[batch={batch}, chunk_len={chunk_len}], got "
+                                 f"{tuple(action_positions.shape)}")
+            rope_cos, rope_sin = rope_at(action_positions, cfg.width // cfg.num_heads,
                                          cfg.rope_theta)
-        rope_cos = jnp.asarray(rope_cos[:chunk_len])
-        rope_sin = jnp.asarray(rope_sin[:chunk_len])
 
         # Remat saves memory in the backward pass; inference (given modulations) needs none.
         remat = cfg.remat and modulations is None
@@ -789,7 +912,9 @@ def pair_stream_params(params: dict[str, Any], depth: int) -> dict[str, Any]:
     out = dict(params)
     for index in range(depth - 1):
         block = params[f"block_{index}"]
-        out[f"block_{index}"] = {PAIRED_STREAMS: jax.tree.map(
+        shared = {name: value for name, value in block.items()
+                  if name not in ("context", "action")}  # the attention sink, if any
+        out[f"block_{index}"] = {**shared, PAIRED_STREAMS: jax.tree.map(
             lambda c, a: jnp.stack([c, a]), block["context"], block["action"])}
     return out
 
@@ -798,9 +923,11 @@ def unpair_stream_params(params: dict[str, Any], depth: int) -> dict[str, Any]:
     """The paired-streams layout -> unrolled params; the inverse of `pair_stream_params`."""
     out = dict(params)
     for index in range(depth - 1):
-        streams = params[f"block_{index}"][PAIRED_STREAMS]
+        block = params[f"block_{index}"]
+        streams = block[PAIRED_STREAMS]
+        shared = {name: value for name, value in block.items() if name != PAIRED_STREAMS}
         out[f"block_{index}"] = {"context": jax.tree.map(lambda x: x[0], streams),
-                                 "action": jax.tree.map(lambda x: x[1], streams)}
+                                 "action": jax.tree.map(lambda x: x[1], streams), **shared}
     return out
 
 
@@ -841,7 +968,7 @@ def forward_flops_per_sample(config: MMDiTConfig, chunk_len: int, num_context_to
     width = config.width
     mlp_width = int(width * config.mlp_ratio)
     num_context = num_context_tokens + 1  # + the proprio token
-    num_keys = num_context + chunk_len
+    num_keys = num_context + chunk_len + int(config.attention_sink)
 
     def matmul(m: int, k: int, n: int) -> float:
         return 2.0 * m * k * n
