@@ -15,9 +15,17 @@ Observation (batch 1; chunk axis first in every array):
 - optional real-time chunking, which plain openpi clients leave out:
   "prefix_actions" [P, D] float: the rows of the previous chunk still to be played from the
   moment of this request on (physical units), and "delay" int: how many of them the robot
-  executes before this answer can arrive (measured, in control steps). The chunk is then
-  inpainted towards the prefix with RTC's weights (1 on the first `delay` rows, decaying over
-  the rest of the prefix), Jacobian-free or, with `--guidance`, by the exact guided sampler.
+  executes before this answer can arrive (measured, in control steps). How the chunk follows
+  them is the server's RTC executor (`--rtc`, named as `pipeline.executors` names them):
+  "rtc" inpaints towards the prefix with RTC's weights (1 on the first `delay` rows, decaying
+  over the rest of the prefix) without the Jacobian, "rtc_guided" (or `--guidance`) does so
+  with the exact guided sampler, and "rtc_trained" gives the first `delay` rows to a
+  checkpoint trained with `flow.training_rtc` clean at flow time 1 and samples the rest
+  conditioned on them (no guidance; the other prefix rows are not used, training showed the
+  model none). "auto", the default, is "rtc_guided" with `--guidance`, else "rtc_trained" for
+  a checkpoint trained with training-time RTC and "rtc" for one without. A server whose
+  executor is "rtc_trained" answers RTC fields for a checkpoint trained without it with an
+  error frame (plain requests are still served).
 Reply: {"actions": [H, D] float32 physical, "server_timing": {"infer_ms": float}}.
 
 Robustness: messages over `max_message_bytes` are dropped by the websocket layer (close 1009),
@@ -43,6 +51,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from psi0_jax.configs.base import check, check_choice
 from psi0_jax.data.normalize import normalize
 from psi0_jax.pipeline import wire
 from psi0_jax.pipeline.executors import rtc_prefix_weights
@@ -56,6 +65,11 @@ logger = logging.getLogger("psi0_jax.serve")
 HEALTH_PATH = "/healthz"
 CLOSE_INTERNAL_ERROR = 1011  # RFC 6455: the server met a condition that kept it from answering
 CLOSE_TRY_AGAIN_LATER = 1013
+# How RTC requests are sampled (module doc); the executors of the same names in
+# `pipeline.executors` do it in the closed loop.
+RTC_EXECUTORS = ("auto", "rtc", "rtc_guided", "rtc_trained")
+# The metadata's name for each executor's sampler.
+RTC_SAMPLERS = {"rtc": "inpaint", "rtc_guided": "guided", "rtc_trained": "trained"}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -70,8 +84,29 @@ class ServeConfig:
     # RTC requests: None inpaints without the Jacobian, a float uses the exact guided sampler
     # with that cap on the guidance weight (the paper's beta)
     max_guidance_weight: float | None = None
+    # "auto", "rtc", "rtc_guided" or "rtc_trained": the sampler of RTC requests (module doc)
+    rtc_executor: str = "auto"
     seed: int = 0  # sampling noise of request n is fold_in(key(seed), n)
     warmup: bool = True  # compile both samplers before listening, so no request pays for it
+
+
+def resolve_rtc_executor(requested: str, training_rtc: bool,
+                         max_guidance_weight: float | None) -> tuple[str, float | None]:
+    """The RTC executor a server runs and its guidance cap, for `ServeConfig.rtc_executor`
+    `requested`, a checkpoint trained with (`training_rtc`) or without training-time RTC, and
+    the configured `max_guidance_weight` (only the guided sampler takes one)."""
+    check_choice(requested, RTC_EXECUTORS, "rtc_executor")
+    if requested == "auto":
+        if max_guidance_weight is not None:
+            return "rtc_guided", max_guidance_weight
+        return ("rtc_trained" if training_rtc else "rtc"), None
+    if requested == "rtc_guided":
+        return requested, (DEFAULT_MAX_GUIDANCE_WEIGHT if max_guidance_weight is None
+                           else max_guidance_weight)
+    check(max_guidance_weight is None, "max_guidance_weight",
+          f"{max_guidance_weight} caps the guided sampler's weight, but rtc_executor is "
+          f"{requested!r}; use rtc_executor='rtc_guided' (or 'auto') or drop it")
+    return requested, None
 
 
 class RequestError(ValueError):
@@ -91,11 +126,18 @@ class Psi0Policy:
     """A loaded System-1 checkpoint (with its System-2 feature source) as a batch-1 policy."""
 
     def __init__(self, system1: LoadedExpert, num_sample_steps: int | None = None,
-                 max_guidance_weight: float | None = None, seed: int = 0):
+                 max_guidance_weight: float | None = None, seed: int = 0,
+                 rtc_executor: str = "auto"):
         self.system1 = system1
         self.num_steps = int(system1.config.flow.num_sample_steps if num_sample_steps is None
                              else num_sample_steps)
+        self.trained_for_prefix = bool(system1.config.flow.training_rtc)
+        self.rtc_executor, max_guidance_weight = resolve_rtc_executor(
+            rtc_executor, self.trained_for_prefix, max_guidance_weight)
         self.max_guidance_weight = max_guidance_weight
+        if self.rtc_executor == "rtc_trained" and not self.trained_for_prefix:
+            logger.warning("rtc_executor 'rtc_trained' with a checkpoint trained without "
+                           "flow.training_rtc: requests with RTC fields will be refused")
         self._key = jax.random.key(seed)
         self._count = 0
         expert, chunk_len = system1.expert, system1.chunk_len
@@ -110,7 +152,13 @@ class Psi0Policy:
                                  prefix=prefix, prefix_weights=weights,
                                  max_guidance_weight=max_guidance_weight)
 
+        @jax.jit
+        def with_clean_prefix(params, observation, key, prefix, prefix_len):
+            return expert.sample(params, observation, key, chunk_len, self.num_steps,
+                                 prefix=prefix, prefix_len=prefix_len)
+
         self._plain, self._with_prefix = plain, with_prefix
+        self._with_clean_prefix = with_clean_prefix
 
     @property
     def layout_dim(self) -> int:
@@ -124,9 +172,12 @@ class Psi0Policy:
             "state_dim": s1.layout.dim, "chunk_len": s1.chunk_len, "step": s1.step,
             "num_sample_steps": self.num_steps,
             "scene_dim": 0 if s1.scene is None else int(s1.scene.scene_dim),
-            "rtc": {"fields": ["prefix_actions", "delay"],
-                    "sampler": "inpaint" if self.max_guidance_weight is None else "guided",
-                    "max_guidance_weight": self.max_guidance_weight},
+            "rtc": {"fields": ["prefix_actions", "delay"], "executor": self.rtc_executor,
+                    "sampler": RTC_SAMPLERS[self.rtc_executor],
+                    "max_guidance_weight": self.max_guidance_weight,
+                    # the delays training-time RTC showed the model (None: not trained with it)
+                    "trained_max_delay": (int(s1.config.flow.rtc_max_delay)
+                                          if self.trained_for_prefix else None)},
         }
 
     def warmup(self) -> None:
@@ -135,7 +186,9 @@ class Psi0Policy:
         if self.system1.scene is not None:
             obs["scene_state"] = np.zeros((self.system1.scene.scene_dim,), np.float32)
         self.infer(obs)
-        self.infer({**obs, "prefix_actions": np.zeros((h // 2, dim), np.float32), "delay": 1})
+        if self.rtc_executor != "rtc_trained" or self.trained_for_prefix:
+            self.infer({**obs, "prefix_actions": np.zeros((h // 2, dim), np.float32),
+                        "delay": 1})
         self._count = 0
 
     def _vector(self, obs: dict, name: str, dim: int) -> np.ndarray:
@@ -152,10 +205,18 @@ class Psi0Policy:
         return value
 
     def _prefix(self, obs: dict) -> tuple[np.ndarray, np.ndarray] | None:
+        """None, or the normalised prefix [1, H, A] with, for "rtc_trained", its clean length
+        [1] (int32), else the inpainting weights [H]."""
         if "prefix_actions" not in obs:
             if "delay" in obs:
                 raise RequestError("observation has 'delay' without 'prefix_actions'")
             return None
+        if self.rtc_executor == "rtc_trained" and not self.trained_for_prefix:
+            raise RequestError(
+                "this server's rtc_executor is 'rtc_trained', which hands the executed rows "
+                "clean to a checkpoint trained with flow.training_rtc, but this checkpoint was "
+                "trained without it; send no 'prefix_actions'/'delay', or serve it with "
+                "--rtc rtc or rtc_guided")
         h, dim = self.system1.chunk_len, self.layout_dim
         prefix = obs["prefix_actions"]
         if (not isinstance(prefix, np.ndarray) or prefix.ndim != 2 or prefix.shape[1] != dim
@@ -172,6 +233,9 @@ class Psi0Policy:
         if not 0 <= int(delay) <= prefix.shape[0]:
             raise RequestError(f"observation['delay']={delay} must lie in [0, P="
                                f"{prefix.shape[0]}] (the executed rows come from the prefix)")
+        if self.rtc_executor == "rtc_trained" and int(delay) >= h:
+            raise RequestError(f"observation['delay']={delay} must be below chunk_len={h} "
+                               "with rtc_executor 'rtc_trained' (a chunk keeps a row to sample)")
         prefix = prefix.astype(np.float32)
         if not np.isfinite(prefix).all():
             raise RequestError("observation['prefix_actions'] has non-finite values")
@@ -179,6 +243,8 @@ class Psi0Policy:
         normalised = np.zeros((1, h, s1.expert.model_config.action_dim), np.float32)
         normalised[0, :prefix.shape[0], :dim] = normalize(prefix, s1.action_stats,
                                                           s1.config.data.normalization)
+        if self.rtc_executor == "rtc_trained":
+            return normalised, np.full((1,), int(delay), np.int32)
         return normalised, rtc_weights_for_prefix(h, prefix.shape[0], int(delay))
 
     def infer(self, obs: Any) -> dict[str, Any]:
@@ -199,6 +265,9 @@ class Psi0Policy:
         self._count += 1
         if prefix is None:
             chunk = self._plain(self.system1.params, observation, key)
+        elif self.rtc_executor == "rtc_trained":
+            chunk = self._with_clean_prefix(self.system1.params, observation, key,
+                                            jnp.asarray(prefix[0]), jnp.asarray(prefix[1]))
         else:
             chunk = self._with_prefix(self.system1.params, observation, key,
                                       jnp.asarray(prefix[0]), jnp.asarray(prefix[1]))
@@ -314,7 +383,7 @@ class PolicyServer:
 def load_policy(checkpoint: str, config: ServeConfig) -> Psi0Policy:
     system1 = load_action_expert(checkpoint)
     policy = Psi0Policy(system1, config.num_sample_steps, config.max_guidance_weight,
-                        config.seed)
+                        config.seed, config.rtc_executor)
     if config.warmup:
         policy.warmup()
     return policy
@@ -332,12 +401,19 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--guidance", type=float, nargs="?", const=DEFAULT_MAX_GUIDANCE_WEIGHT,
                         default=None, help="RTC requests use the exact guided sampler, with "
                                            "this cap on the guidance weight (default 5)")
+    parser.add_argument("--rtc", choices=RTC_EXECUTORS, default=ServeConfig.rtc_executor,
+                        help="how RTC requests are sampled: rtc (Jacobian-free inpainting), "
+                             "rtc_guided (exact guidance), rtc_trained (the executed rows "
+                             "clean, for a checkpoint trained with flow.training_rtc); auto: "
+                             "rtc_guided with --guidance, else rtc_trained where the "
+                             "checkpoint was trained for it, else rtc")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     config = ServeConfig(host=args.host, port=args.port, max_connections=args.max_connections,
                          max_message_bytes=args.max_message_bytes, num_sample_steps=args.steps,
-                         max_guidance_weight=args.guidance, seed=args.seed)
+                         max_guidance_weight=args.guidance, rtc_executor=args.rtc,
+                         seed=args.seed)
     try:
         policy = load_policy(args.checkpoint, config)
     except (CheckpointError, ValueError, KeyError) as error:

@@ -11,6 +11,8 @@ import re
 import threading
 import time
 
+import jax
+import jax.numpy as jnp
 import msgpack
 import numpy as np
 import pytest
@@ -345,3 +347,100 @@ def test_rtc_weights_for_a_prefix():
     np.testing.assert_array_equal(rtc_weights_for_prefix(8, 4, 2)[:2], [1, 1])
     weights = rtc_weights_for_prefix(8, 4, 2)
     assert 0 < weights[3] < weights[2] < 1 and not weights[4:].any()
+
+
+# ------------------------------------------------------------------ the rtc_trained executor
+
+
+def _untrained_policy(training_rtc: bool, **kwargs):
+    """A Psi0Policy over freshly drawn weights of the debug expert (g1_36, chunk 8), with
+    identity normalisation, built without training: what matters here is which sampler the
+    server calls, not what the weights learned."""
+    from psi0_jax.data.layouts import get_layout
+    from psi0_jax.data.normalize import NormStats
+    from psi0_jax.system1.action_expert import ActionExpert
+    from psi0_jax.system1.inference import LoadedExpert
+    from psi0_jax.system2.text_features import make_feature_source
+
+    base = get_train_config("finetune_debug")
+    config = dataclasses.replace(
+        base, data=dataclasses.replace(base.data, chunk_len=8),
+        flow=dataclasses.replace(base.flow, training_rtc=training_rtc, rtc_max_delay=4))
+    expert = ActionExpert(config.model, config.flow)
+    shapes = jax.eval_shape(lambda key: expert.init(key, 8, config.data.model_context_tokens),
+                            jax.random.key(0))
+    rng = np.random.default_rng(0)
+    params = jax.tree.map(lambda leaf: jnp.asarray(
+        0.1 * rng.standard_normal(leaf.shape).astype(np.float32)), shapes)
+    stats = NormStats(mean=np.zeros(DIM), std=np.ones(DIM), q01=-np.ones(DIM),
+                      q99=np.ones(DIM), layout="g1_36")
+    features = make_feature_source(config.data.feature_source, config.data.num_context_tokens,
+                                   config.model.context_dim)
+    loaded = LoadedExpert(expert=expert, params=params, config=config, state_stats=stats,
+                          action_stats=stats, layout=get_layout("g1_36"), features=features,
+                          step=0)
+    return Psi0Policy(loaded, num_sample_steps=2, **kwargs)
+
+
+def test_rtc_trained_samples_with_the_clean_executed_prefix():
+    """A checkpoint trained with training-time RTC is served by "rtc_trained" by default: the
+    `delay` executed rows go to `sample(prefix, prefix_len=delay)` and come back as given,
+    the prefix rows beyond them are not read, and a delay of the whole chunk is refused."""
+    policy = _untrained_policy(training_rtc=True)
+    assert policy.rtc_executor == "rtc_trained"
+    assert policy.metadata["rtc"]["sampler"] == "trained"
+    assert policy.metadata["rtc"]["trained_max_delay"] == 4
+    s1 = policy.system1
+    prefix = np.random.default_rng(1).normal(size=(5, DIM)).astype(np.float32)
+    actions = policy.infer(_obs(prefix_actions=prefix, delay=np.int64(3)))["actions"]
+    np.testing.assert_array_equal(actions[:3], prefix[:3])
+    # The same chunk as the expert's own prefix sampler with request 0's key.
+    observation = s1.observe(["reach"], _obs()["state"][None])
+    padded = np.zeros((1, 8, s1.expert.model_config.action_dim), np.float32)
+    padded[0, :5, :DIM] = prefix
+    expected = s1.expert.sample(s1.params, observation, jax.random.fold_in(jax.random.key(0), 0),
+                                8, 2, prefix=jnp.asarray(padded), prefix_len=jnp.array([3]))
+    np.testing.assert_allclose(actions, np.asarray(expected)[0, :, :DIM], rtol=1e-5, atol=1e-5)
+    # Rows 3 and 4 of the prefix are not the executed ones: changing them changes nothing.
+    policy._count = 0
+    other = prefix.copy()
+    other[3:] += 1.0
+    again = policy.infer(_obs(prefix_actions=other, delay=3))["actions"]
+    np.testing.assert_array_equal(again, actions)
+    with pytest.raises(RequestError, match="below chunk_len=8"):
+        policy.infer(_obs(prefix_actions=np.zeros((8, DIM), np.float32), delay=8))
+
+
+def test_rtc_trained_server_refuses_rtc_fields_for_a_checkpoint_trained_without_it():
+    """Asked for "rtc_trained", a server over a checkpoint without training-time RTC still
+    answers plain requests, and answers RTC fields with an error frame and close 1011."""
+    policy = _untrained_policy(training_rtc=False, rtc_executor="rtc_trained")
+    server = PolicyServer(policy, ServeConfig(port=0, warmup=False)).start()
+    try:
+        with connect(_url(server), compression=None) as ws:
+            assert wire.unpackb(ws.recv(timeout=10))["rtc"]["executor"] == "rtc_trained"
+            ws.send(wire.packb(_obs(prefix_actions=np.zeros((4, DIM), np.float32), delay=2)))
+            text = _expect_error_and_1011(ws)
+            assert "training_rtc" in text and "rtc_trained" in text, text
+        with connect(_url(server), compression=None) as ws:
+            ws.recv(timeout=10)
+            ws.send(wire.packb(_obs()))
+            reply = wire.unpackb(ws.recv(timeout=60))
+            assert reply["actions"].shape == (8, DIM)
+    finally:
+        server.stop()
+
+
+def test_rtc_executor_choice():
+    from psi0_jax.configs.base import ConfigError
+    from psi0_jax.pipeline.serve import resolve_rtc_executor
+
+    assert resolve_rtc_executor("auto", True, None) == ("rtc_trained", None)
+    assert resolve_rtc_executor("auto", False, None) == ("rtc", None)
+    assert resolve_rtc_executor("auto", True, 3.0) == ("rtc_guided", 3.0)
+    assert resolve_rtc_executor("rtc_guided", False, None) == ("rtc_guided", 5.0)
+    assert resolve_rtc_executor("rtc", True, None) == ("rtc", None)
+    with pytest.raises(ConfigError, match="max_guidance_weight"):
+        resolve_rtc_executor("rtc_trained", True, 5.0)
+    with pytest.raises(ConfigError, match="rtc_executor.*did you mean 'rtc_trained'"):
+        resolve_rtc_executor("rtc_traned", True, None)
