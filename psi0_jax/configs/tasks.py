@@ -153,6 +153,54 @@ class ReachTaskConfig(G1TaskConfig):
         check(self.reward_success >= 0, f"{prefix}.reward_success", "must be >= 0")
 
 
+TARGET_PATHS = ("circle", "oscillate")
+
+
+@dataclasses.dataclass(frozen=True)
+class MovingReachTaskConfig(ReachTaskConfig):
+    """Reach and touch a target that moves along a smooth seeded path, so that acting on an
+    observation a few control steps old misses it by the distance it travelled meanwhile.
+
+    The path's centre is drawn from the reach box shrunk by `path_radius` along every axis
+    the path moves on, so the whole path stays inside the box the static task draws from
+    (every point within the fingertip's reach). Success is the static task's predicate,
+    checked against where the target is at that step. System-1 is shown the current
+    position only, never the velocity: the policy can chase the target but cannot know
+    where it is heading, which is what staleness then costs.
+    """
+
+    # "circle": a circle in the robot's frontal plane (outward and height axes of the heading
+    # frame) at `path_period_s` per turn, turning either way (seeded). "oscillate": a sinusoid
+    # of amplitude `path_radius` and period `path_period_s` along a seeded 3-D direction.
+    target_path: str = "circle"
+    path_radius: float = 0.05  # m, the circle's radius or the oscillation's amplitude
+    path_period_s: float = 4.0  # s per turn or per oscillation (peak speed 2*pi*r/T m/s)
+
+    @property
+    def path_angular_rate(self) -> float:
+        """rad/s of the path's phase."""
+        return 2.0 * math.pi / self.path_period_s
+
+    @property
+    def path_peak_speed(self) -> float:
+        """m/s: the circle's speed, the oscillation's peak."""
+        return self.path_radius * self.path_angular_rate
+
+    def validate(self, prefix: str = "task") -> None:
+        super().validate(prefix)
+        check(self.target_path in TARGET_PATHS, f"{prefix}.target_path",
+              f"{self.target_path!r} is not one of {TARGET_PATHS}")
+        check(self.path_radius >= 0, f"{prefix}.path_radius", "must be >= 0")
+        check(self.path_period_s > 0, f"{prefix}.path_period_s", "must be positive")
+        moving = (("target_outward", "target_height") if self.target_path == "circle"
+                  else ("target_forward", "target_outward", "target_height"))
+        for name in moving:
+            low, high = getattr(self, name)
+            check(2 * self.path_radius <= high - low, f"{prefix}.path_radius",
+                  f"a {self.target_path} of radius {self.path_radius} m leaves the {name} "
+                  f"range {(low, high)} (needs 2 * path_radius <= {high - low:.3f} m)")
+
+
 @dataclasses.dataclass(frozen=True)
 class ReachExpertConfig:
     """The scripted whole-body expert: resolved-rate IK for the arm, a pointing hand, standing."""
@@ -205,7 +253,7 @@ class ReachDemoConfig:
     """Everything a reach-demo run needs: the task, its expert and the recorder."""
 
     name: str = "reach"
-    task: ReachTaskConfig = ReachTaskConfig()
+    task: ReachTaskConfig = ReachTaskConfig()  # or a MovingReachTaskConfig
     expert: ReachExpertConfig = ReachExpertConfig()
     recording: DemoRecordingConfig = DemoRecordingConfig()
 
@@ -446,6 +494,22 @@ def _debug() -> ReachDemoConfig:
         ),
         recording=DemoRecordingConfig(num_episodes=8, episode_steps=60),
     )
+
+
+@TASK_CONFIGS.register("reach_moving")
+def _reach_moving() -> ReachDemoConfig:
+    # A 5 cm circle at 4 s per turn: 7.9 cm/s, so a 160 ms stale observation is 1.3 cm and a
+    # 300 ms one 2.4 cm behind, against the 4 cm success radius.
+    return ReachDemoConfig(name="reach_moving", task=MovingReachTaskConfig())
+
+
+@TASK_CONFIGS.register("reach_moving_debug")
+def _reach_moving_debug() -> ReachDemoConfig:
+    # The debug reach task's CPU-test physics and sizes with the moving target.
+    debug = _debug()
+    fields = {f.name: getattr(debug.task, f.name) for f in dataclasses.fields(debug.task)}
+    return dataclasses.replace(debug, name="reach_moving_debug",
+                               task=MovingReachTaskConfig(**fields))
 
 
 @TASK_CONFIGS.register("push")

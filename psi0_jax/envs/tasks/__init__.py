@@ -5,6 +5,8 @@
   drives, and the pluggable lower-body controllers (`make_stance_policy`, `make_system0_policy`).
 - `tasks.reach`: `ReachTask` (touch a target with the left or right hand while standing),
   its success predicate `reach_predicate` and the instruction texts.
+- `tasks.reach_moving`: `MovingReachTask`, the reach task with its target on a smooth seeded
+  path (a circle or an oscillation), where acting on stale observations misses.
 - `tasks.push`: `PushTask` (walk to a table and push a box onto a marked spot), its success
   predicate `push_predicate` and instruction texts.
 - `envs.expert`, `envs.push_expert`: the scripted experts and the vectorised demo recorder.
@@ -14,7 +16,7 @@
 
 from __future__ import annotations
 
-from psi0_jax.configs.tasks import PushTaskConfig, ReachTaskConfig
+from psi0_jax.configs.tasks import MovingReachTaskConfig, PushTaskConfig, ReachTaskConfig
 from psi0_jax.envs.tasks.common import (
     G1ManipulationTask,
     LocoManipulationTask,
@@ -39,8 +41,11 @@ from psi0_jax.envs.tasks.reach import (
     instruction_hand,
     reach_predicate,
 )
+from psi0_jax.envs.tasks.reach_moving import MovingReachTask, target_on_path
 
+# Most specific config type first: a MovingReachTaskConfig is also a ReachTaskConfig.
 _TASKS: tuple[tuple[type, type[G1ManipulationTask]], ...] = (
+    (MovingReachTaskConfig, MovingReachTask),
     (ReachTaskConfig, ReachTask),
     (PushTaskConfig, PushTask),
 )
@@ -67,6 +72,7 @@ __all__ = [
     "LowerBodyController",
     "LowerBodyInputs",
     "LowerBodyPolicy",
+    "MovingReachTask",
     "PushTask",
     "ReachTask",
     "build_push_model",
@@ -77,4 +83,5 @@ __all__ = [
     "make_task",
     "push_predicate",
     "reach_predicate",
+    "target_on_path",
 ]

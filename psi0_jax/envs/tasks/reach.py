@@ -180,12 +180,8 @@ class ReachTask(G1ManipulationTask):
                         jax.random.uniform(k_yaw, (), minval=-math.pi, maxval=math.pi), 0.0)
         qpos, upper = self._start_qpos(yaw, k_arm)
 
-        # Target: a point of the box in the heading frame, mirrored to the chosen hand's side.
-        lo = jnp.array([cfg.target_forward[0], cfg.target_outward[0], cfg.target_height[0]])
-        hi = jnp.array([cfg.target_forward[1], cfg.target_outward[1], cfg.target_height[1]])
-        local = jax.random.uniform(k_target, (3,), minval=lo, maxval=hi)
-        local = local.at[1].multiply(side_sign(hand))
-        target_world = qpos[self._addr.root_qpos:self._addr.root_qpos + 3] + rotation_z(yaw) @ local
+        target_world, target_info = self._draw_target(
+            k_target, hand, yaw, qpos[self._addr.root_qpos:self._addr.root_qpos + 3])
 
         mocap = jnp.asarray(self.mocap_pos0).at[self._target_mocap].set(target_world)
         data = self._start_data(qpos, upper, mocap_pos=mocap)
@@ -196,9 +192,31 @@ class ReachTask(G1ManipulationTask):
             "touch_steps": jnp.zeros((), jnp.int32),
             "success": jnp.zeros((), bool),
             "fallen": jnp.zeros((), bool),
+            **target_info,
             **self._start_controller_info(data, upper, self.stand_still_commands(yaw)),
         }
         return data, info
+
+    def _draw_target(self, key: Key[Array, ""], hand: Int[Array, ""], yaw: Float[Array, ""],
+                     pelvis: Float[Array, "3"]) -> tuple[Float[Array, "3"], dict[str, Array]]:
+        """The episode's target in the world at reset, and any info entries a task variant
+        needs to move it later (none here: the target stays put)."""
+        local = jax.random.uniform(key, (3,), minval=self._target_box[0],
+                                   maxval=self._target_box[1])
+        return pelvis + rotation_z(yaw) @ self._mirror(local, hand), {}
+
+    @property
+    def _target_box(self) -> Float[Array, "2 3"]:
+        """The box targets are drawn from, in the heading frame with the outward axis as +y:
+        rows low, high; columns forward, outward, height."""
+        cfg = self.config
+        return jnp.array([[cfg.target_forward[0], cfg.target_outward[0], cfg.target_height[0]],
+                          [cfg.target_forward[1], cfg.target_outward[1], cfg.target_height[1]]])
+
+    @staticmethod
+    def _mirror(local: Float[Array, "3"], hand: Int[Array, ""]) -> Float[Array, "3"]:
+        """A heading-frame offset whose y is outward, turned to the chosen hand's side."""
+        return local.at[1].multiply(side_sign(hand))
 
     def _observe(self, data: mjx.Data, info: dict) -> dict[str, Array]:
         return {"state": self.proprioception(data),
