@@ -65,7 +65,8 @@ eval-rl: install
 	$(PY) -m psi0_jax.system0.evaluate $(config_flag) $(ARGS)
 
 # Closed-loop eval of System-1 (+ System-0 with ARGS="--system0 DIR") on a reach task, e.g.
-# make eval CKPT=runs/posttrain_debug ARGS="--task debug --episodes 16".
+# make eval CKPT=runs/posttrain_debug ARGS="--task debug --episodes 16"; a delay sweep of every
+# executor on the same episodes: ARGS="--task reach_moving --delays 0,33,66,100,160,200,300".
 eval: install
 	$(if $(CKPT),,$(error CKPT=<System-1 run dir> is required))
 	$(PY) -m psi0_jax.pipeline.evaluate --system1 $(CKPT) $(ARGS)

@@ -250,7 +250,8 @@ class Pipeline:
 
     # ------------------------------------------------------------------ rollout
     def _rollout(self, params: Any, system2_params: Any, instruction_token_ids: Int[Array, "I L"],
-                 key: Key[Array, ""], num_episodes: int, num_steps: int) -> dict[str, Array]:
+                 key: Key[Array, ""], delay_steps: Int[Array, "e k"] | None, num_episodes: int,
+                 num_steps: int) -> dict[str, Array]:
         task, blocks = self.task, self.num_lower_bodies
         # Block b (worlds b*E .. b*E+E-1) replays the E episodes under lower body b.
         episode_keys = jnp.tile(jax.random.split(key, num_episodes), (blocks, 1))
@@ -263,7 +264,10 @@ class Pipeline:
         instruction_id = start.info["instruction_id"]
         token_ids = instruction_token_ids[instruction_id]
         delays = None
-        if self.latency is not None:
+        if delay_steps is not None:
+            # A traced table: one compiled program serves every delay of a sweep.
+            delays = jnp.tile(jnp.asarray(delay_steps, jnp.int32), (blocks, 1))
+        elif self.latency is not None:
             # A key of its own per episode (folded, so resets and sampling noise are those of a
             # rollout without the simulator), shared by the blocks like the episodes.
             latency_keys = jax.vmap(lambda k: jax.random.fold_in(k, LATENCY_KEY_SALT))(
@@ -337,8 +341,8 @@ class Pipeline:
             "delay_steps": exec_state.delays,
         }
 
-    def rollout(self, key: Key[Array, ""], num_episodes: int, num_steps: int
-                ) -> dict[str, Array]:
+    def rollout(self, key: Key[Array, ""], num_episodes: int, num_steps: int,
+                delay_steps: Int[Array, "e k"] | None = None) -> dict[str, Array]:
         """`num_episodes` seeded episodes of `num_steps` control steps, one compiled program
         (compiled once per (num_episodes, num_steps)), with the pipeline's one lower body
         (`rollout_each` for several). Returns device arrays:
@@ -358,23 +362,49 @@ class Pipeline:
           chunk request);
         - delay_steps [E, K] (int32): the inference delay of each chunk in control steps (with
           a `latency` simulator, K = ceil(T / replan_every); else one column, the executor's).
+
+        `delay_steps` [E, K] (control steps, int) replaces the executor's delay and the latency
+        simulator with the given table (`rollout_each`).
         """
         if self.num_lower_bodies != 1:
             raise PipelineError(f"this pipeline runs {self.num_lower_bodies} lower bodies; "
                                 "rollout_each returns one record per lower body")
-        return self.rollout_each(key, num_episodes, num_steps)[0]
+        return self.rollout_each(key, num_episodes, num_steps, delay_steps)[0]
 
-    def rollout_each(self, key: Key[Array, ""], num_episodes: int, num_steps: int
-                     ) -> list[dict[str, Array]]:
+    def check_delay_steps(self, delay_steps: Any, num_episodes: int) -> np.ndarray:
+        """A host delay table [num_episodes, K] of whole control steps that the executor can
+        play, as int32; a ValueError says what does not fit."""
+        if self.latency is not None:
+            raise PipelineError("this pipeline simulates its latency; a delay table would "
+                                "replace it: build the pipeline without `latency`")
+        table = np.asarray(delay_steps)
+        if table.ndim != 2 or table.shape[0] != num_episodes or table.shape[1] < 1:
+            raise ValueError(f"delay_steps has shape {table.shape}, expected [num_episodes="
+                             f"{num_episodes}, chunks >= 1]")
+        if not np.issubdtype(table.dtype, np.integer):
+            raise ValueError(f"delay_steps must hold whole control steps, got {table.dtype}")
+        # Host-side, on concrete values: a delay the schedule cannot play is refused, not
+        # silently played out of range inside the program.
+        self.executor.validate(self.system1.chunk_len, int(table.max()))
+        if table.min() < 0:
+            raise ValueError(f"delay_steps must be >= 0, got {int(table.min())}")
+        return table.astype(np.int32)
+
+    def rollout_each(self, key: Key[Array, ""], num_episodes: int, num_steps: int,
+                     delay_steps: Int[Array, "e k"] | None = None) -> list[dict[str, Array]]:
         """`rollout`'s records once per lower body, in `lower_bodies` order, from one compiled
-        program: the same `num_episodes` seeded episodes under each controller."""
+        program: the same `num_episodes` seeded episodes under each controller. A
+        `delay_steps` table (`check_delay_steps`) is an input of the program, not part of it:
+        tables of one shape share a compile."""
         if num_episodes < 1 or num_steps < 1:
             raise ValueError(f"num_episodes ({num_episodes}) and num_steps ({num_steps}) must "
                              "be >= 1")
+        if delay_steps is not None:
+            delay_steps = jnp.asarray(self.check_delay_steps(delay_steps, num_episodes))
         if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
             key = jax.random.key_data(key)  # the task carries raw uint32 keys in its info
         records = self._jitted_rollout(self.system1.params, self.system2.params,
-                                       jnp.asarray(self.system2.token_ids), key,
+                                       jnp.asarray(self.system2.token_ids), key, delay_steps,
                                        num_episodes=int(num_episodes), num_steps=int(num_steps))
         per_block = {name: records.pop(name) for name in PER_BLOCK_RECORDS if name in records}
         if self.num_lower_bodies == 1:  # nothing to slice (and nothing added to a timed call)
@@ -385,6 +415,12 @@ class Pipeline:
             blocks.append({**{name: value[rows] for name, value in records.items()},
                            **{name: value[block] for name, value in per_block.items()}})
         return blocks
+
+    def programs_compiled(self) -> int | None:
+        """How many rollout programs this pipeline has compiled so far (one per episode count,
+        step count and delay-table shape; None where JAX does not say)."""
+        size = getattr(self._jitted_rollout, "_cache_size", None)
+        return None if size is None else int(size())
 
     def instructions_of(self, instruction_ids: Any) -> list[str]:
         return [self.task.instruction(i) for i in np.asarray(instruction_ids)]

@@ -4,7 +4,9 @@
         [--task debug] [--episodes 64] [--seed 0] [--replan-every K] [--out-dir DIR]
         [--executor sync|async|rtc|rtc_guided|rtc_trained|ensemble] [--delay D] [--with-stance]
         [--system2 text|oracle|qwen3_vl] [--system2-model-dir DIR]
+        [--delays MS,MS,... [--sweep-executors NAME,NAME,...]]
     make eval CKPT=runs/posttrain_debug ARGS="--episodes 16"
+    make eval CKPT=runs/finetune_g1 ARGS="--task reach_moving --delays 0,33,66,100,160,200,300"
 
 System-1 is rebuilt from its run directory (`load_action_expert`, which refuses a checkpoint of
 another action layout, e.g. the egodex48 pretraining one, naming both layouts) and System-0 from
@@ -38,6 +40,10 @@ for the task's `episode_length` control steps. `out_dir` receives:
 - `pipeline.png`: success fraction against time (with the Wilson band), and every episode's
   fingertip distance against time with the success radius;
 - `summary.txt`: the one-screen summary also printed to the terminal.
+
+`--delays` runs the delay sweep instead (`pipeline.delay_sweep`, `delay_sweep_pipeline`): every
+executor at every constant delay on the same seeded episodes, into `delay_sweep.json` and
+`delay_sweep.png`.
 """
 
 from __future__ import annotations
@@ -57,23 +63,19 @@ import numpy as np
 
 from psi0_jax.configs.system2 import System2Config
 from psi0_jax.configs.tasks import get_task_config
-from psi0_jax.data.layouts import G1_LOCOMOTION_COMMANDS, G1_UPPER_BODY
 from psi0_jax.envs import render as rendering
-from psi0_jax.envs.g1 import constants as c
-from psi0_jax.envs.g1.interface import wrap_angle
 from psi0_jax.envs.tasks import make_system0_policy, make_task
+from psi0_jax.pipeline import delay_sweep
 from psi0_jax.pipeline.closed_loop import REQUIRED_LAYOUT, Pipeline
 from psi0_jax.pipeline.context import SYSTEM2_CHOICES, make_loop_system2, trained_choice
 from psi0_jax.pipeline.executors import EXECUTORS, make_executor
 from psi0_jax.pipeline.latency import max_delay_steps, parse_latency
+from psi0_jax.pipeline.rollout_metrics import summarize_rollout, wilson_interval
 from psi0_jax.runs.checkpoints import CheckpointError
 from psi0_jax.runs.cli import run_main, use_compilation_cache
 from psi0_jax.system0.checkpoint import restore_policy
-from psi0_jax.system0.evaluate import COMMAND_DIMS
 from psi0_jax.system1.inference import load_action_expert
 
-WILSON_Z = 1.959963984540054  # two-sided 95% normal quantile
-_ANGLE_COMMANDS = ("torso_roll", "torso_pitch", "torso_yaw", "target_yaw")
 STANCE_NOTE = "scripted stance (no System-0 given; the legs ignore the 8 commands)"
 
 
@@ -94,83 +96,6 @@ class RunInfo:
     latency: str = ""  # the latency simulator's spec (pipeline.latency); "" = constant `delay`
     system2: str = "text"  # the context source (pipeline.context.SYSTEM2_CHOICES)
     system2_trained: str = "text"  # the one System-1 was trained on
-
-
-# ------------------------------------------------------------------------------------ metrics
-def wilson_interval(successes: int, trials: int, z: float = WILSON_Z) -> tuple[float, float]:
-    """Wilson score interval of a binomial proportion; (0, 1) with no trials.
-
-    Unlike the normal approximation it stays inside [0, 1] and is not empty at 0 or n
-    successes, which is where small evaluations often land.
-    """
-    if trials <= 0:
-        return 0.0, 1.0
-    p = successes / trials
-    denominator = 1.0 + z * z / trials
-    centre = (p + z * z / (2 * trials)) / denominator
-    half = z * math.sqrt(p * (1 - p) / trials + z * z / (4 * trials * trials)) / denominator
-    return max(0.0, centre - half), min(1.0, centre + half)
-
-
-def action_jerk(actions: np.ndarray, dt: float) -> float | None:
-    """Mean |third difference| of the upper-body targets over time / dt^3 (rad/s^3);
-    `actions` [E, T, 36]. None with fewer than 4 steps."""
-    upper = np.asarray(actions, np.float64)[:, :, G1_UPPER_BODY]
-    if upper.shape[1] < 4:
-        return None
-    return float(np.mean(np.abs(np.diff(upper, n=3, axis=1))) / dt ** 3)
-
-
-def command_tracking_error(actions: np.ndarray, next_states: np.ndarray, fallen: np.ndarray
-                           ) -> dict[str, float | None]:
-    """Per command dim, mean |command - measured after the step| over upright steps."""
-    commanded = np.asarray(actions, np.float64)[..., G1_LOCOMOTION_COMMANDS]
-    measured = np.asarray(next_states, np.float64)[..., G1_LOCOMOTION_COMMANDS]
-    error = commanded - measured
-    upright = ~np.asarray(fallen, bool)
-    out: dict[str, float | None] = {}
-    for i, name in enumerate(COMMAND_DIMS):
-        e = np.asarray(wrap_angle(error[..., i])) if name in _ANGLE_COMMANDS else error[..., i]
-        out[name] = float(np.mean(np.abs(e[upright]))) if upright.any() else None
-    return out
-
-
-def summarize_rollout(records: dict[str, Any], control_dt: float) -> dict[str, Any]:
-    """The metrics of one `Pipeline.rollout` (host arrays or device arrays)."""
-    r = {k: np.asarray(v) for k, v in records.items()}
-    num_episodes, num_steps = r["success"].shape
-    diverged = r["nonfinite"].any(axis=1)
-    # The task latches success until a fall; a diverged world was reset mid-episode, so its
-    # latched flags describe a different episode: it counts as a failure.
-    succeeded = r["success"][:, -1] & ~diverged
-    fell = r["fallen"].any(axis=1)
-    first = np.argmax(r["success"], axis=1)
-    times = (first[succeeded] + 1) * control_dt
-    successes = int(succeeded.sum())
-    lo, hi = wilson_interval(successes, num_episodes)
-    by_hand = {}
-    for index, side in enumerate(c.SIDES):
-        mask = r["hand"] == index
-        by_hand[side] = float(succeeded[mask].mean()) if mask.any() else None
-    return {
-        "num_episodes": int(num_episodes),
-        "num_steps": int(num_steps),
-        "control_dt": float(control_dt),
-        "successes": successes,
-        "success_rate": successes / num_episodes,
-        "success_ci95": [lo, hi],
-        "time_to_success_s": float(np.median(times)) if successes else None,
-        "time_to_success_mean_s": float(np.mean(times)) if successes else None,
-        "fall_rate": float(fell.mean()),
-        "nonfinite_reset_rate": float(diverged.mean()),
-        "final_distance_m": float(np.mean(r["distance"][:, -1])),
-        "min_distance_m": float(np.mean(r["distance"].min(axis=1))),
-        "action_jerk": action_jerk(r["actions"], control_dt),
-        "command_tracking_error": command_tracking_error(r["actions"], r["next_states"],
-                                                         r["fallen"]),
-        "success_rate_by_hand": by_hand,
-        "success_per_episode": [bool(x) for x in succeeded],
-    }
 
 
 # ------------------------------------------------------------------------------------ outputs
@@ -412,13 +337,87 @@ def evaluate_lower_bodies(system1_path: str, system0_paths: Sequence[str | None]
     return evaluate_each(pipeline, infos, num_episodes, seed, out_dirs, num_steps, quiet, render)
 
 
+def delay_sweep_pipeline(system1_path: str, system0_path: str | None, delays_ms: Sequence[float],
+                         task_config_name: str = "debug", executors: Sequence[str] | None = None,
+                         num_episodes: int = 64, seed: int = 0, out_dir: str | None = None,
+                         replan_every: int | None = None, num_steps: int | None = None,
+                         quiet: bool = False, system2: str | None = None,
+                         system2_config: System2Config | None = None) -> dict[str, Any]:
+    """The delay sweep (`pipeline.delay_sweep`) from checkpoints: every executor (`executors`,
+    default all that apply; rtc_trained is skipped, with a note, for a checkpoint trained
+    without flow.training_rtc) at every delay of `delays_ms`, on the same `num_episodes`
+    episodes of `seed`, with the checkpoint's chunk and `replan_every` (default half a
+    chunk, as `evaluate_pipeline`). Writes delay_sweep.json and delay_sweep.png into `out_dir`
+    (default <system1_path>/eval_pipeline/<task>) and returns the record."""
+    delays_ms = tuple(float(d) for d in delays_ms)
+    if not delays_ms or any(not math.isfinite(d) or d < 0.0 for d in delays_ms):
+        raise delay_sweep.DelaySweepError(f"{delay_sweep.DELAYS_FLAG}: delays must be finite "
+                                          f"and >= 0 ms, got {list(delays_ms)}")
+    if out_dir is None:
+        out_dir = default_out_dir(system1_path, task_config_name)
+    # Everything that can be refused is refused before any MJX model is built or compiled.
+    system1 = load_action_expert(system1_path, expected_layout=REQUIRED_LAYOUT)
+    replan = max(1, system1.chunk_len // 2) if replan_every is None else int(replan_every)
+    task_config = get_task_config(task_config_name).task
+    chosen, skipped = delay_sweep.select_executors(executors, system1.config.flow.training_rtc)
+    steps = delay_sweep.delay_steps_of(delays_ms, task_config.robot.ctrl_dt, replan)
+    chunk_executors = {name: make_executor(name, replan, 0) for name in chosen}
+    for chunk_executor in chunk_executors.values():
+        chunk_executor.validate(system1.chunk_len, max(steps))
+    if delay_sweep.TRAINED_PREFIX_EXECUTOR in chosen:
+        check_trained_for_prefix(system1.config.flow, system1_path, max(steps))
+    for name, why in skipped.items():
+        print(f"[psi0_jax.pipeline] sweep: {name} {why}", flush=True)
+
+    system0 = None if system0_path is None else restore_policy(system0_path)
+    task = make_task(task_config)
+    trained = trained_choice(system1)
+    system2 = trained if system2 is None else system2
+    loop_system2 = make_loop_system2(system2, system1, task.instructions, system2_config)
+    lower_body = None if system0 is None else make_system0_policy(task, *system0)
+    # One pipeline per executor on one task: each compiles its rollout once, for all delays.
+    pipelines = {name: Pipeline(task, system1, chunk_executor, [lower_body],
+                                system2=loop_system2)
+                 for name, chunk_executor in chunk_executors.items()}
+    num_steps = task_config.episode_length if num_steps is None else int(num_steps)
+    start = time.perf_counter()
+    sweep = delay_sweep.run_delay_sweep(pipelines, delays_ms, num_episodes, seed, num_steps,
+                                        quiet=quiet)
+    sweep.update(
+        task=task_config_name, system1=system1_path, system1_step=system1.step,
+        system0=STANCE_NOTE if system0 is None else system0_path,
+        system0_step=None if system0 is None else int(system0[2]["checkpoint_step"]),
+        chunk_len=system1.chunk_len,
+        replan_every_source=("--replan-every" if replan_every is not None
+                             else "the checkpoint's chunk_len // 2"),
+        num_sample_steps=next(iter(pipelines.values())).num_sample_steps,
+        system2=system2, system2_trained=trained, skipped=skipped,
+        wall_seconds=time.perf_counter() - start,
+        metrics={"success_ci95": "Wilson score interval, 95%",
+                 "time_to_success_mean_s": "mean over successful episodes, s from the first "
+                                           "action to the step completing the predicate",
+                 "action_jerk": "mean |third difference| of the 28 upper-body targets over "
+                                "time / dt^3, rad/s^3",
+                 "falls": "episodes that fell", "delay_steps": "ceil(ms / control period), "
+                                                               "clipped to replan_every - 1"})
+    written = delay_sweep.write_sweep(sweep, out_dir)
+    if not quiet:
+        print(f"psi0_jax delay sweep: task {task_config_name!r}, {num_episodes} episodes x "
+              f"{num_steps} steps, seed {seed}, chunk {system1.chunk_len}, replan every "
+              f"{replan} ({sweep['replan_every_source']})")
+        print(delay_sweep.format_sweep(sweep))
+        print(f"  written          {', '.join(written)}")
+    return sweep
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m psi0_jax.pipeline.evaluate",
                                      description="Closed-loop System-1 + System-0 evaluation")
     parser.add_argument("--system1", required=True, help="System-1 run dir (g1_36 checkpoint)")
     parser.add_argument("--system0", default=None,
                         help="System-0 run dir; omitted: the task's scripted stance")
-    parser.add_argument("--task", default="debug", help="task config name (debug, reach)")
+    parser.add_argument("--task", default="debug",
+                        help="task config name (debug, reach, reach_moving, reach_moving_debug)")
     parser.add_argument("--episodes", type=int, default=64, help="parallel seeded episodes")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--steps", type=int, default=None,
@@ -453,11 +452,44 @@ def main(argv: list[str] | None = None) -> None:
                         help="qwen3_vl weights (Hugging Face snapshot or pretrain_vlm export); "
                              "default: the tiny preset with random weights")
     parser.add_argument("--no-render", action="store_true", help="skip rollout.mp4")
+    parser.add_argument(delay_sweep.DELAYS_FLAG, default=None, metavar="MS,MS,...",
+                        help="delay sweep instead of one evaluation: every executor (or "
+                             "--sweep-executors) at each constant delay in ms, e.g. "
+                             "0,33,66,100,160,200,300, on the same seeded episodes; writes "
+                             "delay_sweep.json and delay_sweep.png into --out-dir")
+    parser.add_argument("--sweep-executors", default=None, metavar="NAME,NAME,...",
+                        help="executors of the delay sweep (default: all; rtc_trained only "
+                             "for a checkpoint trained with flow.training_rtc)")
     args = parser.parse_args(argv)
     if args.with_stance and args.system0 is None:
         parser.error("--with-stance compares the scripted stance with a --system0 run; give one")
+    sweep_only = {"--executor": args.executor != "sync", "--delay": args.delay is not None,
+                  "--latency": bool(args.latency), "--with-stance": args.with_stance}
+    if args.delays is None and args.sweep_executors is not None:
+        parser.error("--sweep-executors picks the executors of a --delays sweep; give --delays")
+    if args.delays is not None:
+        clashing = [flag for flag, given in sweep_only.items() if given]
+        if clashing:
+            parser.error(f"{delay_sweep.DELAYS_FLAG} runs every executor at its own constant "
+                         f"delays; drop {', '.join(clashing)}")
+        try:
+            delays_ms = delay_sweep.parse_delays(args.delays)
+            executors = (None if args.sweep_executors is None
+                         else delay_sweep.parse_executors(args.sweep_executors))
+        except delay_sweep.DelaySweepError as error:
+            parser.error(str(error))
     use_compilation_cache()
     out_dir = args.out_dir or default_out_dir(args.system1, args.task)
+    system2_config = System2Config(source="qwen3_vl", model_dir=args.system2_model_dir)
+    if args.delays is not None:
+        try:
+            delay_sweep_pipeline(args.system1, args.system0, delays_ms, args.task, executors,
+                                 args.episodes, args.seed, out_dir, args.replan_every,
+                                 args.steps, system2=args.system2,
+                                 system2_config=system2_config)
+        except (CheckpointError, ValueError, KeyError) as error:
+            raise SystemExit(f"error: {error}") from None
+        return
     system0s, out_dirs = [args.system0], [out_dir]
     if args.with_stance:
         system0s, out_dirs = [args.system0, None], [out_dir, out_dir.rstrip("/") + "_stance"]
@@ -466,8 +498,7 @@ def main(argv: list[str] | None = None) -> None:
                               args.seed, args.replan_every, args.steps,
                               render=not args.no_render, executor=args.executor,
                               delay=args.delay, latency=args.latency, system2=args.system2,
-                              system2_config=System2Config(source="qwen3_vl",
-                                                           model_dir=args.system2_model_dir))
+                              system2_config=system2_config)
     except (CheckpointError, ValueError, KeyError) as error:
         raise SystemExit(f"error: {error}") from None
 

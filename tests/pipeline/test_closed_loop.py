@@ -32,7 +32,7 @@ from psi0_jax.envs.g1 import constants as c
 from psi0_jax.envs.g1.model import default_qpos
 from psi0_jax.envs.tasks.reach import INSTRUCTIONS
 from psi0_jax.envs.tasks.reach_expert import demonstrations_to_episodes
-from psi0_jax.pipeline import context
+from psi0_jax.pipeline import context, delay_sweep
 from psi0_jax.pipeline import evaluate as eval_pipeline
 from psi0_jax.pipeline.closed_loop import Pipeline, PipelineError
 from psi0_jax.pipeline.executors import ChunkExecutor, SynchronousExecutor, make_executor
@@ -698,3 +698,88 @@ def test_closed_loop_with_the_camera_and_the_vlm(vlm_pipeline):
     seen = frames[requests]
     assert any(not np.array_equal(seen[0], later) for later in seen[1:]), \
         "the robot moved, so later chunk requests should see other frames"
+
+
+# ------------------------------------------------------------------------------ delay sweep
+def test_delay_tables_the_executor_cannot_play_are_refused_before_compiling(pipeline):
+    with pytest.raises(ValueError, match=r"delay_steps has shape \(3, 2\)"):
+        pipeline.check_delay_steps(np.zeros((3, 2), np.int32), NUM_EPISODES)
+    with pytest.raises(ValueError, match="whole control steps"):
+        pipeline.check_delay_steps(np.zeros((NUM_EPISODES, 2)), NUM_EPISODES)
+    with pytest.raises(ValueError, match=rf"delay={REPLAN_EVERY} must lie in"):
+        pipeline.check_delay_steps(np.full((NUM_EPISODES, 2), REPLAN_EVERY), NUM_EPISODES)
+    with pytest.raises(ValueError, match="must be >= 0|must lie in"):
+        pipeline.check_delay_steps(np.full((NUM_EPISODES, 2), -1), NUM_EPISODES)
+    assert pipeline.programs_compiled() <= 1  # nothing compiled for the refusals
+
+
+@pytest.mark.slow  # a rollout program per executor: minutes of MJX compile on a CPU
+def test_delay_sweep_cli_runs_every_executor_on_the_same_episodes(system1_run, records,
+                                                                   pipeline, tmp_path, capsys):
+    """`--delays` through the CLI: every executor but rtc_trained (the fixture's checkpoint
+    has no training-time RTC: skipped with a note) at every delay on the seed's episodes, one
+    compile per executor; the synchronous executor at 0 ms is the plain evaluation."""
+    out = tmp_path / "sweep"
+    eval_pipeline.main(["--system1", system1_run, "--episodes", str(NUM_EPISODES), "--seed",
+                        "1", "--steps", str(NUM_STEPS), "--replan-every", str(REPLAN_EVERY),
+                        "--delays", "0,33,66,100,160,200,300", "--out-dir", str(out)])
+    printed = capsys.readouterr().out
+    assert "rtc_trained skipped" in printed and "flow.training_rtc" in printed
+    sweep = json.loads((out / "delay_sweep.json").read_text())
+    assert (out / "delay_sweep.png").stat().st_size > 0
+    expected = [name for name in eval_pipeline.EXECUTORS if name != "rtc_trained"]
+    assert sweep["executors"] == expected and list(sweep["results"]) == expected
+    assert set(sweep["skipped"]) == {"rtc_trained"}
+    assert sweep["delays_ms"] == [0, 33, 66, 100, 160, 200, 300]
+    # ceil(ms / 33.3 ms), clipped to replan_every - 1 = 3.
+    assert sweep["delay_steps"] == [0, 1, 2, 3, 3, 3, 3]
+    assert sweep["delay_clipped"] == [False] * 4 + [True] * 3
+    assert sweep["chunk_len"] == pipeline.system1.chunk_len
+    assert sweep["replan_every"] == REPLAN_EVERY and sweep["replan_every_source"] == \
+        "--replan-every"
+    assert sweep["seed"] == 1 and sweep["num_episodes"] == NUM_EPISODES
+    keys = {"delay_ms", "delay_steps", "successes", "success_rate", "success_ci95",
+            "time_to_success_mean_s", "time_to_success_median_s", "action_jerk", "falls",
+            "fall_rate", "nonfinite_reset_rate", "final_distance_m", "success_per_episode",
+            "episode_digest", "wall_seconds"}
+    digests = set()
+    for name, points in sweep["results"].items():
+        assert [p["delay_ms"] for p in points] == sweep["delays_ms"], name
+        assert [p["delay_steps"] for p in points] == sweep["delay_steps"], name
+        assert sweep["programs_compiled"][name] == 1, name  # every delay, one program
+        for p in points:
+            assert set(p) == keys, name
+            lo, hi = p["success_ci95"]
+            assert 0.0 <= lo <= p["success_rate"] <= hi <= 1.0
+            assert math.isfinite(p["action_jerk"]) and p["falls"] >= 0
+            assert len(p["success_per_episode"]) == NUM_EPISODES
+            digests.add(p["episode_digest"])
+    # Identical episodes (resets, instructions, targets) for every executor and delay, and
+    # they are the plain evaluation's episodes of the same seed.
+    assert digests == {sweep["episodes"]["digest"]}
+    assert digests == {delay_sweep.episode_digest(records)}
+    # Synchronous at 0 ms is the plain synchronous evaluation of the same seed: its success,
+    # and its trajectory (the final distances) too.
+    plain = eval_pipeline.summarize_rollout(records, pipeline.control_dt)
+    sync0 = sweep["results"]["sync"][0]
+    assert sync0["success_per_episode"] == plain["success_per_episode"]
+    assert sync0["success_rate"] == plain["success_rate"]
+    assert sync0["final_distance_m"] == pytest.approx(plain["final_distance_m"], abs=1e-5)
+    # Asynchronous at 0 ms is the synchronous executor; with a delay it plays other actions.
+    async_points = sweep["results"]["async"]
+    assert async_points[0]["final_distance_m"] == pytest.approx(sync0["final_distance_m"],
+                                                                abs=1e-5)
+    assert async_points[3]["action_jerk"] != pytest.approx(async_points[0]["action_jerk"])
+
+
+@pytest.mark.slow  # the moving task's rollout: a compile of its own
+def test_delay_sweep_on_the_moving_target(system1_run, tmp_path):
+    """A System-1 trained on the static reach reads the moving variant's scene token (the
+    target's current position); the sweep runs on it end to end."""
+    out = tmp_path / "moving"
+    sweep = eval_pipeline.delay_sweep_pipeline(
+        system1_run, None, (0.0, 100.0), "reach_moving_debug", ("sync",), NUM_EPISODES, 1,
+        str(out), REPLAN_EVERY, NUM_STEPS, quiet=True)
+    assert sweep["task"] == "reach_moving_debug" and sweep["programs_compiled"] == {"sync": 1}
+    assert [p["delay_steps"] for p in sweep["results"]["sync"]] == [0, 3]
+    assert (out / "delay_sweep.json").exists() and (out / "delay_sweep.png").exists()
