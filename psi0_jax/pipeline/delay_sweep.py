@@ -40,6 +40,10 @@ from psi0_jax.pipeline.rollout_metrics import summarize_rollout
 
 DELAYS_FLAG = "--delays"
 DEFAULT_DELAYS_MS = (0.0, 33.0, 66.0, 100.0, 160.0, 200.0, 300.0)
+# The issue's protocol: a new chunk every 10 control steps (a chunk of 30 then overlaps two
+# successors), and at most half a chunk, so that a chunk still has a row for every step
+# until its successor lands at the longest delay, replan_every - 1.
+SWEEP_REPLAN_EVERY = 10
 SWEEP_FILE = "delay_sweep.json"
 SWEEP_PLOT = "delay_sweep.png"
 # Every executor, in the order the output lists them; rtc_trained only for a checkpoint
@@ -50,6 +54,11 @@ TRAINED_PREFIX_EXECUTOR = "rtc_trained"
 
 class DelaySweepError(ValueError):
     """A sweep argument is out of range; the message names the flag."""
+
+
+def default_replan_every(chunk_len: int) -> int:
+    """The sweep's replan period for a checkpoint's chunk: min(10, chunk_len // 2)."""
+    return max(1, min(SWEEP_REPLAN_EVERY, chunk_len // 2))
 
 
 def parse_delays(text: str, flag: str = DELAYS_FLAG) -> tuple[float, ...]:

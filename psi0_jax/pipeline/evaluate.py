@@ -346,9 +346,10 @@ def delay_sweep_pipeline(system1_path: str, system0_path: str | None, delays_ms:
     """The delay sweep (`pipeline.delay_sweep`) from checkpoints: every executor (`executors`,
     default all that apply; rtc_trained is skipped, with a note, for a checkpoint trained
     without flow.training_rtc) at every delay of `delays_ms`, on the same `num_episodes`
-    episodes of `seed`, with the checkpoint's chunk and `replan_every` (default half a
-    chunk, as `evaluate_pipeline`). Writes delay_sweep.json and delay_sweep.png into `out_dir`
-    (default <system1_path>/eval_pipeline/<task>) and returns the record."""
+    episodes of `seed`, with the checkpoint's chunk and `replan_every` (default
+    `delay_sweep.default_replan_every`: 10 for a chunk of 30, at most half a chunk). Writes
+    delay_sweep.json and delay_sweep.png into `out_dir` (default
+    <system1_path>/eval_pipeline/<task>) and returns the record."""
     delays_ms = tuple(float(d) for d in delays_ms)
     if not delays_ms or any(not math.isfinite(d) or d < 0.0 for d in delays_ms):
         raise delay_sweep.DelaySweepError(f"{delay_sweep.DELAYS_FLAG}: delays must be finite "
@@ -357,7 +358,8 @@ def delay_sweep_pipeline(system1_path: str, system0_path: str | None, delays_ms:
         out_dir = default_out_dir(system1_path, task_config_name)
     # Everything that can be refused is refused before any MJX model is built or compiled.
     system1 = load_action_expert(system1_path, expected_layout=REQUIRED_LAYOUT)
-    replan = max(1, system1.chunk_len // 2) if replan_every is None else int(replan_every)
+    replan = (delay_sweep.default_replan_every(system1.chunk_len) if replan_every is None
+              else int(replan_every))
     task_config = get_task_config(task_config_name).task
     chosen, skipped = delay_sweep.select_executors(executors, system1.config.flow.training_rtc)
     steps = delay_sweep.delay_steps_of(delays_ms, task_config.robot.ctrl_dt, replan)
@@ -389,7 +391,8 @@ def delay_sweep_pipeline(system1_path: str, system0_path: str | None, delays_ms:
         system0_step=None if system0 is None else int(system0[2]["checkpoint_step"]),
         chunk_len=system1.chunk_len,
         replan_every_source=("--replan-every" if replan_every is not None
-                             else "the checkpoint's chunk_len // 2"),
+                             else "the sweep's default, min(10, chunk_len // 2), for the "
+                                  "checkpoint's chunk"),
         num_sample_steps=next(iter(pipelines.values())).num_sample_steps,
         system2=system2, system2_trained=trained, skipped=skipped,
         wall_seconds=time.perf_counter() - start,

@@ -89,6 +89,8 @@ def test_delays_become_control_steps_as_the_latency_simulator_converts_them():
         0, 1, 2, 3, 5, 6, 9]
     assert delay_sweep.delay_steps_of(delay_sweep.DEFAULT_DELAYS_MS, DT, 4) == [
         0, 1, 2, 3, 3, 3, 3]
+    # The sweep's replan period: the 10 where the chunk allows, at most half a chunk.
+    assert [delay_sweep.default_replan_every(h) for h in (30, 16, 8, 1)] == [10, 8, 4, 1]
     table = delay_sweep.constant_delay_table(5, num_episodes=3, num_steps=25, replan_every=10)
     assert table.shape == (3, 3) and table.dtype == np.int32 and np.all(table == 5)
 
