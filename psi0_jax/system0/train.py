@@ -11,7 +11,7 @@ donated); this module is the thin host loop around it:
   update, *before* anything from that chunk is saved, so the last checkpoint stays good;
 - writes metrics (JSONL + TensorBoard, `reward/<name>` terms included) every `log_every`
   updates, orbax checkpoints every `checkpoint_every` (see `psi0_jax.system0.checkpoint`), and a
-  reward curve (return vs env steps and vs wall-clock seconds) at the end;
+  reward curve (return and episode length vs env steps and vs wall-clock seconds) at the end;
 - then evaluates the saved policy, loaded back from the checkpoint directory alone, and renders
   one rollout (`psi0_jax.system0.evaluate`).
 
@@ -107,7 +107,8 @@ def summarize_window(records: list[dict[str, np.ndarray]]) -> dict[str, float]:
 
 
 def plot_reward_curve(metrics_path: str, out_path: str) -> str | None:
-    """Mean episode return against env steps and against wall-clock seconds, side by side."""
+    """Mean episode return (top) and length (bottom) against env steps and against wall-clock
+    seconds: a policy that stops falling shows in the length first."""
     try:
         import matplotlib
     except ImportError:  # a bare accelerator image: metrics.jsonl holds the same curve
@@ -117,17 +118,21 @@ def plot_reward_curve(metrics_path: str, out_path: str) -> str | None:
     import matplotlib.pyplot as plt
 
     records = [r for r in read_metrics(metrics_path) if "episode/return" in r]
-    returns = np.array([r["episode/return"] for r in records])
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.5), sharey=True)
-    for ax, key, label in ((axes[0], "env_steps", "env steps"),
-                           (axes[1], "time/wall_seconds", "wall-clock seconds")):
-        xs = np.array([r.get(key, np.nan) for r in records])
-        ax.plot(xs, returns, marker="." if len(records) < 30 else None)
-        ax.set_xlabel(label)
-        ax.grid(True, alpha=0.3)
-    axes[0].set_ylabel("mean episode return")
+    fig, axes = plt.subplots(2, 2, figsize=(10, 6), sharex="col", sharey="row")
+    for row, (metric, ylabel) in enumerate((("episode/return", "mean episode return"),
+                                            ("episode/length", "mean episode length (steps)"))):
+        values = np.array([r.get(metric, np.nan) for r in records])
+        for col, (key, xlabel) in enumerate((("env_steps", "env steps"),
+                                             ("time/wall_seconds", "wall-clock seconds"))):
+            ax = axes[row, col]
+            xs = np.array([r.get(key, np.nan) for r in records])
+            ax.plot(xs, values, marker="." if len(records) < 30 else None)
+            ax.grid(True, alpha=0.3)
+            if row == 1:
+                ax.set_xlabel(xlabel)
+        axes[row, 0].set_ylabel(ylabel)
     if not records:
-        axes[0].set_title("no episode finished yet")
+        axes[0, 0].set_title("no episode finished yet")
     fig.suptitle(os.path.basename(os.path.dirname(os.path.abspath(metrics_path))))
     fig.tight_layout()
     fig.savefig(out_path, dpi=120)
