@@ -23,6 +23,8 @@ ACTION_ATTENTION_MASKS = ("full", "lambda", "prefix")
 TASK_SPACE_SOURCES = ("synthetic", "egodex")
 JOINT_SPACE_SOURCES = ("lerobot", "synthetic_g1")
 DATA_SOURCES = TASK_SPACE_SOURCES + JOINT_SPACE_SOURCES
+# Sources with camera frames for data.images (the synthetic g1 generator writes no video).
+IMAGE_SOURCES = ("synthetic", "egodex", "lerobot")
 # Layouts each kind of source can produce (the EgoDex reader computes egodex48 from poses; a
 # LeRobot dataset may hold any registered layout, the generator writes g1_36 only).
 SOURCE_LAYOUTS = {"synthetic": ("egodex48",), "egodex": ("egodex48",),
@@ -187,9 +189,10 @@ class DataConfig:
     # windows only from their first frames, and the policy never sees the approach's end.
     pad_episode_end: bool = True
     # Also give each example the egocentric camera frame of its window's first frame (the
-    # proprio frame), as batch["images"] uint8 [B, H, W, 3], for System-2 to read. Task-space
-    # data only: the MP4 beside each EgoDex file (the synthetic generator writes them). Off,
-    # no video is read and batches hold BATCH_KEYS alone.
+    # proprio frame), as batch["images"] uint8 [B, H, W, 3], for System-2 to read: the MP4
+    # beside each EgoDex file (the synthetic generator writes them), or a LeRobot dataset's
+    # head camera video column (`make demos ARGS="--camera"` records it). Off, no video is
+    # read and batches hold BATCH_KEYS alone.
     images: bool = False
     image_height: int = 64  # frames are resized to this (the System-2 tiny preset's size)
     image_width: int = 64
@@ -228,9 +231,9 @@ class DataConfig:
         for name in ("num_synthetic_episodes", "synthetic_episode_len", "chunk_len", "batch_size",
                      "num_context_tokens"):
             check(getattr(self, name) > 0, f"{prefix}.{name}", f"must be positive, got {getattr(self, name)}")
-        check(not self.images or not self.joint_space, f"{prefix}.images",
-              f"needs task-space EgoDex data with videos (source 'synthetic' or 'egodex'), got "
-              f"source {self.source!r}")
+        check(not self.images or self.source in IMAGE_SOURCES, f"{prefix}.images",
+              f"needs data with camera video (source one of {IMAGE_SOURCES}: EgoDex MP4s, or a "
+              f"LeRobot dataset recorded with the head camera), got source {self.source!r}")
         check(self.image_height > 0 and self.image_width > 0, f"{prefix}.image_height",
               f"image of zero size: {self.image_height}x{self.image_width}")
         check(self.prefetch >= 0, f"{prefix}.prefetch", "must be >= 0")

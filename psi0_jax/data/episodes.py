@@ -7,7 +7,8 @@ States and actions share the layout but not their statistics (a measured positio
 commanded target), so training normalises each with its own. An episode may also carry
 `environment_state[t]` (LeRobot's `observation.environment_state`): what the scene looks like
 at frame t beyond the robot itself, e.g. a target or object position in the robot frame, the
-information a camera would give System-2.
+information a camera would give System-2. It may carry `images[t]` too, the head camera's RGB
+frame at frame t (LeRobot's `observation.images.head` video column).
 
 Construction validates everything once (shapes, finiteness, layout width, fps), so code that
 holds a `JointEpisode` never re-checks; a bad episode raises `EpisodeFormatError` naming where it
@@ -20,7 +21,7 @@ import dataclasses
 import math
 
 import numpy as np
-from jaxtyping import Float
+from jaxtyping import Float, UInt8
 
 from psi0_jax.data.layouts import get_layout
 
@@ -72,6 +73,8 @@ class JointEpisode:
     fps: float  # frames per second (30 for the humanoid recordings)
     # Scene state per frame [T, S] (targets, objects; task-defined), or None if not recorded.
     environment_state: Float[np.ndarray, "T S"] | None = None
+    # Head camera RGB frame per frame [T, H, W, 3] uint8, or None if not recorded (or not read).
+    images: UInt8[np.ndarray, "T H W 3"] | None = None
 
     def __post_init__(self):
         path = str(self.path)
@@ -112,6 +115,17 @@ class JointEpisode:
                     path, "environment_state",
                     f"[{states.shape[0]}, S>0] (one row per state frame), got {scene.shape}")
             object.__setattr__(self, "environment_state", scene)
+        if self.images is not None:
+            images = np.asarray(self.images)
+            if (images.dtype != np.uint8 or images.ndim != 4 or images.shape[-1] != 3
+                    or images.shape[0] != states.shape[0] or 0 in images.shape):
+                raise EpisodeFormatError(
+                    path, "images",
+                    f"uint8 RGB frames [{states.shape[0]}, H, W, 3] (one per state frame), got "
+                    f"{images.dtype} {images.shape}")
+            images = np.array(images, order="C", copy=True)  # never alias the caller's buffer
+            images.setflags(write=False)
+            object.__setattr__(self, "images", images)
         object.__setattr__(self, "states", states)
         object.__setattr__(self, "actions", actions)
         object.__setattr__(self, "fps", fps)
@@ -128,3 +142,8 @@ class JointEpisode:
     def scene_dim(self) -> int:
         """Width of `environment_state` (0 when the episode records none)."""
         return 0 if self.environment_state is None else int(self.environment_state.shape[1])
+
+    @property
+    def image_shape(self) -> tuple[int, int, int] | None:
+        """(H, W, 3) of the camera frames (None when the episode carries none)."""
+        return None if self.images is None else tuple(int(n) for n in self.images.shape[1:])

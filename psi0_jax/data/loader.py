@@ -17,8 +17,9 @@ the window's text tokens as one more context token, so the context follows the s
 frame while the instruction tokens stay per episode.
 
 Images (`data.images`): the egocentric camera frame of each window's proprio frame t, read
-once from the MP4 beside each EgoDex file (resized to `data.image_height` x `data.image_width`)
-and kept as uint8 rows aligned with the states, so a batch indexes them like the proprio.
+once from the MP4 beside each EgoDex file or from a LeRobot dataset's head camera video column
+(`observation.images.head`), resized to `data.image_height` x `data.image_width`, and kept as
+uint8 rows aligned with the states, so a batch indexes them like the proprio.
 
 Order: the sample sequence is an endless concatenation of per-epoch permutations, each drawn
 from (seed, epoch) alone, and step s takes positions s*B .. s*B+B-1 of it. A batch is therefore a
@@ -49,7 +50,7 @@ from psi0_jax.configs.base import ConfigError
 from psi0_jax.configs.system1 import DataConfig
 from psi0_jax.data.egodex import Episode, find_episode_files, read_episode
 from psi0_jax.data.layouts import MAX_ACTION_DIM, ActionLayout, get_layout
-from psi0_jax.data.lerobot import INFO_PATH, read_lerobot_dataset
+from psi0_jax.data.lerobot import HEAD_IMAGE_KEY, INFO_PATH, image_keys, read_lerobot_dataset
 from psi0_jax.data.normalize import NormStats, StreamingStats, normalize
 from psi0_jax.data.synthetic_egodex import write_synthetic_dataset
 from psi0_jax.data.synthetic_g1 import write_synthetic_g1_dataset
@@ -344,10 +345,18 @@ class _Recording:
 def _read_episodes(config: DataConfig, root: str | os.PathLike, layout: ActionLayout,
                    num_workers: int) -> list[_Recording]:
     if config.joint_space:
+        if config.images and HEAD_IMAGE_KEY not in image_keys(root):
+            raise ConfigError(
+                f"config field 'data.images': the dataset at {os.fspath(root)!r} has no "
+                f"{HEAD_IMAGE_KEY!r} video column (its video features: {image_keys(root)}); "
+                "record the head camera (make demos ARGS=\"--camera\") or set "
+                "data.images=False")
+        episodes = read_lerobot_dataset(root, expected_layout=layout.name, images=config.images,
+                                        image_size=(config.image_height, config.image_width))
         # Recorded joint data carries no tracking confidence: every frame counts.
         return [_Recording(e.path, e.states, e.actions, np.ones(e.num_frames, np.float32),
-                           e.instruction, e.environment_state)
-                for e in read_lerobot_dataset(root, expected_layout=layout.name)]
+                           e.instruction, e.environment_state, e.images)
+                for e in episodes]
     files = find_episode_files(root)
     read = functools.partial(read_episode, images=config.images,
                              image_size=(config.image_height, config.image_width))

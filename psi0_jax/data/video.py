@@ -53,6 +53,89 @@ class Video:
         return int(self.timestamps.size)
 
 
+class VideoWriter:
+    """An MP4 being written: frames are appended in batches (an episode at a time), encoded as
+    H.264 (yuv420p) at `fps`, frame k shown at k / fps counting over every batch.
+
+    The file appears under its name only at `close()` (written aside, then renamed), so an
+    interrupted write never leaves a truncated video that looks finished; `abort()` (or
+    leaving a `with` block by an exception) discards it.
+    """
+
+    def __init__(self, path: str | os.PathLike, height: int, width: int, fps: float,
+                 crf: int = DEFAULT_CRF):
+        import av  # FFmpeg's libraries load only when a video is touched (~0.1 s)
+
+        self.path = os.fspath(path)
+        if height <= 0 or width <= 0:
+            raise ValueError(f"{self.path}: need a frame of non-zero size, got {height}x{width}")
+        if height % 2 or width % 2:
+            raise ValueError(f"{self.path}: {PIXEL_FORMAT} halves chroma in both directions, so "
+                             f"H.264 needs an even height and width, got {height}x{width}")
+        if not (math.isfinite(fps) and fps > 0):
+            raise ValueError(f"{self.path}: fps must be a finite rate > 0, got {fps!r}")
+        self.height, self.width = int(height), int(width)
+        # NTSC-style rates (30000/1001) stay exact; a plain float rate becomes a small fraction.
+        self._rate = Fraction(fps).limit_denominator(1001)
+        self._partial = self.path + ".partial"
+        self._av = av
+        self._container = av.open(self._partial, "w", format="mp4")
+        try:
+            self._stream = self._container.add_stream(CODEC, rate=self._rate,
+                                                      options={"crf": str(int(crf))})
+            self._stream.width, self._stream.height = self.width, self.height
+            self._stream.pix_fmt = PIXEL_FORMAT
+        except BaseException:
+            self.abort()
+            raise
+        self.num_frames = 0
+        self.encoded_bytes = 0  # packets muxed so far (the encoder holds a lookahead back)
+
+    def append(self, frames: UInt8[np.ndarray, "T H W 3"]) -> None:
+        frames = np.asarray(frames)
+        expected = (self.height, self.width, 3)
+        if frames.dtype != np.uint8 or frames.ndim != 4 or frames.shape[1:] != expected:
+            raise ValueError(f"{self.path}: frames must be uint8 [T, {self.height}, "
+                             f"{self.width}, 3] RGB, got {frames.dtype} {frames.shape}")
+        for image in frames:
+            frame = self._av.VideoFrame.from_ndarray(np.ascontiguousarray(image), format="rgb24")
+            frame.pts, frame.time_base = self.num_frames, 1 / self._rate
+            self._mux(self._stream.encode(frame))
+            self.num_frames += 1
+
+    def _mux(self, packets: list) -> None:
+        self.encoded_bytes += sum(packet.size for packet in packets)
+        self._container.mux(packets)
+
+    def close(self) -> str:
+        """Flush the encoder, finish the file and give it its name; returns the path."""
+        if self.num_frames == 0:
+            self.abort()
+            raise ValueError(f"{self.path}: need at least one frame, got none")
+        try:
+            self._mux(self._stream.encode())  # the frames the encoder still holds
+            self._container.close()
+            os.replace(self._partial, self.path)
+        finally:
+            self.abort()  # a no-op once renamed
+        return self.path
+
+    def abort(self) -> None:
+        with contextlib.suppress(Exception):
+            self._container.close()
+        if os.path.exists(self._partial):
+            os.remove(self._partial)
+
+    def __enter__(self) -> VideoWriter:
+        return self
+
+    def __exit__(self, kind: object, *rest: object) -> None:
+        if kind is None:
+            self.close()
+        else:
+            self.abort()
+
+
 def write_video(
     path: str | os.PathLike, frames: UInt8[np.ndarray, "T H W 3"], fps: float,
     crf: int = DEFAULT_CRF,
@@ -62,8 +145,6 @@ def write_video(
     The file appears under its name only once complete (written aside, then renamed), so an
     interrupted write never leaves a truncated video that looks finished.
     """
-    import av  # FFmpeg's libraries load only when a video is touched (~0.1 s)
-
     path = os.fspath(path)
     frames = np.asarray(frames)
     if frames.dtype != np.uint8 or frames.ndim != 4 or frames.shape[-1] != 3:
@@ -72,28 +153,45 @@ def write_video(
     num_frames, height, width = frames.shape[:3]
     if num_frames == 0 or height == 0 or width == 0:
         raise ValueError(f"{path}: need at least one frame of non-zero size, got {frames.shape}")
-    if height % 2 or width % 2:
-        raise ValueError(f"{path}: {PIXEL_FORMAT} halves chroma in both directions, so H.264 "
-                         f"needs an even height and width, got {height}x{width}")
-    if not (math.isfinite(fps) and fps > 0):
-        raise ValueError(f"{path}: fps must be a finite rate > 0, got {fps!r}")
-    # NTSC-style rates (30000/1001) stay exact; a plain float rate becomes a small fraction.
-    rate = Fraction(fps).limit_denominator(1001)
-    partial = path + ".partial"
-    try:
-        with av.open(partial, "w", format="mp4") as container:
-            stream = container.add_stream(CODEC, rate=rate, options={"crf": str(int(crf))})
-            stream.width, stream.height, stream.pix_fmt = width, height, PIXEL_FORMAT
-            for index, image in enumerate(frames):
-                frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(image), format="rgb24")
-                frame.pts, frame.time_base = index, 1 / rate  # frame k shows at k / fps
-                container.mux(stream.encode(frame))
-            container.mux(stream.encode())  # flush the frames the encoder still holds
-        os.replace(partial, path)
-    finally:
-        if os.path.exists(partial):
-            os.remove(partial)
+    with VideoWriter(path, height, width, fps, crf) as writer:
+        writer.append(frames)
     return path
+
+
+@dataclasses.dataclass(frozen=True)
+class StreamInfo:
+    """What a file's first video stream says about itself (no frame is decoded)."""
+
+    height: int
+    width: int
+    codec: str  # FFmpeg's canonical codec name, e.g. "h264"
+    pix_fmt: str  # e.g. "yuv420p"
+    fps: float  # the stream's base frame rate
+    has_audio: bool
+
+
+def probe_video(path: str | os.PathLike) -> StreamInfo:
+    """The size, codec, pixel format and rate of a file's first video stream."""
+    import av
+
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise VideoFormatError(path, "file", "a video file, but it is missing")
+    try:
+        with av.open(path) as container:
+            if not container.streams.video:
+                raise VideoFormatError(path, "streams", "a video stream, found none")
+            stream = container.streams.video[0]
+            rate = stream.base_rate or stream.average_rate
+            return StreamInfo(height=int(stream.height), width=int(stream.width),
+                              codec=stream.codec_context.codec.canonical_name,
+                              pix_fmt=str(stream.pix_fmt),
+                              fps=float(rate) if rate else 0.0,
+                              has_audio=bool(container.streams.audio))
+    except av.FFmpegError as err:
+        raise VideoFormatError(
+            path, "container", f"a readable video file; it is truncated or corrupt ({err})"
+        ) from err
 
 
 def _check_indices(path: str, indices: Sequence[int] | np.ndarray) -> np.ndarray:

@@ -81,7 +81,7 @@ def test_images_are_the_camera_frame_of_each_proprio_state(dataset, dataset_root
                                   np.concatenate([e.images for e in episodes])[starts])
     assert dataset.image_frames is None and IMAGES_KEY not in dataset.batch_at(0, 2, seed=0)
     with pytest.raises(ConfigError, match="data.images"):
-        _config(root, source="lerobot", action_layout="g1_36", images=True).validate()
+        _config(root, source="synthetic_g1", action_layout="g1_36", images=True).validate()
 
 
 def test_unpadded_windows_keep_whole_chunks_inside_the_episode(dataset_root):

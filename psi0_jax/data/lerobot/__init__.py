@@ -17,6 +17,18 @@ v3.0, several episodes concatenated per file, files grouped into chunks of `chun
   data/file_index, dataset_from_index, dataset_to_index, per-episode `stats/<feature>/<stat>`)
   and `meta/stats.json` (aggregate stats per feature).
 
+Camera: episodes with head-camera frames get LeRobot's video column `observation.images.head`
+(feature dtype "video", shape [H, W, 3], names ["height", "width", "channels"], and `info`
+probed from the first file: video.height/width/codec/pix_fmt/fps/channels, video.is_depth_map,
+has_audio), H.264 in yuv420p at the dataset's fps, and per-channel image statistics in [0, 1]
+shaped [3, 1, 1]. v2.1: `videos/chunk-{c:03d}/observation.images.head/episode_{e:06d}.mp4`, one
+per episode, counted in `total_videos`. v3.0: episodes concatenated into
+`videos/observation.images.head/chunk-{c:03d}/file-{f:03d}.mp4` of up to
+`video_files_size_in_mb`, each episode located by the meta/episodes columns
+`videos/observation.images.head/{chunk_index, file_index, from_timestamp, to_timestamp}`.
+`info.json`'s `video_path` holds the version's template. The reader decodes frames with PyAV
+and checks each against the fps clock.
+
 Scene state: episodes that carry `environment_state` (target and object positions, task-defined)
 get a third vector column, LeRobot's `observation.environment_state` (list<float32> of S), with
 its own per-dim names; readers return it when the dataset has it. A dataset holds it for every
@@ -44,10 +56,11 @@ Everything is imported from this package (`from psi0_jax.data.lerobot import ...
 from __future__ import annotations
 
 from psi0_jax.data.lerobot.columns import column_to_numpy
-from psi0_jax.data.lerobot.read import environment_state_names, read_lerobot_dataset
+from psi0_jax.data.lerobot.read import environment_state_names, image_keys, read_lerobot_dataset
 from psi0_jax.data.lerobot.schema import (
     ACTION_KEY,
     ENVIRONMENT_KEY,
+    HEAD_IMAGE_KEY,
     INDEX_KEYS,
     INFO_PATH,
     LAYOUT_INFO_KEY,
@@ -59,10 +72,12 @@ from psi0_jax.data.lerobot.schema import (
     V3_DATA_PATH,
     V3_EPISODES_PATH,
     V3_TASKS_PATH,
+    V3_VIDEO_PATH,
     V21_DATA_PATH,
     V21_EPISODES_PATH,
     V21_EPISODES_STATS_PATH,
     V21_TASKS_PATH,
+    V21_VIDEO_PATH,
     VECTOR_KEYS,
     LeRobotFormatError,
     layout_feature_names,
@@ -73,6 +88,7 @@ from psi0_jax.data.lerobot.write import write_lerobot_dataset
 __all__ = [
     "ACTION_KEY",
     "ENVIRONMENT_KEY",
+    "HEAD_IMAGE_KEY",
     "INDEX_KEYS",
     "INFO_PATH",
     "LAYOUT_INFO_KEY",
@@ -88,11 +104,14 @@ __all__ = [
     "V21_EPISODES_PATH",
     "V21_EPISODES_STATS_PATH",
     "V21_TASKS_PATH",
+    "V21_VIDEO_PATH",
+    "V3_VIDEO_PATH",
     "VECTOR_KEYS",
     "LeRobotFormatError",
     "column_to_numpy",
     "dataset_stats",
     "environment_state_names",
+    "image_keys",
     "layout_feature_names",
     "read_lerobot_dataset",
     "write_lerobot_dataset",

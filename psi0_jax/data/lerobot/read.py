@@ -4,6 +4,12 @@ check every column (width, dtype, NaN/inf, frame order, episode and task indices
 `JointEpisode`s; `environment_state_names` reads the scene-state dims' names. Reading needs
 pyarrow only (no `datasets`, `lerobot` or pandas), and every malformed input raises
 `LeRobotFormatError` naming the file, the field and what was expected.
+
+Camera frames (`images=True`): the head camera's video column is decoded with PyAV, each
+video file once, and an episode's frames are found by timestamp, as LeRobot finds them: frame
+k of an episode is the decoded frame at `from_timestamp + k / fps` (v2.1: from 0 in its own
+file), within `TIMESTAMP_TOLERANCE_S`. A frame off that clock, a missing or corrupt MP4, or
+frames of another size than the feature describes are refused, naming the file and the frame.
 """
 
 from __future__ import annotations
@@ -33,25 +39,33 @@ from psi0_jax.data.lerobot.meta import (
 from psi0_jax.data.lerobot.schema import (
     ACTION_KEY,
     ENVIRONMENT_KEY,
+    HEAD_IMAGE_KEY,
     STATE_KEY,
+    TIMESTAMP_TOLERANCE_S,
     V3_TASKS_PATH,
+    V3_VIDEO_PATH,
     V21_DATA_PATH,
     V21_EPISODES_PATH,
     V21_TASKS_PATH,
+    V21_VIDEO_PATH,
     VECTOR_KEYS,
     LeRobotFormatError,
 )
+from psi0_jax.data.video import Video, VideoFormatError, probe_video, read_video
 
 
 def read_lerobot_dataset(
-    root: str | os.PathLike, expected_layout: str | None = None
+    root: str | os.PathLike, expected_layout: str | None = None, images: bool = False,
+    image_size: tuple[int, int] | None = None,
 ) -> list[JointEpisode]:
     """Every episode of a LeRobot v2.1 or v3.0 dataset, in episode-index order.
 
     `expected_layout` names the layout the caller trains on: a dataset that records another
     layout, or whose vectors have another width, is refused. Without it the dataset's recorded
     layout is used (or the registered layout its per-dim names match). Episode paths are the
-    parquet file, with `#episode_index=<e>` for v3.0's shared files.
+    parquet file, with `#episode_index=<e>` for v3.0's shared files. `images` also decodes the
+    head camera's video (`observation.images.head`) into `JointEpisode.images`, resized to
+    `image_size` (height, width) if given; a dataset without that column is refused.
     """
     root = os.fspath(root)
     info, info_path = read_info(root)
@@ -59,9 +73,101 @@ def read_lerobot_dataset(
     fps = read_fps(info, info_path)
     layout = resolve_layout(info, info_path, expected_layout)
     scene_dim = environment_width(info, info_path)
+    camera = _Camera(root, info, info_path, version, fps, image_size) if images else None
     if version == "v2.1":
-        return _read_v21(root, info, info_path, layout, fps, scene_dim)
-    return _read_v3(root, layout, fps, scene_dim)
+        return _read_v21(root, info, info_path, layout, fps, scene_dim, camera)
+    return _read_v3(root, layout, fps, scene_dim, camera)
+
+
+def image_keys(root: str | os.PathLike) -> list[str]:
+    """The dataset's video (camera) features, e.g. ["observation.images.head"]."""
+    info, _ = read_info(os.fspath(root))
+    features = info.get("features")
+    if not isinstance(features, dict):
+        return []
+    return [key for key, feature in features.items()
+            if isinstance(feature, dict) and feature.get("dtype") == "video"]
+
+
+class _Camera:
+    """The head camera's video column: where its files are and how to take an episode's
+    frames out of a decoded file."""
+
+    def __init__(self, root: str, info: dict[str, Any], info_path: str, version: str,
+                 fps: float, image_size: tuple[int, int] | None):
+        field = f"features.{HEAD_IMAGE_KEY}"
+        feature = info["features"].get(HEAD_IMAGE_KEY)
+        if not isinstance(feature, dict) or feature.get("dtype") != "video":
+            videos = [k for k, f in info["features"].items()
+                      if isinstance(f, dict) and f.get("dtype") == "video"]
+            raise LeRobotFormatError(
+                info_path, field,
+                f"a video feature (dtype 'video', shape [H, W, 3]) to read camera frames from; "
+                f"the dataset records no head camera video (its video features: {videos})")
+        shape = feature.get("shape")
+        if not (isinstance(shape, list) and len(shape) == 3 and shape[2] == 3
+                and all(isinstance(n, int) and n > 0 for n in shape)):
+            raise LeRobotFormatError(info_path, f"{field}.shape", f"[H, W, 3], got {shape!r}")
+        if image_size is not None and (len(image_size) != 2 or min(image_size) <= 0):
+            raise ValueError(f"image_size must be (height, width) > 0, got {image_size!r}")
+        self.root = root
+        self.info_path = info_path
+        self.shape = (shape[0], shape[1])
+        self.fps = fps
+        self.image_size = None if image_size is None else tuple(int(n) for n in image_size)
+        default = V21_VIDEO_PATH if version == "v2.1" else V3_VIDEO_PATH
+        self.template = info.get("video_path") or default
+        self._decoded: dict[str, Video] = {}
+
+    def path(self, **indices: int) -> str:
+        try:
+            relative = self.template.format(video_key=HEAD_IMAGE_KEY, **indices)
+        except (AttributeError, KeyError, IndexError, ValueError) as err:
+            raise LeRobotFormatError(
+                self.info_path, "video_path",
+                f"a template with {{video_key}} and the fields {sorted(indices)}, "
+                f"got {self.template!r}") from err
+        return os.path.join(self.root, relative)
+
+    def decoded(self, path: str) -> Video:
+        """Every frame of one file, decoded once (v3.0 files hold several episodes)."""
+        if path not in self._decoded:
+            try:
+                probe = probe_video(path)
+                if (probe.height, probe.width) != self.shape:
+                    raise LeRobotFormatError(
+                        path, HEAD_IMAGE_KEY,
+                        f"{self.shape[0]}x{self.shape[1]} frames (the feature's shape in "
+                        f"{self.info_path}), got {probe.height}x{probe.width}")
+                # Only the latest file is kept: episodes are read in index order, which is
+                # file order, so each file is decoded once and memory holds one file's frames.
+                self._decoded = {path: read_video(path, size=self.image_size)}
+            except VideoFormatError as err:
+                raise LeRobotFormatError(err.path, f"{HEAD_IMAGE_KEY} ({err.field})",
+                                         err.expected) from err
+        return self._decoded[path]
+
+    def frames(self, path: str, start: float, length: int, episode: int
+               ) -> np.ndarray:
+        """Episode `episode`'s `length` frames, the file's frames at start + k / fps."""
+        video = self.decoded(path)
+        times = video.timestamps
+        expected = start + np.arange(length) / self.fps
+        after = np.searchsorted(times, expected)
+        before = np.clip(after - 1, 0, times.size - 1)
+        after = np.clip(after, 0, times.size - 1)
+        nearest = np.where(np.abs(times[before] - expected) <= np.abs(times[after] - expected),
+                           before, after)
+        off = np.abs(times[nearest] - expected) > TIMESTAMP_TOLERANCE_S
+        if off.any():
+            k = int(np.argmax(off))
+            raise LeRobotFormatError(
+                path, f"{HEAD_IMAGE_KEY} frame {k} of episode {episode}",
+                f"a frame at {expected[k]:.4f} s (from {start:.4f} s + {k}/{self.fps:g} s, on "
+                f"the dataset's {self.fps:g} Hz clock, within {TIMESTAMP_TOLERANCE_S:g} s); "
+                f"the nearest of the file's {times.size} frames is at "
+                f"{times[nearest[k]]:.4f} s")
+        return video.frames[nearest]
 
 
 def environment_state_names(root: str | os.PathLike) -> list[str] | None:
@@ -186,7 +292,7 @@ def _int_field(path: str, row: dict[str, Any], key: str, where: str) -> int:
 
 
 def _read_v21(root: str, info: dict[str, Any], info_path: str, layout: ActionLayout,
-              fps: float, scene_dim: int) -> list[JointEpisode]:
+              fps: float, scene_dim: int, camera: _Camera | None) -> list[JointEpisode]:
     tasks_path = os.path.join(root, V21_TASKS_PATH)
     by_index = {}
     if os.path.isfile(tasks_path):
@@ -253,7 +359,12 @@ def _read_v21(root: str, info: dict[str, Any], info_path: str, layout: ActionLay
         task_index = _int_column(table, path, "task_index")
         instruction = tasks.instruction(
             path, None if task_index is None else task_index[order], row.get("tasks"), episode)
-        out.append(JointEpisode(path, states, actions, instruction, layout.name, fps, scene))
+        images = None
+        if camera is not None:
+            video = camera.path(episode_chunk=episode // chunks_size, episode_index=episode)
+            images = camera.frames(video, 0.0, length, episode)
+        out.append(JointEpisode(path, states, actions, instruction, layout.name, fps, scene,
+                                images))
     return out
 
 
@@ -301,7 +412,29 @@ def _read_v3_tasks(root: str) -> _Tasks:
     return _Tasks(path, {int(i): str(t) for i, t in zip(indices, texts, strict=True)})
 
 
-def _read_v3(root: str, layout: ActionLayout, fps: float, scene_dim: int) -> list[JointEpisode]:
+_V3_VIDEO_COLUMNS = tuple(f"videos/{HEAD_IMAGE_KEY}/{name}" for name in
+                          ("chunk_index", "file_index", "from_timestamp", "to_timestamp"))
+
+
+def _v3_video_spans(table: pa.Table, path: str, rows: int) -> list[tuple[int, int, float, float]]:
+    """(chunk, file, from_timestamp, to_timestamp) of each row of an episodes metadata file."""
+    for name in _V3_VIDEO_COLUMNS:
+        if name not in table.column_names:
+            raise LeRobotFormatError(path, name,
+                                     "a column locating each episode in its video file; "
+                                     "it is missing")
+    chunk = _int_column(table, path, _V3_VIDEO_COLUMNS[0])
+    file = _int_column(table, path, _V3_VIDEO_COLUMNS[1])
+    spans = [column_to_numpy(table.column(name), np.float64) for name in _V3_VIDEO_COLUMNS[2:]]
+    for name, values in zip(_V3_VIDEO_COLUMNS[2:], spans, strict=True):
+        if not np.isfinite(values).all() or (values < 0).any():
+            raise LeRobotFormatError(path, name, "finite timestamps >= 0 (seconds)")
+    return [(int(chunk[i]), int(file[i]), float(spans[0][i]), float(spans[1][i]))
+            for i in range(rows)]
+
+
+def _read_v3(root: str, layout: ActionLayout, fps: float, scene_dim: int,
+             camera: _Camera | None) -> list[JointEpisode]:
     tasks = _read_v3_tasks(root)
     episodes_dir = os.path.join(root, "meta", "episodes")
     meta_files = sorted(glob.glob(os.path.join(episodes_dir, "*", "*.parquet")))
@@ -311,8 +444,10 @@ def _read_v3(root: str, layout: ActionLayout, fps: float, scene_dim: int) -> lis
             "episode metadata files chunk-XXX/file-YYY.parquet, found none",
         )
     meta: dict[int, tuple[int, Any, str]] = {}  # episode -> (length, tasks, metadata file)
+    spans: dict[int, tuple[int, int, float, float]] = {}  # episode -> its video span
     for meta_path in meta_files:
-        table = _read_parquet(meta_path, ("episode_index", "length", "tasks"))
+        table = _read_parquet(meta_path, ("episode_index", "length", "tasks",
+                                          *(_V3_VIDEO_COLUMNS if camera else ())))
         episode_index = _int_column(table, meta_path, "episode_index")
         lengths = _int_column(table, meta_path, "length")
         if episode_index is None or lengths is None:
@@ -322,6 +457,10 @@ def _read_v3(root: str, layout: ActionLayout, fps: float, scene_dim: int) -> lis
                       else [None] * len(episode_index))
         for e, length, task_list in zip(episode_index, lengths, task_lists, strict=True):
             meta[int(e)] = (int(length), task_list, meta_path)
+        if camera is not None:
+            for e, span in zip(episode_index, _v3_video_spans(table, meta_path, len(lengths)),
+                               strict=True):
+                spans[int(e)] = span
 
     data_dir = os.path.join(root, "data")
     data_files = sorted(glob.glob(os.path.join(data_dir, "*", "*.parquet")))
@@ -378,6 +517,16 @@ def _read_v3(root: str, layout: ActionLayout, fps: float, scene_dim: int) -> lis
             _check_finite(path, ENVIRONMENT_KEY, scene, e)
         instruction = tasks.instruction(
             path, None if task_index is None else task_index[order], task_list, e)
+        images = None
+        if camera is not None:
+            chunk, file, start, end = spans[e]
+            if abs((end - start) - length / fps) > TIMESTAMP_TOLERANCE_S:
+                raise LeRobotFormatError(
+                    meta_path, _V3_VIDEO_COLUMNS[3],
+                    f"from_timestamp + length / fps = {start + length / fps:.4f} s for "
+                    f"episode {e} ({length} frames at {fps:g} Hz), got {end:.4f} s")
+            video = camera.path(chunk_index=chunk, file_index=file)
+            images = camera.frames(video, start, length, e)
         out.append(JointEpisode(f"{path}#episode_index={e}", states, actions, instruction,
-                                layout.name, fps, scene))
+                                layout.name, fps, scene, images))
     return out

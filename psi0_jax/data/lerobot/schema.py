@@ -16,6 +16,8 @@ ACTION_KEY = "action"
 VECTOR_KEYS = (STATE_KEY, ACTION_KEY)
 ENVIRONMENT_KEY = "observation.environment_state"  # optional scene-state vectors
 INDEX_KEYS = ("frame_index", "episode_index", "index", "task_index")
+HEAD_IMAGE_KEY = "observation.images.head"  # the head camera's RGB video column, when recorded
+VIDEO_NAMES = ["height", "width", "channels"]  # LeRobot's dim names of a video feature
 # Our own entries in meta/info.json live under one top-level key, outside `features`: LeRobot's
 # tools read a feature description as exactly dtype, shape, names (and info for videos).
 OWN_INFO_KEY = "psi0_jax"
@@ -30,6 +32,14 @@ V21_DATA_PATH = "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parq
 V3_TASKS_PATH = "meta/tasks.parquet"
 V3_DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 V3_EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+# Videos: v2.1 has one MP4 per episode and camera; v3.0 concatenates episodes per camera into
+# files of up to `video_files_size_in_mb`, each episode a [from_timestamp, to_timestamp) span.
+V21_VIDEO_PATH = "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4"
+V3_VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
+V3_VIDEO_FILE_SIZE_MB = 200.0  # LeRobot's default bound on one v3.0 video file
+# How far a decoded frame's timestamp may sit from its frame's clock time (LeRobot's default
+# `tolerance_s`): the frames are the episode's frames by timestamp, not by count.
+TIMESTAMP_TOLERANCE_S = 1e-4
 # Quantiles recent LeRobot versions store next to min/max/mean/std; q01/q99 feed NormStats.
 QUANTILES = {"q01": 0.01, "q10": 0.10, "q50": 0.50, "q90": 0.90, "q99": 0.99}
 

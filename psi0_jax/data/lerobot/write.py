@@ -5,6 +5,11 @@ sibling staging folder (each file itself under a temporary name, renamed when co
 folder is renamed onto `root` only when everything is written (`_commit`), so an interrupted
 write never leaves a dataset that looks complete, and an existing dataset being overwritten
 stays readable until the new one replaces it.
+
+Episodes that carry head-camera frames (`JointEpisode.images`, all of them or none) also get
+LeRobot's video column `observation.images.head`: H.264 MP4s laid out as each version stores
+them (see the package docstring), a feature description probed from the first file as LeRobot
+does, and per-channel image statistics in [0, 1] of shape [3, 1, 1].
 """
 
 from __future__ import annotations
@@ -26,6 +31,7 @@ from psi0_jax.data.layouts import ActionLayout, get_layout
 from psi0_jax.data.lerobot.schema import (
     ACTION_KEY,
     ENVIRONMENT_KEY,
+    HEAD_IMAGE_KEY,
     INDEX_KEYS,
     INFO_PATH,
     LAYOUT_INFO_KEY,
@@ -37,13 +43,18 @@ from psi0_jax.data.lerobot.schema import (
     V3_DATA_PATH,
     V3_EPISODES_PATH,
     V3_TASKS_PATH,
+    V3_VIDEO_FILE_SIZE_MB,
+    V3_VIDEO_PATH,
     V21_DATA_PATH,
     V21_EPISODES_PATH,
     V21_EPISODES_STATS_PATH,
     V21_TASKS_PATH,
+    V21_VIDEO_PATH,
     VECTOR_KEYS,
+    VIDEO_NAMES,
     layout_feature_names,
 )
+from psi0_jax.data.video import VideoWriter, probe_video
 
 # Rough uncompressed bytes per frame beyond the two vectors (5 scalars + 2 list offsets).
 _SCALAR_BYTES_PER_FRAME = 5 * 8 + 2 * 4
@@ -59,6 +70,7 @@ def write_lerobot_dataset(
     data_file_size_mb: float = 100.0,
     overwrite: bool = False,
     environment_state_names: Sequence[str] | None = None,
+    video_file_size_mb: float = V3_VIDEO_FILE_SIZE_MB,
 ) -> str:
     """Write `episodes` as a LeRobot dataset at `root` ("v2.1" or "v3.0"); returns `root`.
 
@@ -69,6 +81,9 @@ def write_lerobot_dataset(
     estimate; an episode never spans two files). An existing non-empty `root` is an error
     unless `overwrite`, and it is replaced only once the new dataset is complete.
     `environment_state_names` names the dims of the episodes' `environment_state` (if any).
+    Episodes with camera frames (`images`, all or none, one frame size) get the video column
+    `observation.images.head`; `video_file_size_mb` bounds a v3.0 video file (encoded bytes;
+    an episode never spans two files).
     """
     root = os.path.abspath(os.fspath(root))
     if version not in SUPPORTED_VERSIONS:
@@ -78,6 +93,8 @@ def write_lerobot_dataset(
         raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
     if not data_file_size_mb > 0:
         raise ValueError(f"data_file_size_mb must be > 0, got {data_file_size_mb}")
+    if not video_file_size_mb > 0:
+        raise ValueError(f"video_file_size_mb must be > 0, got {video_file_size_mb}")
     episodes = list(episodes)
     if not episodes:
         raise ValueError("write_lerobot_dataset needs at least one episode")
@@ -99,6 +116,12 @@ def write_lerobot_dataset(
             f"episodes disagree on environment_state widths {sorted(scene_dims)} (0 = none); "
             "a dataset records the scene state for every episode, with one width, or for none")
     scene_dim = scene_dims.pop()
+    image_shapes = {episode.image_shape for episode in episodes}
+    if len(image_shapes) != 1:
+        raise ValueError(
+            f"episodes disagree on camera frames {sorted(map(str, image_shapes))} (None = "
+            "none); a dataset records the head camera for every episode, at one size, or for "
+            "none")
     if environment_state_names is not None:
         environment_state_names = [str(n) for n in environment_state_names]
         if len(environment_state_names) != scene_dim:
@@ -120,7 +143,8 @@ def write_lerobot_dataset(
         if version == "v2.1":
             _write_v21(staging, plan, robot_type, chunk_size)
         else:
-            _write_v3(staging, plan, robot_type, chunk_size, data_file_size_mb)
+            _write_v3(staging, plan, robot_type, chunk_size, data_file_size_mb,
+                      video_file_size_mb)
         _commit(staging, root)
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
@@ -137,6 +161,8 @@ class _DatasetPlan:
         self.layout = layout
         self.fps = fps
         self.scene_dim = episodes[0].scene_dim  # checked equal for all episodes
+        self.image_shape = episodes[0].image_shape  # likewise; None: no video column
+        self.video_info: dict[str, Any] | None = None  # probed from the first video written
         self.environment_state_names = environment_state_names
         self.tasks: list[str] = []
         task_of: dict[str, int] = {}
@@ -183,20 +209,34 @@ class _DatasetPlan:
         if self.scene_dim:
             features[ENVIRONMENT_KEY] = {"dtype": "float32", "shape": [self.scene_dim],
                                          "names": self.environment_state_names}
+        if self.image_shape is not None:
+            if self.video_info is None:
+                raise RuntimeError("the video feature is described after the videos are written")
+            features[HEAD_IMAGE_KEY] = {"dtype": "video", "shape": list(self.image_shape),
+                                        "names": list(VIDEO_NAMES), "info": self.video_info}
         features["timestamp"] = {"dtype": "float32", "shape": [1], "names": None}
         for key in INDEX_KEYS:
             features[key] = {"dtype": "int64", "shape": [1], "names": None}
         return features
 
     def episode_stats(self, e: int) -> dict[str, dict[str, list]]:
-        return {key: _feature_stats(values) for key, values in self.frame_columns(e).items()}
+        stats = {key: _feature_stats(values) for key, values in self.frame_columns(e).items()}
+        if self.image_shape is not None:
+            stats[HEAD_IMAGE_KEY] = _image_stats(*_image_histogram(self.episodes[e].images))
+        return stats
 
     def dataset_stats(self) -> dict[str, dict[str, list]]:
         per_episode = [self.frame_columns(e) for e in range(len(self.episodes))]
-        return {
+        stats = {
             key: _feature_stats(np.concatenate([cols[key] for cols in per_episode], axis=0))
             for key in per_episode[0]
         }
+        if self.image_shape is not None:
+            # Summed level histograms give the exact dataset-wide pixel statistics.
+            histograms = [_image_histogram(e.images) for e in self.episodes]
+            stats[HEAD_IMAGE_KEY] = _image_stats(sum(h for h, _ in histograms),
+                                                 sum(n for _, n in histograms))
+        return stats
 
     def info(self, version: str, robot_type: str, chunk_size: int) -> dict[str, Any]:
         # LeRobot writes integral rates as ints; keep a fractional rate exact.
@@ -208,12 +248,16 @@ class _DatasetPlan:
             "total_frames": self.total_frames,
             "total_tasks": len(self.tasks),
         }
+        videos = self.image_shape is not None
         if version == "v2.1":
-            info.update(total_videos=0, total_chunks=-(-len(self.episodes) // chunk_size))
+            # v2.1 counts video files: one per episode and camera.
+            info.update(total_videos=len(self.episodes) if videos else 0,
+                        total_chunks=-(-len(self.episodes) // chunk_size))
         info["chunks_size"] = chunk_size
         info.update(fps=fps, splits={"train": f"0:{len(self.episodes)}"})
         info["data_path"] = V21_DATA_PATH if version == "v2.1" else V3_DATA_PATH
-        info["video_path"] = None
+        info["video_path"] = (None if not videos else
+                              V21_VIDEO_PATH if version == "v2.1" else V3_VIDEO_PATH)
         info["features"] = self.features()
         info[OWN_INFO_KEY] = {LAYOUT_INFO_KEY: self.layout.name}
         return info
@@ -242,10 +286,66 @@ def _feature_stats(values: np.ndarray) -> dict[str, list]:
     return stats
 
 
+def _image_histogram(frames: np.ndarray) -> tuple[np.ndarray, int]:
+    """Per-channel counts of the 256 pixel levels of uint8 frames [T, H, W, 3], and T."""
+    channels = frames.reshape(-1, 3)
+    histogram = np.stack([np.bincount(channels[:, c], minlength=256) for c in range(3)])
+    return histogram.astype(np.int64), int(frames.shape[0])
+
+
+def _image_stats(histogram: np.ndarray, num_frames: int) -> dict[str, list]:
+    """LeRobot's image statistics from level histograms [3, 256]: per channel in [0, 1], each
+    shaped [3, 1, 1] (channel-first, broadcastable over a frame), count [frames].
+
+    Exact, since pixels take 256 levels; quantiles are the lowest level reaching the fraction.
+    """
+    levels = np.arange(256) / 255.0
+    total = histogram.sum(axis=1)
+    mean = histogram @ levels / total
+    var = histogram @ levels**2 / total - mean**2
+    cdf = np.cumsum(histogram, axis=1)
+    present = histogram > 0
+    stats = {
+        "min": levels[np.argmax(present, axis=1)],
+        "max": levels[255 - np.argmax(present[:, ::-1], axis=1)],
+        "mean": mean,
+        "std": np.sqrt(np.maximum(var, 0.0)),
+    }
+    for name, q in QUANTILES.items():
+        stats[name] = levels[np.argmax(cdf >= q * total[:, None], axis=1)]
+    out: dict[str, list] = {k: v.reshape(3, 1, 1).tolist() for k, v in stats.items()}
+    out["count"] = [num_frames]
+    return {k: out[k] for k in ("min", "max", "mean", "std", "count", *QUANTILES)}
+
+
+def _video_info(path: str, fps: float) -> dict[str, Any]:
+    """A video feature's `info`, with the keys LeRobot probes from its first file."""
+    probe = probe_video(path)
+    return {
+        "video.height": probe.height,
+        "video.width": probe.width,
+        "video.codec": probe.codec,
+        "video.pix_fmt": probe.pix_fmt,
+        "video.is_depth_map": False,
+        "video.fps": int(fps) if float(fps).is_integer() else fps,
+        "video.channels": 3,
+        "has_audio": probe.has_audio,
+    }
+
+
 def _write_v21(staging: str, plan: _DatasetPlan, robot_type: str, chunk_size: int) -> None:
     for e in range(len(plan.episodes)):
         relative = V21_DATA_PATH.format(episode_chunk=e // chunk_size, episode_index=e)
         _write_parquet(os.path.join(staging, relative), plan.table(e))
+        if plan.image_shape is not None:
+            video = os.path.join(staging, V21_VIDEO_PATH.format(
+                episode_chunk=e // chunk_size, video_key=HEAD_IMAGE_KEY, episode_index=e))
+            os.makedirs(os.path.dirname(video), exist_ok=True)
+            height, width, _ = plan.image_shape
+            with VideoWriter(video, height, width, plan.fps) as writer:
+                writer.append(plan.episodes[e].images)
+            if e == 0:
+                plan.video_info = _video_info(video, plan.fps)
     _write_jsonl(os.path.join(staging, V21_TASKS_PATH),
                  ({"task_index": i, "task": task} for i, task in enumerate(plan.tasks)))
     _write_jsonl(os.path.join(staging, V21_EPISODES_PATH), (
@@ -263,8 +363,51 @@ def _write_v21(staging: str, plan: _DatasetPlan, robot_type: str, chunk_size: in
     _write_json(os.path.join(staging, INFO_PATH), plan.info("v2.1", robot_type, chunk_size))
 
 
+def _write_v3_videos(staging: str, plan: _DatasetPlan, chunk_size: int,
+                     video_file_size_mb: float) -> dict[str, np.ndarray]:
+    """Encode the episodes' frames in order into files of up to `video_file_size_mb`, each
+    episode's frames continuing the file's clock; returns the per-episode meta columns."""
+    height, width, _ = plan.image_shape
+    budget = video_file_size_mb * 1024 * 1024
+    num = len(plan.episodes)
+    chunk_index, file_index = np.zeros(num, np.int64), np.zeros(num, np.int64)
+    start_frame = np.zeros(num, np.int64)
+    writer, number = None, -1
+    try:
+        for e, episode in enumerate(plan.episodes):
+            # Encoded bytes trail the frames by the encoder's lookahead: a file may end a
+            # little past the budget, as LeRobot's own (size checked between episodes).
+            if writer is None or writer.encoded_bytes >= budget:
+                if writer is not None:
+                    writer.close()
+                number += 1
+                chunk, file = divmod(number, chunk_size)
+                path = os.path.join(staging, V3_VIDEO_PATH.format(
+                    video_key=HEAD_IMAGE_KEY, chunk_index=chunk, file_index=file))
+                os.makedirs(os.path.dirname(path), exist_ok=True)
+                writer = VideoWriter(path, height, width, plan.fps)
+            chunk_index[e], file_index[e] = divmod(number, chunk_size)
+            start_frame[e] = writer.num_frames
+            writer.append(episode.images)
+        writer.close()
+    except BaseException:
+        if writer is not None:
+            writer.abort()
+        raise
+    plan.video_info = _video_info(os.path.join(staging, V3_VIDEO_PATH.format(
+        video_key=HEAD_IMAGE_KEY, chunk_index=0, file_index=0)), plan.fps)
+    prefix = f"videos/{HEAD_IMAGE_KEY}"
+    return {
+        f"{prefix}/chunk_index": chunk_index,
+        f"{prefix}/file_index": file_index,
+        # Seconds into the file: frame k of the episode shows at from_timestamp + k / fps.
+        f"{prefix}/from_timestamp": start_frame / plan.fps,
+        f"{prefix}/to_timestamp": (start_frame + plan.lengths) / plan.fps,
+    }
+
+
 def _write_v3(staging: str, plan: _DatasetPlan, robot_type: str, chunk_size: int,
-              data_file_size_mb: float) -> None:
+              data_file_size_mb: float, video_file_size_mb: float) -> None:
     frame_bytes = 2 * 4 * plan.layout.dim + _SCALAR_BYTES_PER_FRAME
     budget = data_file_size_mb * 1024 * 1024
     # Assign episodes to files in order, starting a new file when the next episode would
@@ -302,20 +445,27 @@ def _write_v3(staging: str, plan: _DatasetPlan, robot_type: str, chunk_size: int
         "data/file_index": pa.array(np.array([location[e][1] for e in range(num)], np.int64)),
         "dataset_from_index": pa.array(plan.starts),
         "dataset_to_index": pa.array(plan.starts + plan.lengths),
-        "meta/episodes/chunk_index": pa.array(np.zeros(num, np.int64)),
-        "meta/episodes/file_index": pa.array(np.zeros(num, np.int64)),
     }
+    if plan.image_shape is not None:
+        for name, values in _write_v3_videos(staging, plan, chunk_size,
+                                             video_file_size_mb).items():
+            columns[name] = pa.array(values)
+    columns["meta/episodes/chunk_index"] = pa.array(np.zeros(num, np.int64))
+    columns["meta/episodes/file_index"] = pa.array(np.zeros(num, np.int64))
     per_episode = [plan.episode_stats(e) for e in range(num)]
     for key, stats in per_episode[0].items():
         for stat in stats:
-            kind = pa.list_(pa.int64() if stat == "count" else pa.float64())
+            kind = pa.int64() if stat == "count" else pa.float64()
+            # Image stats are [3, 1, 1]: nested lists, one level per dim.
+            for _ in range(np.ndim(stats[stat])):
+                kind = pa.list_(kind)
             columns[f"stats/{key}/{stat}"] = pa.array([s[key][stat] for s in per_episode], kind)
     _write_parquet(os.path.join(staging, V3_EPISODES_PATH.format(chunk_index=0, file_index=0)),
                    pa.table(columns))
     _write_json(os.path.join(staging, STATS_PATH), plan.dataset_stats())
     info = plan.info("v3.0", robot_type, chunk_size)
     info["data_files_size_in_mb"] = data_file_size_mb
-    info["video_files_size_in_mb"] = 0
+    info["video_files_size_in_mb"] = video_file_size_mb if plan.image_shape is not None else 0
     # Keep LeRobot's key order (sizes right after chunks_size) for readers that diff info files.
     order = ["codebase_version", "robot_type", "total_episodes", "total_frames", "total_tasks",
              "chunks_size", "data_files_size_in_mb", "video_files_size_in_mb"]
