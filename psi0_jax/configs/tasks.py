@@ -15,6 +15,7 @@ import dataclasses
 import math
 
 from psi0_jax.configs.base import Registry, check
+from psi0_jax.configs.camera import CameraConfig
 from psi0_jax.configs.envs import G1RobotConfig
 from psi0_jax.data.layouts import HANDS as SIDES
 from psi0_jax.envs.g1 import constants as g1
@@ -193,11 +194,30 @@ class DemoRecordingConfig:
     trim_after_success: bool = True  # cut each episode `hold_after_success` steps after success
     hold_after_success: int = 10  # control steps kept after the success step (a brief hold)
     only_successful: bool = True  # drop episodes that fail the task predicate
+    # Render the head camera at every recorded frame, inside the rollout, and write it as the
+    # LeRobot video column observation.images.head. Off: no camera is compiled or stored.
+    camera: bool = False
+    camera_depth: bool = False  # also render z-depth (metres; returned with the demos)
+    # How the camera draws: 128x96 by default, since every kept frame lives on the host until
+    # the dataset is written (4,096 episodes of ~40 frames: ~6 GB at 128x96, ~37 GB at 320x240).
+    camera_view: CameraConfig = CameraConfig(width=128, height=96)
+    # Worlds per rollout while rendering: the frames a rollout stacks on the device and the
+    # caster's working set both grow with the worlds rendered at once.
+    camera_max_worlds: int = 256
 
     def validate(self, prefix: str = "recording") -> None:
         check(self.num_episodes >= 1, f"{prefix}.num_episodes", "must be >= 1")
         check(self.episode_steps >= 1, f"{prefix}.episode_steps", "must be >= 1")
         check(self.hold_after_success >= 0, f"{prefix}.hold_after_success", "must be >= 0")
+        check(not self.camera_depth or self.camera, f"{prefix}.camera_depth",
+              "renders with the camera: set recording.camera too")
+        check(self.camera_max_worlds >= 1, f"{prefix}.camera_max_worlds", "must be >= 1")
+        self.camera_view.validate(f"{prefix}.camera_view")
+        # H.264 in yuv420p halves chroma both ways: the video needs an even frame size.
+        check(self.camera_view.width % 2 == 0 and self.camera_view.height % 2 == 0,
+              f"{prefix}.camera_view.width/height",
+              f"must be even for H.264 video, got {self.camera_view.width}x"
+              f"{self.camera_view.height}")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -3,6 +3,7 @@
     python -m psi0_jax.pipeline.record_demos --task debug --out runs/demo_data/reach
     make demos TASK=reach ARGS="--episodes 4096 --version v3.0"
     make demos TASK=push ARGS="--system0 runs/g1_locomotion"   # walking by a trained System-0
+    make demos TASK=reach ARGS="--camera"   # and the head camera as observation.images.head
 
 One jitted, vmapped rollout of the task's scripted whole-body expert (`psi0_jax.envs.tasks.reach_expert`)
 records every episode at the task's 30 Hz in the g1_36 layout, with proprioception, the scene
@@ -11,6 +12,10 @@ state (`task.scene_state`: target and object positions in the robot frame, writt
 commands through a trained System-0 given by `--system0`, or else hold the scripted stance
 (enough for reach; the push task's walk needs System-0). `DemoRecordingConfig` decides which
 episodes are kept (by default the successful ones, each cut shortly after its success step).
+With `--camera` (`recording.camera`) the same rollout also ray-casts the head camera at every
+recorded frame (`recording.camera_view`, 128x96 unless `--camera-size WxH`), in rollouts of at
+most `recording.camera_max_worlds` worlds, and the frames become LeRobot's video column
+`observation.images.head` (MP4 per LeRobot's layout, with image statistics).
 The result is a LeRobot dataset (`meta/info.json`, parquet episodes, stats) that post-training
 and fine-tuning read with `--data.source lerobot --data.path DIR`, and `recording.json` beside
 it says what was recorded: the task, seed, lower-body controller, episodes tried and kept, and
@@ -22,6 +27,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 import os
 import time
 from typing import Any
@@ -29,6 +35,7 @@ from typing import Any
 import jax
 import numpy as np
 
+from psi0_jax.configs.camera import CameraConfig
 from psi0_jax.configs.tasks import TASK_CONFIGS, PushDemoConfig, ReachDemoConfig
 from psi0_jax.data.lerobot import SUPPORTED_VERSIONS, write_lerobot_dataset
 from psi0_jax.envs.tasks import make_system0_policy, make_task
@@ -75,14 +82,18 @@ def record_dataset(config: ReachDemoConfig | PushDemoConfig, out: str, seed: int
         task = task.with_lower_body_policy(make_system0_policy(task, policy, params, assets))
     recording = config.recording
     expert = make_task_expert(task, config.expert)
+    camera = recording.camera_view if recording.camera else None
     # Rollouts of at most `batch_episodes` worlds, each from its own key: one compilation
     # serves them all, and memory stays bounded however many episodes are asked for.
     per_rollout = min(batch_episodes, recording.num_episodes)
+    if camera is not None:
+        per_rollout = min(per_rollout, recording.camera_max_worlds)
     episodes, success, fell = [], [], []
     for index, first in enumerate(range(0, recording.num_episodes, per_rollout)):
         count = min(per_rollout, recording.num_episodes - first)
         demos = record_demonstrations(task, per_rollout, recording.episode_steps,
-                                      jax.random.fold_in(jax.random.PRNGKey(seed), index), expert)
+                                      jax.random.fold_in(jax.random.PRNGKey(seed), index), expert,
+                                      camera=camera, depth=recording.camera_depth)
         demos = {k: (v[:count] if isinstance(v, (np.ndarray, list)) else v)
                  for k, v in demos.items()}
         episodes += demonstrations_to_episodes(demos, recording,
@@ -102,6 +113,8 @@ def record_dataset(config: ReachDemoConfig | PushDemoConfig, out: str, seed: int
         frames=int(sum(len(e.actions) for e in episodes)), seconds=time.perf_counter() - start)
     record: dict[str, Any] = {"task": config.name, "seed": seed, "version": version,
                               "lower_body": system0 or "scripted stance",
+                              "camera": None if camera is None else {
+                                  "width": camera.width, "height": camera.height},
                               **dataclasses.asdict(result)}
     with open(os.path.join(root, RECORD_FILE), "w") as f:
         json.dump(record, f, indent=2)
@@ -124,11 +137,24 @@ def main(argv: list[str] | None = None) -> RecordingResult:
     parser.add_argument("--system0", default=None,
                         help="System-0 run directory whose policy walks the expert's commands "
                              "(default: the scripted stance)")
+    parser.add_argument("--camera", action="store_true",
+                        help="also record the head camera as the video column "
+                             "observation.images.head")
+    parser.add_argument("--camera-size", default=None, metavar="WxH",
+                        help="camera resolution with --camera (default: recording.camera_view, "
+                             "128x96)")
     parser.add_argument("--overwrite", action="store_true")
     args = parser.parse_args(argv)
     config = TASK_CONFIGS.get(args.task)
-    changes = {k: v for k, v in (("num_episodes", args.episodes), ("episode_steps", args.steps))
-               if v is not None}
+    changes: dict[str, Any] = {k: v for k, v in (("num_episodes", args.episodes),
+                                                 ("episode_steps", args.steps)) if v is not None}
+    if args.camera:
+        changes["camera"] = True
+    if args.camera_size is not None:
+        if not args.camera:
+            parser.error("--camera-size needs --camera")
+        changes["camera_view"] = _camera_view(parser, config.recording.camera_view,
+                                              args.camera_size)
     config = dataclasses.replace(config, recording=dataclasses.replace(config.recording, **changes))
     out = args.out or os.path.join("runs", "demo_data", config.name)
     use_compilation_cache()
@@ -142,6 +168,18 @@ def main(argv: list[str] | None = None) -> RecordingResult:
           f"{result.num_kept} episodes, {result.frames} frames in {result.seconds:.0f} s -> "
           f"{result.root}")
     return result
+
+
+def _camera_view(parser: argparse.ArgumentParser, base: CameraConfig, size: str
+                 ) -> CameraConfig:
+    try:
+        width, height = (int(n) for n in size.lower().split("x"))
+    except ValueError:
+        parser.error(f"--camera-size: expected WxH such as 320x240, got {size!r}")
+    # The largest block of rows up to the default that divides the height, as the closed loop
+    # sizes its camera.
+    rows = math.gcd(height, base.rows_per_block) if height > 0 else base.rows_per_block
+    return dataclasses.replace(base, width=width, height=height, rows_per_block=rows)
 
 
 if __name__ == "__main__":

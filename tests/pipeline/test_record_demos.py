@@ -92,3 +92,40 @@ def test_scene_state_is_recorded_per_frame(recorded):
         assert (scene[:, 0] > 0.05).all()
         side = 1.0 if "left" in episode.instruction else -1.0
         assert (side * scene[0, 1] > 0).all()
+
+
+def test_camera_flags_need_each_other_and_an_even_size():
+    recording = get_task_config("debug").recording
+    with pytest.raises(ValueError, match="recording.camera_depth"):
+        dataclasses.replace(recording, camera_depth=True).validate()
+    view = dataclasses.replace(recording.camera_view, width=33, height=24)
+    with pytest.raises(ValueError, match="recording.camera_view"):
+        dataclasses.replace(recording, camera=True, camera_view=view).validate()
+    with pytest.raises(SystemExit):
+        record_demos.main(["--task", "debug", "--camera-size", "64x48"])  # needs --camera
+
+
+@pytest.mark.slow
+def test_camera_records_the_head_view_as_a_video_column(tmp_path):
+    # Two short episodes at 32x24, kept whatever their outcome: one small program to compile.
+    # 30 steps (1 s) is long enough for the reaching hand to enter the view.
+    entry = get_task_config("debug")
+    recording = dataclasses.replace(
+        entry.recording, num_episodes=2, episode_steps=30, only_successful=False,
+        camera=True, camera_view=dataclasses.replace(entry.recording.camera_view, width=32,
+                                                     height=24, rows_per_block=8))
+    config = dataclasses.replace(entry, recording=recording)
+    result = record_demos.record_dataset(config, str(tmp_path / "cam"), seed=1)
+    assert result.num_kept == 2
+    episodes = read_lerobot_dataset(result.root, expected_layout="g1_36", images=True)
+    for episode in episodes:
+        assert episode.images.shape == (len(episode.actions), 24, 32, 3)
+        # Every frame shows the floor, the reset's one included (the camera posed at reset).
+        assert (episode.images.mean(axis=(1, 2, 3)) > 10).all()
+        # The arm moves in view: frames change over the episode.
+        change = np.abs(episode.images[-1].astype(np.int32) - episode.images[0]).mean()
+        assert change > 0.5, change
+    record = json.load(open(os.path.join(result.root, record_demos.RECORD_FILE)))
+    assert record["camera"] == {"width": 32, "height": 24}
+    info = json.load(open(os.path.join(result.root, "meta", "info.json")))
+    assert info["features"]["observation.images.head"]["shape"] == [24, 32, 3]

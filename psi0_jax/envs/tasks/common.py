@@ -365,6 +365,9 @@ class G1ManipulationTask(MjxEnv):
         if mocap_quat is not None:
             data = data.replace(mocap_quat=mocap_quat)
         data = mjx.kinematics(self.sys, data)
+        # Kinematics leaves the cameras at the origin (MuJoCo poses them in a pass of their
+        # own): without it a camera rendering the reset state sees nothing.
+        data = mjx.camlight(self.sys, data)
         data = mjx.com_pos(self.sys, data)
         data = mjx.com_vel(self.sys, data)
         return mjx.rne(self.sys, data)

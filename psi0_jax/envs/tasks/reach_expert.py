@@ -22,7 +22,10 @@ The reach expert, per 30 Hz control step (a pure function of the task state):
 
 `record_demonstrations` runs `lax.scan` over time inside `vmap` over episodes, in one `jit`.
 Each frame t records the proprioception `states[t]` the expert saw and the action `actions[t]`
-it sent (the LeRobot convention: both rows share a timestamp), at the task's 30 Hz.
+it sent (the LeRobot convention: both rows share a timestamp), at the task's 30 Hz; with a
+camera, also the head camera's frame of the same physics state, ray-cast inside the program
+(`envs.camera`, as the closed loop renders it), so frame t is what the robot saw when it chose
+action t.
 `demonstrations_to_episodes` turns the arrays into `JointEpisode`s on the host: by default each
 successful episode is cut `hold_after_success` frames after its success step (the predicate's
 last touching frame), so a policy learns to reach and then hold, not to idle for the rest of a
@@ -40,10 +43,13 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Key
 
+from psi0_jax.configs.camera import CameraConfig
 from psi0_jax.configs.tasks import DemoRecordingConfig, ReachExpertConfig
 from psi0_jax.data.episodes import JointEpisode
 from psi0_jax.data.layouts import G1_36
 from psi0_jax.envs.base import State
+from psi0_jax.envs.camera import make_camera_renderer
+from psi0_jax.envs.g1 import constants as c
 from psi0_jax.envs.tasks.arm_ik import ArmIK, ExpertPolicy, curl_pose, g1_36_action
 from psi0_jax.envs.tasks.common import LocoManipulationTask
 from psi0_jax.envs.tasks.push import PushTask
@@ -85,9 +91,14 @@ def make_reach_expert(task: ReachTask, config: ReachExpertConfig | None = None
 
 # ------------------------------------------------------------------------------ recording
 def make_demo_rollout(task: LocoManipulationTask, expert: ExpertPolicy, num_episodes: int,
-                      episode_steps: int) -> Callable[[Key[Array, ""]], dict[str, Array]]:
+                      episode_steps: int, camera: CameraConfig | None = None,
+                      depth: bool = False) -> Callable[[Key[Array, ""]], dict[str, Array]]:
     """One jitted program: reset `num_episodes` worlds and roll the expert `episode_steps`
-    control steps in each (vmap over episodes, `lax.scan` over time)."""
+    control steps in each (vmap over episodes, `lax.scan` over time). With `camera`, every
+    frame also renders the head camera (and its depth with `depth`)."""
+    # Built on the host once: the geoms to cast against and the camera, resolved by name.
+    render = None if camera is None else make_camera_renderer(task.mj_model, camera,
+                                                              c.HEAD_CAMERA)
 
     def one_episode(key: Key[Array, ""]) -> dict[str, Array]:
         start = task.reset(key)
@@ -100,13 +111,20 @@ def make_demo_rollout(task: LocoManipulationTask, expert: ExpertPolicy, num_epis
                       "success": after.info["success"], "fallen": after.info["fallen"],
                       "distance": after.metrics["distance"],
                       "nonfinite": after.metrics["nonfinite_resets"] > 0}
+            if render is not None:
+                rgb, z_depth, _ = render(state.pipeline_state)
+                record["images"] = rgb
+                if depth:
+                    record["depth"] = z_depth
             return after, record
 
         final, trajectory = jax.lax.scan(frame, start, None, length=episode_steps)
         succeeded = jnp.any(trajectory["success"])
         # The step at which the predicate first held (episode_steps if never).
         success_step = jnp.where(succeeded, jnp.argmax(trajectory["success"]), episode_steps)
+        frames = {key: trajectory[key] for key in ("images", "depth") if key in trajectory}
         return {
+            **frames,
             "states": trajectory["states"],
             "actions": trajectory["actions"],
             "scene_states": trajectory["scene_states"],
@@ -153,12 +171,14 @@ def _default_expert(task: LocoManipulationTask) -> ExpertPolicy:
 
 @functools.lru_cache(maxsize=8)
 def _cached_rollout(task: LocoManipulationTask, expert: ExpertPolicy, num_episodes: int,
-                    episode_steps: int) -> Callable[[Key[Array, ""]], dict[str, Array]]:
-    return make_demo_rollout(task, expert, num_episodes, episode_steps)
+                    episode_steps: int, camera: CameraConfig | None, depth: bool
+                    ) -> Callable[[Key[Array, ""]], dict[str, Array]]:
+    return make_demo_rollout(task, expert, num_episodes, episode_steps, camera, depth)
 
 
 def record_demonstrations(task: LocoManipulationTask, num_episodes: int, episode_steps: int,
-                          key: Key[Array, ""], expert: ExpertPolicy | None = None
+                          key: Key[Array, ""], expert: ExpertPolicy | None = None,
+                          camera: CameraConfig | None = None, depth: bool = False
                           ) -> dict[str, Any]:
     """Expert episodes as host arrays, from one jitted rollout (compiled once per task, expert
     and sizes); `expert` defaults to the task's scripted expert (reach or push):
@@ -173,13 +193,19 @@ def record_demonstrations(task: LocoManipulationTask, num_episodes: int, episode
     - hand [E] (0 left, 1 right), instruction_id [E], instructions (list of E str),
       target_robot [E, 3] (robot frame at reset), target_world [E, 3] (reach: the target;
       push: the spot);
-    - fps, layout.
+    - fps, layout;
+    - with `camera`: images [E, T, H, W, 3] uint8, the head camera's RGB frame of each frame's
+      state (what the expert saw), and with `depth` also depth [E, T, H, W] (z-depth in
+      metres, 0 where nothing is hit).
     """
     if num_episodes < 1 or episode_steps < 1:
         raise ValueError(f"num_episodes ({num_episodes}) and episode_steps ({episode_steps}) "
                          "must be >= 1")
     expert = _default_expert(task) if expert is None else expert
-    rollout = _cached_rollout(task, expert, int(num_episodes), int(episode_steps))
+    if depth and camera is None:
+        raise ValueError("depth renders with the camera: pass a CameraConfig")
+    rollout = _cached_rollout(task, expert, int(num_episodes), int(episode_steps), camera,
+                              bool(depth))
     demos = {name: np.asarray(value) for name, value in jax.device_get(rollout(key)).items()}
     demos["instructions"] = [task.instruction(i) for i in demos["instruction_id"]]
     demos["fps"] = float(task.config.control_hz)
@@ -216,5 +242,6 @@ def demonstrations_to_episodes(demos: dict[str, Any], recording: DemoRecordingCo
             fps=demos["fps"],
             environment_state=(demos["scene_states"][index, :end] if "scene_states" in demos
                                else None),
+            images=demos["images"][index, :end] if "images" in demos else None,
         ))
     return episodes
