@@ -6,7 +6,9 @@ frame k gets the presentation time k / fps exactly. The readers decode with PyAV
 they read whatever codec a real recording uses, convert to RGB, and optionally resize to a
 target (H, W) with FFmpeg's scaler, which keeps a 1080p recording from ever living in memory at
 full size. Frame indices count decoded frames in presentation order, the index EgoDex aligns with
-its 30 Hz pose samples.
+its 30 Hz pose samples. `VideoWriter` appends frames in batches to one file (LeRobot v3.0
+concatenates episodes per file) on one continuous clock; `probe_video` reads a stream's size,
+codec, pixel format and rate without decoding.
 
 A file that is missing, unreadable, has no video stream, holds no frames, or lacks a requested
 frame raises `VideoFormatError` naming the file and what was wrong.
