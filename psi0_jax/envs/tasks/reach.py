@@ -80,7 +80,7 @@ from psi0_jax.envs.tasks.common import (  # noqa: F401  (re-exported: the reach 
 
 # What this task adds to the G1 model, by name.
 TARGET_BODY = "reach_target"  # mocap body: the episode's target point
-TARGET_SITE = "reach_target_marker"  # drawn sphere on it (sites never collide)
+TARGET_GEOM = "reach_target_marker"  # the drawn sphere on it, for cameras: collides with nothing
 FINGERTIP_SITES = tuple(f"{side}_index_tip" for side in c.SIDES)
 # The index finger's distal link of each hand (the last index link of the finger chain).
 FINGERTIP_BODIES = tuple(
@@ -132,8 +132,12 @@ def build_reach_model(config: ReachTaskConfig) -> mujoco.MjModel:
         body.add_site(name=site, pos=2.0 * np.asarray(body.ipos, dtype=np.float64),
                       size=[0.005, 0, 0], rgba=[0.1, 0.8, 0.1, 1.0])
     target = spec.worldbody.add_body(name=TARGET_BODY, mocap=True, pos=[0.3, 0.0, 1.0])
-    target.add_site(name=TARGET_SITE, size=[config.target_radius, 0, 0],
-                    rgba=[0.9, 0.1, 0.1, 1.0])
+    # A geom rather than a site, because the ray-cast head camera draws geoms only; with
+    # contype = conaffinity = 0 and no contact pair it takes no part in the physics, and on a
+    # mocap body its mass moves nothing.
+    target.add_geom(name=TARGET_GEOM, type=mujoco.mjtGeom.mjGEOM_SPHERE,
+                    size=[config.target_radius, 0, 0], rgba=[0.9, 0.1, 0.1, 1.0],
+                    contype=0, conaffinity=0, group=0)
     return spec.compile()
 
 
