@@ -7,7 +7,8 @@ This runs it in MuJoCo's C engine instead: the same model and solver settings, b
 implementation of contacts and constraints, stepped one world at a time with no JAX in the
 physics. The policy observes exactly what its env gave it (`interface.actor_frame`, noise-free,
 stacked as deep as its checkpoint says, on its own gait clock) and its actions mean the same
-targets (`interface.LowerBodyActions`); the arms hold the default pose.
+targets (`interface.LowerBodyActions`), one tick late if it trained with action latency; the
+arms hold the default pose.
 
 The episode follows a fixed schedule of commands (`SCHEDULE`: stand, walk forward, walk sideways,
 turn, walk back, stand) and `sim2sim.json` in the output folder records, per segment, the mean
@@ -33,6 +34,7 @@ from jaxtyping import Array, Float
 from psi0_jax.configs.rl import RLConfig
 from psi0_jax.envs.g1 import interface
 from psi0_jax.envs.g1.interface import ACTOR_FRAME, COMMANDS
+from psi0_jax.envs.tasks.common import trained_action_delay
 from psi0_jax.runs.cli import run_main
 from psi0_jax.system0.checkpoint import config_from_assets, restore_policy
 from psi0_jax.system0.locomotion import G1LocomotionEnv
@@ -84,6 +86,7 @@ class MuJoCoRunner:
         env = self.env
         addr = env._addr
         self._addr = addr
+        delayed = bool(trained_action_delay(assets))
 
         def act(history, qpos, qvel, xmat, command, last_action, step):
             view = _DataView(qpos=qpos, qvel=qvel, xmat=xmat.reshape(-1, 3, 3))
@@ -94,7 +97,8 @@ class MuJoCoRunner:
             history = jnp.where(step == 0, jnp.tile(frame, self.obs_history),
                                 interface.stack_frame(history, frame))
             action = env.actions.clip_action(policy(params, {self.actor_key: history}))
-            return env.actions.target(command, action), action, history
+            applied = last_action if delayed else action  # the latency it trained under
+            return env.actions.target(command, applied), action, history
 
         self._act = jax.jit(act)
 

@@ -11,6 +11,8 @@ the host (`mjx.put_data`), so nothing compiles an MJX step.
 
 from __future__ import annotations
 
+import copy
+
 import jax
 import jax.numpy as jnp
 import mujoco
@@ -148,6 +150,39 @@ def test_b_targets_from_an_action_equal_the_envs(env, restored, reach_task):
     np.testing.assert_allclose(np.asarray(target), np.asarray(env.reference_pose(command)),
                                atol=1e-5)
     assert not np.allclose(np.asarray(target), reach_task.default_lower, atol=0.05)
+
+
+def test_b_a_policy_trained_with_latency_drives_the_legs_one_tick_late(env, restored,
+                                                                       reach_task):
+    """With `action_delay_steps = 1` in its config, the first tick holds the reference pose and
+    each later tick applies the previous tick's action, while the actor reads the newest."""
+    _, _, assets = restored
+    config = copy.deepcopy(assets["config"])
+    config["g1"]["randomization"]["action_delay_steps"] = 1
+    delayed_assets = dict(assets, config=config)
+    first, second = np.full(NUM_LOWER, 0.5), np.full(NUM_LOWER, -0.25)
+    answers = iter([first, second])
+
+    def policy(params, obs):
+        del params, obs
+        return jnp.asarray(next(answers))
+
+    lower_body = make_system0_policy(reach_task, policy, None, delayed_assets)
+    data = _data_in(reach_task.mj_model, reach_task._qpos0, _robot_state(0))
+    command = COMMANDS_TO_CHECK[0]
+    inputs = reach_task.lower_body_inputs(data, jnp.asarray(0))
+    target, state = lower_body.act(inputs, command, lower_body.init(inputs, command))
+    np.testing.assert_allclose(np.asarray(target), np.asarray(env.reference_pose(command)),
+                               atol=1e-5)
+    np.testing.assert_allclose(np.asarray(state["last_action"]), first)
+    target, state = lower_body.act(inputs, command, state)
+    np.testing.assert_allclose(np.asarray(target), np.asarray(env.lower_body_target(
+        command, jnp.asarray(first))), atol=1e-5)
+    np.testing.assert_allclose(np.asarray(state["last_action"]), second)
+
+    config["g1"]["randomization"]["action_delay_steps"] = 2
+    with pytest.raises(ValueError, match="action_delay_steps 2 must be 0 or 1"):
+        make_system0_policy(reach_task, policy, None, delayed_assets)
 
 
 def test_b_actor_observation_equals_the_envs(env, restored, reach_task):

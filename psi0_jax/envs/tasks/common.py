@@ -539,10 +539,16 @@ def make_system0_policy(task: G1ManipulationTask,
     own ticks since the episode began), and the same targets from its actions
     (`interface.LowerBodyActions`), all rebuilt from the checkpoint's assets.
 
+    A policy trained with one step of action latency (`randomization.action_delay_steps` in its
+    config) gets it here too: it learned to act for the step after next, so its targets drive
+    the legs one tick late, as in training. Observation noise stays off: a task's rollout is
+    the deterministic evaluation.
+
     Refuses, naming the field, a checkpoint whose joints, rate, commands, actor frame or
     default pose differ from the task's, since its actions would then mean other targets.
     """
     actions, clock, obs_history = system0_interface(task, assets)
+    delayed = bool(trained_action_delay(assets))
     actor_key = assets.get("actor_obs_key", "state")
 
     def observe(inputs: LowerBodyInputs, command: Float[Array, "8"],
@@ -559,9 +565,22 @@ def make_system0_policy(task: G1ManipulationTask,
             ) -> tuple[Float[Array, "15"], dict[str, Array]]:
         history = stack_frame(state["history"], observe(inputs, command, state["last_action"]))
         action = actions.clip_action(policy(params, {actor_key: history}))
-        return actions.target(command, action), {"history": history, "last_action": action}
+        applied = state["last_action"] if delayed else action
+        return actions.target(command, applied), {"history": history, "last_action": action}
 
     return LowerBodyController(act=act, init=init)
+
+
+def trained_action_delay(assets: Mapping[str, Any]) -> int:
+    """Control steps between a System-0 action and the physics seeing it, as its checkpoint's
+    env config trained it (0 for a config without the field)."""
+    g1 = assets.get("config", {}).get("g1", {}) if isinstance(assets.get("config"), Mapping) \
+        else {}
+    delay = int(g1.get("randomization", {}).get("action_delay_steps", 0))
+    if delay not in (0, 1):
+        raise ValueError(f"System-0 checkpoint: config.g1.randomization.action_delay_steps "
+                         f"{delay} must be 0 or 1")
+    return delay
 
 
 def system0_interface(task: G1ManipulationTask, assets: Mapping[str, Any]
