@@ -10,6 +10,7 @@ import dataclasses
 import os
 
 from psi0_jax.configs.base import check, check_choice
+from psi0_jax.configs.system2_source import System2Config
 from psi0_jax.data.layouts import ACTION_LAYOUTS, MAX_ACTION_DIM
 
 DTYPES = ("float32", "bfloat16")
@@ -30,7 +31,9 @@ IMAGE_SOURCES = ("synthetic", "egodex", "lerobot")
 SOURCE_LAYOUTS = {"synthetic": ("egodex48",), "egodex": ("egodex48",),
                   "lerobot": tuple(ACTION_LAYOUTS), "synthetic_g1": ("g1_36",)}
 NORMALIZATIONS = ("zscore", "quantile")
-FEATURE_SOURCES = ("text_projection",)  # psi0_jax.system2; a real VLM adds its name here
+# System-2 sources System-1 trains on: the hashed-word stand-in (host features per episode) or
+# Qwen3-VL over each window's camera frame and instruction (TrainConfig.system2 configures it).
+FEATURE_SOURCES = ("text_projection", "qwen3_vl")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -174,7 +177,10 @@ class DataConfig:
     chunk_len: int = 16  # action chunk length H (Psi-0: 16 post-training, 30 fine-tuning)
     batch_size: int = 8  # global batch size, split across data-parallel devices
     num_context_tokens: int = 8  # System-2 feature tokens per sample
-    feature_source: str = "text_projection"  # built-in System-2 stand-in (see README)
+    # System-2 whose features are the context: "text_projection", the built-in blind stand-in
+    # (see README), or "qwen3_vl", the frozen VLM over each window's head camera frame and its
+    # instruction (needs data.images; configured by TrainConfig.system2)
+    feature_source: str = "text_projection"
     # One more context token from the dataset's observation.environment_state (target and object
     # positions, the part of the scene a camera would show; psi0_jax.system2.scene_features).
     # Needs a LeRobot dataset that records it (make demos does).
@@ -311,6 +317,10 @@ class TrainConfig:
     # layout-specific projections are re-initialised when its action layout differs. "" = from
     # scratch. Ignored on resume, where the train state already holds everything.
     init_from: str = ""
+    # The frozen System-2 when data.feature_source is "qwen3_vl" (preset or model_dir, layer,
+    # image size, text buckets, width, seed); recorded in the checkpoint so that the closed loop
+    # rebuilds the same one. Unused with the text stand-in.
+    system2: System2Config = System2Config(source="qwen3_vl")
 
     def validate(self) -> None:
         self.model.validate()
@@ -332,12 +342,41 @@ class TrainConfig:
         check(self.optim.warmup_steps <= self.num_steps, "optim.warmup_steps",
               f"{self.optim.warmup_steps} exceeds num_steps={self.num_steps}")
         check(not (self.overwrite and self.resume), "resume", "resume and overwrite exclude each other")
+        if self.data.feature_source == "qwen3_vl":
+            self.check_system2()
         if self.init_from:
             # --overwrite would delete the weights before they are read.
             source = os.path.abspath(self.init_from)
             run_dir = os.path.abspath(self.resolved_run_dir)
             check(source != run_dir and not source.startswith(run_dir + os.sep), "init_from",
                   f"{self.init_from!r} lies inside this run's own directory {run_dir!r}")
+
+    def check_system2(self) -> None:
+        """With data.feature_source='qwen3_vl': System-2 reads the loader's frames at its own
+        size (the closed loop renders the camera at that size, so both see the same pixels),
+        and its tokens fill exactly the context System-1 is built for."""
+        system2, data = self.system2, self.data
+        system2.validate("system2")
+        check(system2.source == "qwen3_vl", "system2.source",
+              f"data.feature_source='qwen3_vl' needs system2.source='qwen3_vl', got "
+              f"{system2.source!r}")
+        check(data.images, "data.images",
+              "data.feature_source='qwen3_vl' encodes each window's camera frame: set "
+              "data.images=True (a dataset recorded with make demos ARGS=\"--camera\")")
+        check(not data.scene_token, "data.scene_token",
+              "the privileged scene token goes with the text stand-in (System-2 'oracle'); "
+              "data.feature_source='qwen3_vl' reads the camera instead")
+        check((data.image_height, data.image_width) == (system2.image_height, system2.image_width),
+              "data.image_height",
+              f"frames are read at {data.image_height}x{data.image_width} but System-2 takes "
+              f"{system2.image_height}x{system2.image_width} (system2.image_height/width); "
+              "make them equal so training sees the frames the closed loop renders")
+        check(system2.feature_dim == self.model.context_dim, "system2.feature_dim",
+              f"{system2.feature_dim} (0 = the VLM's hidden size) must equal "
+              f"model.context_dim={self.model.context_dim}")
+        check(data.num_context_tokens == system2.text_buckets[-1], "data.num_context_tokens",
+              f"{data.num_context_tokens}, but Qwen3-VL gives max(system2.text_buckets)="
+              f"{system2.text_buckets[-1]} tokens")
 
     @property
     def resolved_run_dir(self) -> str:

@@ -59,6 +59,10 @@ from psi0_jax.system2.text_features import FeatureSource
 
 BATCH_KEYS = ("context_tokens", "context_mask", "proprio", "actions", "action_mask")
 IMAGES_KEY = "images"  # one more key with data.images: uint8 [B, H, W, 3]
+# With data.feature_source='qwen3_vl' the loader gives no context: each window's instruction as
+# int32 [B], a row of `ChunkDataset.instruction_table`, which the trainer's System-2 step turns
+# into context tokens together with the window's frame (system1.vision_context).
+INSTRUCTION_IDS_KEY = "instruction_ids"
 SYNTHETIC_MARKER = "synthetic_dataset.json"
 
 Batch = dict[str, np.ndarray]
@@ -73,8 +77,10 @@ class ChunkDataset:
         action_frames: Float[np.ndarray, "F D"],  # normalised actions, row-aligned with frames
         window_starts: Int[np.ndarray, " W"],  # row in `frames` of each window's proprio state
         window_episode: Int[np.ndarray, " W"],  # episode index of each window
-        context_tokens: Float[np.ndarray, "E N C"],  # per-episode System-2 tokens
-        context_mask: Bool[np.ndarray, "E N"],
+        # Per-episode System-2 tokens; None when System-2 encodes on device from the frames
+        # (batches then carry INSTRUCTION_IDS_KEY instead).
+        context_tokens: Float[np.ndarray, "E N C"] | None,
+        context_mask: Bool[np.ndarray, "E N"] | None,
         state_stats: NormStats,
         action_stats: NormStats,
         layout: ActionLayout,
@@ -108,8 +114,17 @@ class ChunkDataset:
             raise ValueError(f"image_frames {image_frames.shape} must be row-aligned with "
                              f"frames {frames.shape}")
         self.image_frames = image_frames
+        if (context_tokens is None) != (context_mask is None):
+            raise ValueError("context_tokens and context_mask go together")
+        if context_tokens is None and (image_frames is None or scene_frames is not None):
+            raise ValueError("without host context tokens System-2 reads the frames: needs "
+                             "image_frames and no scene token")
         self.context_tokens = context_tokens
         self.context_mask = context_mask
+        # Distinct instructions in first-seen order, and each episode's row in that table.
+        self.instruction_table = tuple(dict.fromkeys(instructions))
+        self.episode_instruction = np.asarray(
+            [self.instruction_table.index(text) for text in instructions], np.int32)
         self.state_stats = state_stats
         self.action_stats = action_stats
         self.layout = layout
@@ -139,7 +154,7 @@ class ChunkDataset:
         cls,
         config: DataConfig,
         root: str | os.PathLike,
-        feature_source: FeatureSource,
+        feature_source: FeatureSource | None,
         stats: NormStats | None = None,
         action_stats: NormStats | None = None,
         num_workers: int = 4,
@@ -156,7 +171,10 @@ class ChunkDataset:
         """
         config.validate()
         layout = get_layout(config.action_layout)
-        if feature_source.num_tokens != config.num_context_tokens:
+        if feature_source is None and not config.images:
+            raise ConfigError("config field 'data.images': System-2 features computed from the "
+                              "frames need data.images=True")
+        if feature_source is not None and feature_source.num_tokens != config.num_context_tokens:
             raise ConfigError(
                 f"config field 'data.num_context_tokens': {config.num_context_tokens} but the "
                 f"feature source {feature_source.name!r} gives {feature_source.num_tokens} tokens"
@@ -232,14 +250,19 @@ class ChunkDataset:
         if config.scene_token:
             scene = _scene_inputs(episodes, root, config, feature_source.feature_dim, scene_stats,
                                   scene_seed)
-        features = [feature_source(episode.instruction) for episode in episodes]
+        if feature_source is None:
+            context_tokens = context_mask = None
+        else:
+            features = [feature_source(episode.instruction) for episode in episodes]
+            context_tokens = np.stack([f.tokens for f in features]).astype(np.float32)
+            context_mask = np.stack([f.mask for f in features]).astype(bool)
         return cls(
             frames=frames,
             action_frames=action_frames,
             window_starts=window_starts,
             window_episode=window_episode,
-            context_tokens=np.stack([f.tokens for f in features]).astype(np.float32),
-            context_mask=np.stack([f.mask for f in features]).astype(bool),
+            context_tokens=context_tokens,
+            context_mask=context_mask,
             state_stats=stats,
             action_stats=action_stats,
             layout=layout,
@@ -286,6 +309,8 @@ class ChunkDataset:
         proprio f32 [B, MAX_ACTION_DIM],
         actions f32 [B, H, MAX_ACTION_DIM], action_mask bool [B, MAX_ACTION_DIM];
         with images, also images uint8 [B, H, W, 3], the camera frame of each proprio state.
+        Without host context tokens (System-2 on device) context_tokens and context_mask are
+        left out and instruction_ids int32 [B] given instead.
         """
         if batch_size <= 0 or step < 0:
             raise ValueError(f"need batch_size > 0 and step >= 0, got {batch_size}, {step}")
@@ -300,19 +325,23 @@ class ChunkDataset:
         if self.window_last_rows is not None:
             rows = np.minimum(rows, self.window_last_rows[windows][:, None])
         actions[:, :, :dim] = self.action_frames[rows]
-        context_tokens = self.context_tokens[episode]
-        context_mask = self.context_mask[episode]
-        if self.scene_projection is not None:
-            scene_token = self.scene_projection(self.scene_frames[starts])[:, None]
-            context_tokens = np.concatenate([context_tokens, scene_token], axis=1)
-            context_mask = np.concatenate([context_mask, np.ones((batch_size, 1), bool)], axis=1)
-        batch = {
-            "context_tokens": context_tokens.astype(np.float32),
-            "context_mask": context_mask,
+        if self.context_tokens is None:
+            batch = {INSTRUCTION_IDS_KEY: self.episode_instruction[episode]}
+        else:
+            context_tokens = self.context_tokens[episode]
+            context_mask = self.context_mask[episode]
+            if self.scene_projection is not None:
+                scene_token = self.scene_projection(self.scene_frames[starts])[:, None]
+                context_tokens = np.concatenate([context_tokens, scene_token], axis=1)
+                context_mask = np.concatenate([context_mask, np.ones((batch_size, 1), bool)],
+                                              axis=1)
+            batch = {"context_tokens": context_tokens.astype(np.float32),
+                     "context_mask": context_mask}
+        batch.update({
             "proprio": proprio,
             "actions": actions,
             "action_mask": np.broadcast_to(self.action_mask, (batch_size, MAX_ACTION_DIM)).copy(),
-        }
+        })
         if self.image_frames is not None:
             batch[IMAGES_KEY] = self.image_frames[starts]
         return batch
@@ -346,11 +375,15 @@ def _read_episodes(config: DataConfig, root: str | os.PathLike, layout: ActionLa
                    num_workers: int) -> list[_Recording]:
     if config.joint_space:
         if config.images and HEAD_IMAGE_KEY not in image_keys(root):
+            needs = ("data.feature_source='qwen3_vl' encodes the head camera's frames, so "
+                     "record them (make demos ARGS=\"--camera\")"
+                     if config.feature_source == "qwen3_vl" else
+                     "record the head camera (make demos ARGS=\"--camera\") or set "
+                     "data.images=False")
             raise ConfigError(
                 f"config field 'data.images': the dataset at {os.fspath(root)!r} has no "
                 f"{HEAD_IMAGE_KEY!r} video column (its video features: {image_keys(root)}); "
-                "record the head camera (make demos ARGS=\"--camera\") or set "
-                "data.images=False")
+                + needs)
         episodes = read_lerobot_dataset(root, expected_layout=layout.name, images=config.images,
                                         image_size=(config.image_height, config.image_width))
         # Recorded joint data carries no tracking confidence: every frame counts.

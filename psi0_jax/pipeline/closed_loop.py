@@ -92,7 +92,7 @@ def check_system1_fits(system1: LoadedExpert, task: LocoManipulationTask) -> Non
     if model.proprio_dim < G1_36.dim or model.action_dim < G1_36.dim:
         raise PipelineError(f"System-1 model widths (proprio {model.proprio_dim}, action "
                             f"{model.action_dim}) cannot hold the {G1_36.dim}-dim g1_36 vectors")
-    if system1.features.feature_dim != model.context_dim:
+    if system1.features is not None and system1.features.feature_dim != model.context_dim:
         raise PipelineError(f"feature source gives {system1.features.feature_dim}-dim tokens, "
                             f"the model reads {model.context_dim}")
     if system1.scene is not None and system1.scene.scene_dim != task.scene_dim:

@@ -20,7 +20,9 @@ nothing for it.
 
 A checkpoint records the context it was trained on (its `feature_source` asset and, with a scene
 token, its `scene` asset): `trained_choice` reads it back, and is what the loop uses unless told
-otherwise.
+otherwise. A System-1 trained on Qwen3-VL features (`data.feature_source qwen3_vl`) records the
+System-2 config and the fingerprint of its weights; "qwen3_vl" rebuilds that System-2, refuses a
+config that differs from it (naming the field) and weights whose fingerprint differs.
 """
 
 from __future__ import annotations
@@ -42,6 +44,7 @@ from psi0_jax.system2.features import (
     SceneTokenFeatures,
     System2Features,
     TextTokenFeatures,
+    params_fingerprint,
 )
 from psi0_jax.system2.sources import make_system2
 from psi0_jax.system2.text_features import TextProjectionFeatures
@@ -77,9 +80,51 @@ class LoopSystem2:
 
 
 def trained_choice(system1: LoadedExpert) -> str:
-    """The System-2 a checkpoint was trained on. System-1's data path reads host features only
-    (the text stand-in, plus the scene token when `data.scene_token` was on)."""
+    """The System-2 a checkpoint was trained on: "qwen3_vl" when it recorded a System-2 config,
+    else the text stand-in, plus the scene token ("oracle") when `data.scene_token` was on."""
+    if system1.system2 is not None:
+        return "qwen3_vl"
     return "oracle" if system1.scene is not None else "text"
+
+
+# Fields that may differ from the recorded System-2 config: where the weights are read from
+# (a snapshot moves between machines; the fingerprint checks what was read) and the text
+# stand-in's token count, which the VLM ignores.
+UNCHECKED_SYSTEM2_FIELDS = ("model_dir", "num_tokens")
+
+
+def resolve_system2_config(system1: LoadedExpert, config: System2Config | None) -> System2Config:
+    """The Qwen3-VL config the loop builds: the checkpoint's own, when it was trained on one
+    (`config`, if given, must agree with it field by field, bar UNCHECKED_SYSTEM2_FIELDS, and
+    may point model_dir elsewhere), else `config` or the default tiny preset."""
+    recorded = system1.system2
+    if recorded is None:
+        return config or System2Config(source="qwen3_vl")
+    if config is None:
+        return recorded
+    for field in dataclasses.fields(System2Config):
+        if field.name in UNCHECKED_SYSTEM2_FIELDS:
+            continue
+        given, trained = getattr(config, field.name), getattr(recorded, field.name)
+        if given != trained:
+            raise System2Error(
+                f"config field 'system2.{field.name}': {given!r}, but System-1 was trained on "
+                f"System-2 with {field.name}={trained!r}; leave it to the checkpoint")
+    return dataclasses.replace(recorded, model_dir=config.model_dir or recorded.model_dir)
+
+
+def check_system2_weights(system1: LoadedExpert, params: Any, config: System2Config) -> None:
+    """Refuse System-2 weights other than those the checkpoint was trained on."""
+    if system1.system2_fingerprint is None:
+        return
+    found = params_fingerprint(params)
+    if found != system1.system2_fingerprint:
+        where = (f"system2.model_dir={config.model_dir!r}" if config.model_dir else
+                 f"system2.preset={config.preset!r} with system2.seed={config.seed}")
+        raise System2Error(
+            f"System-2 weights from {where} have fingerprint {found}, but System-1 was trained "
+            f"on weights with fingerprint {system1.system2_fingerprint}: point "
+            "--system2-model-dir at the weights it was trained on")
 
 
 def check_context_width(system1: LoadedExpert, source: System2Features, choice: str) -> None:
@@ -89,8 +134,12 @@ def check_context_width(system1: LoadedExpert, source: System2Features, choice: 
         raise System2Error(
             f"System-2 {choice!r} ({source.name}) gives {source.feature_dim}-dim tokens, but "
             f"System-1 reads {context_dim}-dim context (model.context_dim; it was trained on "
-            f"{trained_choice(system1)!r} features, {system1.features.name}): a System-1 "
+            f"{trained_choice(system1)!r} features, {_trained_source_name(system1)}): a System-1 "
             f"cannot read another source's features without retraining on them")
+
+
+def _trained_source_name(system1: LoadedExpert) -> str:
+    return system1.system2.source if system1.features is None else system1.features.name
 
 
 def camera_for(image_hw: tuple[int, int], base: CameraConfig | None = None) -> CameraConfig:
@@ -104,8 +153,9 @@ def camera_for(image_hw: tuple[int, int], base: CameraConfig | None = None) -> C
 def _text_source(system1: LoadedExpert, instructions: Sequence[str]) -> TextTokenFeatures:
     host = system1.features
     if not isinstance(host, TextProjectionFeatures):
-        raise System2Error(f"System-1's feature source {host.name!r} has no jittable twin; "
-                           "'text' and 'oracle' need the text_projection stand-in")
+        raise System2Error(f"System-1 was trained on {_trained_source_name(system1)!r} features, "
+                           "which have no text stand-in; 'text' and 'oracle' need a System-1 "
+                           "trained on the text_projection stand-in")
     return TextTokenFeatures(host, instructions)
 
 
@@ -123,7 +173,7 @@ def make_loop_system2(choice: str, system1: LoadedExpert, instructions: Sequence
         raise System2Error("the task has no instructions to tokenize")
     scene_stats = None
     if choice == "qwen3_vl":
-        config = config or System2Config(source="qwen3_vl")
+        config = resolve_system2_config(system1, config)
         if config.source != "qwen3_vl":
             raise System2Error(f"--system2 qwen3_vl with system2.source={config.source!r}")
         source = make_system2(config, instructions)
@@ -138,12 +188,15 @@ def make_loop_system2(choice: str, system1: LoadedExpert, instructions: Sequence
             source = ConcatFeatures([source, SceneTokenFeatures(system1.scene)])
             scene_stats = system1.scene_stats
     check_context_width(system1, source, choice)
+    params = source.init_params()
+    if choice == "qwen3_vl":
+        check_system2_weights(system1, params, config)
     if source.needs_images:
         camera = camera or camera_for(source.image_hw)
         camera.validate()
     else:
         camera = None
-    return LoopSystem2(choice=choice, source=source, params=source.init_params(),
+    return LoopSystem2(choice=choice, source=source, params=params,
                        token_ids=np.asarray(source.tokenize(instructions), np.int32),
                        scene_stats=scene_stats,
                        normalization=system1.config.data.normalization, camera=camera)

@@ -453,7 +453,8 @@ def main(argv: list[str] | None = None) -> None:
                              "Qwen3-VL); default: the one System-1 was trained on")
     parser.add_argument("--system2-model-dir", default="",
                         help="qwen3_vl weights (Hugging Face snapshot or pretrain_vlm export); "
-                             "default: the tiny preset with random weights")
+                             "default: the System-2 the checkpoint was trained on, else the "
+                             "tiny preset with random weights")
     parser.add_argument("--no-render", action="store_true", help="skip rollout.mp4")
     parser.add_argument(delay_sweep.DELAYS_FLAG, default=None, metavar="MS,MS,...",
                         help="delay sweep instead of one evaluation: every executor (or "
@@ -483,7 +484,9 @@ def main(argv: list[str] | None = None) -> None:
             parser.error(str(error))
     use_compilation_cache()
     out_dir = args.out_dir or default_out_dir(args.system1, args.task)
-    system2_config = System2Config(source="qwen3_vl", model_dir=args.system2_model_dir)
+    # Without a model dir the qwen3_vl config is the checkpoint's own (or the tiny preset).
+    system2_config = (System2Config(source="qwen3_vl", model_dir=args.system2_model_dir)
+                      if args.system2_model_dir else None)
     if args.delays is not None:
         try:
             delay_sweep_pipeline(args.system1, args.system0, delays_ms, args.task, executors,

@@ -17,7 +17,9 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from psi0_jax.configs.base import from_dict
 from psi0_jax.configs.system1 import TrainConfig
+from psi0_jax.configs.system2_source import System2Config
 from psi0_jax.data.layouts import ActionLayout, get_layout
 from psi0_jax.data.normalize import NormStats, normalize, unnormalize
 from psi0_jax.runs import checkpoints
@@ -34,11 +36,22 @@ class LoadedExpert:
     state_stats: NormStats  # normalises the proprio states fed in
     action_stats: NormStats  # un-normalises the sampled actions
     layout: ActionLayout
-    features: FeatureSource
+    # The host text stand-in; None for a checkpoint trained on a System-2 that reads the camera
+    # (`system2` then says which), whose context only the closed loop can compute.
+    features: FeatureSource | None
     step: int
     # The scene token (both or neither): environment-state stats and the frozen projection.
     scene_stats: NormStats | None = None
     scene: SceneProjection | None = None
+    # The System-2 config trained on with data.feature_source='qwen3_vl' and the fingerprint of
+    # its weights (both or neither): the closed loop rebuilds it and checks the weights.
+    system2: System2Config | None = None
+    system2_fingerprint: str | None = None
+
+    @property
+    def context_dim(self) -> int:
+        """Width of the context tokens this System-1 was trained on."""
+        return self.expert.model_config.context_dim
 
     @property
     def chunk_len(self) -> int:
@@ -51,6 +64,11 @@ class LoadedExpert:
         if states.shape[-1] != self.layout.dim:
             raise ValueError(f"states have {states.shape[-1]} dims; layout {self.layout.name!r} "
                              f"has {self.layout.dim}")
+        if self.features is None:
+            raise ValueError(f"this checkpoint was trained on System-2 "
+                             f"{self.system2.source!r} features of the head camera's frames, "
+                             "which host instructions alone cannot give; run it in the closed "
+                             "loop (--system2 qwen3_vl)")
         tokens, masks = zip(*(self.features(text) for text in instructions), strict=True)
         tokens, masks = np.stack(tokens), np.stack(masks)
         if self.scene is not None:
@@ -125,14 +143,25 @@ def load_action_expert(
         state_stats, action_stats = checkpoints.stats_from_assets(assets, ckpt.directory)
         scene_stats, scene = checkpoints.scene_from_assets(assets, ckpt.directory)
         feature_info = assets["feature_source"]
-        features = make_feature_source(feature_info["name"], feature_info["num_tokens"],
-                                       feature_info["feature_dim"], seed=feature_info["seed"])
+        features, system2, fingerprint = None, None, None
+        if "system2" in feature_info:
+            try:
+                system2 = from_dict(System2Config, feature_info["system2"])
+                fingerprint = str(feature_info["fingerprint"])
+            except (KeyError, TypeError, ValueError) as err:
+                raise checkpoints.CheckpointError(
+                    f"{ckpt.directory}: unreadable System-2 asset feature_source: {err!r}"
+                ) from err
+        else:
+            features = make_feature_source(feature_info["name"], feature_info["num_tokens"],
+                                           feature_info["feature_dim"], seed=feature_info["seed"])
         return LoadedExpert(
             expert=expert, params=params, config=config,
             state_stats=state_stats, action_stats=action_stats,
             layout=get_layout(assets["action_layout"]), features=features,
             step=int(assets.get("step", ckpt.latest_step())),
-            scene_stats=scene_stats, scene=scene,
+            scene_stats=scene_stats, scene=scene, system2=system2,
+            system2_fingerprint=fingerprint,
         )
     finally:
         ckpt.close()

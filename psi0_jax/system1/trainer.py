@@ -32,6 +32,12 @@ from psi0_jax.system1.action_expert import ActionExpert
 from psi0_jax.system1.mmdit import count_params
 from psi0_jax.system1.state import TrainState, create_train_state
 from psi0_jax.system1.step import jit_train_step, make_train_step
+from psi0_jax.system1.vision_context import (
+    FrozenSystem2,
+    build_frozen_system2,
+    make_batch_encoder,
+    system2_asset,
+)
 from psi0_jax.system2.text_features import FeatureSource, make_feature_source
 
 FEATURE_SEED = 0  # the built-in System-2 projection is fixed, so checkpoints stay portable
@@ -47,7 +53,11 @@ class TrainResult:
     final_loss: float
 
 
-def feature_source_for(config: TrainConfig) -> FeatureSource:
+def feature_source_for(config: TrainConfig) -> FeatureSource | None:
+    """The host feature source of the text stand-in; None for a System-2 that reads the frames
+    on device (`vision_context`)."""
+    if config.data.feature_source == "qwen3_vl":
+        return None
     return make_feature_source(
         config.data.feature_source, config.data.num_context_tokens, config.model.context_dim,
         seed=FEATURE_SEED,
@@ -71,15 +81,19 @@ def build_dataset(config: TrainConfig, run_dir: str, stats: NormStats | None = N
 
 
 def make_assets(config: TrainConfig, dataset: ChunkDataset, num_params: int,
-                init_record: dict[str, Any] | None = None) -> dict[str, Any]:
+                init_record: dict[str, Any] | None = None,
+                system2: FrozenSystem2 | None = None) -> dict[str, Any]:
     features = feature_source_for(config)
     return {
         "config": to_dict(config),
         "action_layout": config.data.action_layout,
         "norm_stats": dataset.state_stats.to_json_dict(),
         "action_norm_stats": dataset.action_stats.to_json_dict(),
-        "feature_source": {"name": features.name, "num_tokens": features.num_tokens,
-                           "feature_dim": features.feature_dim, "seed": FEATURE_SEED},
+        # The text stand-in is rebuilt from its name and seed; a VLM from its config, checked
+        # against the fingerprint of the weights System-1 was trained on.
+        "feature_source": (system2_asset(system2) if features is None else
+                           {"name": features.name, "num_tokens": features.num_tokens,
+                            "feature_dim": features.feature_dim, "seed": FEATURE_SEED}),
         # The scene token's normalisation and frozen projection (None: text tokens only).
         "scene": None if dataset.scene_projection is None else {
             "stats": dataset.scene_stats.to_json_dict(),
@@ -158,7 +172,16 @@ def train(config: TrainConfig, devices: list[jax.Device] | None = None) -> Train
                   f"({init_source.action_layout}); re-initialised: "
                   f"{', '.join(init_record['reinitialised']) or 'nothing'}")
     num_params = count_params(state.params)
-    assets = make_assets(config, dataset, num_params, init_record)
+    system2 = (build_frozen_system2(config.system2, dataset.instruction_table)
+               if feature_source_for(config) is None else None)
+    if system2 is not None and restored_assets is not None:
+        recorded = restored_assets["feature_source"].get("fingerprint")
+        if recorded != system2.fingerprint:
+            raise checkpoints.CheckpointError(
+                f"{ckpt.directory}: resuming with other System-2 weights than the run was "
+                f"trained on (fingerprint {system2.fingerprint}, recorded {recorded}); check "
+                "system2.preset, system2.seed and system2.model_dir")
+    assets = make_assets(config, dataset, num_params, init_record, system2)
 
     step_fn = jit_train_step(
         make_train_step(expert, optimizer, config.optim.ema_decay, config.optim.ema_warmup),
@@ -172,6 +195,9 @@ def train(config: TrainConfig, devices: list[jax.Device] | None = None) -> Train
         dataset.batches(config.data.batch_size, seed=config.seed, start_step=start_step),
         config.data.prefetch, sharding.batch_sharding(mesh),
     )
+    if system2 is not None:
+        encode = make_batch_encoder(system2, mesh)
+        batches = map(encode, batches)
     if primary:
         print(f"[psi0_jax] {config.name}: {num_params:,} parameters, {len(dataset):,} chunks, "
               f"mesh {dict(mesh.shape)} over {jax.process_count()} process(es), "

@@ -24,6 +24,7 @@ import hashlib
 from collections.abc import Sequence
 from typing import Any, NamedTuple, Protocol, runtime_checkable
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int, UInt8
@@ -213,3 +214,16 @@ def width_projection(in_dim: int, out_dim: int, seed: int, name: str) -> Float[n
                              digest_size=16).digest()
     rng = np.random.default_rng(int.from_bytes(digest, "little"))
     return (rng.standard_normal((in_dim, out_dim)) / np.sqrt(in_dim)).astype(np.float32)
+
+
+def params_fingerprint(params: Params) -> str:
+    """A hash of every array of `params` (tree paths, dtypes, shapes and bytes): a checkpoint
+    records its System-2's, so that evaluation can tell the weights it rebuilt are the ones
+    System-1 was trained on, wherever they were loaded from."""
+    digest = hashlib.blake2b(digest_size=16)
+    for path, leaf in jax.tree_util.tree_flatten_with_path(params)[0]:
+        array = np.asarray(leaf)
+        digest.update(f"{jax.tree_util.keystr(path)}\x00{array.dtype}\x00{array.shape}\x00"
+                      .encode())
+        digest.update(np.ascontiguousarray(array).tobytes())
+    return digest.hexdigest()
