@@ -159,3 +159,29 @@ def test_config_checks_name_the_field(tmp_path):
     for field, wrong in bad.items():
         with pytest.raises(ConfigError, match=field.replace(".", r"\.")):
             wrong.validate()
+
+
+@pytest.mark.slow
+def test_camera_demos_to_a_qwen3_vl_closed_loop(tmp_path):
+    """End to end on the debug reach task: two short camera demonstrations recorded at the
+    System-2 size, a few post-training steps on their Qwen3-VL features, then `make eval`'s
+    closed loop, whose System-2 defaults to the checkpoint's own."""
+    from psi0_jax.configs.tasks import get_task_config  # noqa: PLC0415 - MJX only here
+    from psi0_jax.pipeline import evaluate as eval_pipeline  # noqa: PLC0415
+    from psi0_jax.pipeline import record_demos  # noqa: PLC0415
+
+    entry = get_task_config("debug")
+    recording = dataclasses.replace(
+        entry.recording, num_episodes=2, episode_steps=30, only_successful=False, camera=True,
+        camera_view=dataclasses.replace(entry.recording.camera_view, width=SIZE, height=SIZE,
+                                        rows_per_block=8))
+    recorded = record_demos.record_dataset(dataclasses.replace(entry, recording=recording),
+                                           str(tmp_path / "demos"), seed=1)
+    config = vlm_config(recorded.root, str(tmp_path / "system1"))
+    result = trainer.train(config)
+    assert math.isfinite(result.final_loss)
+    out = tmp_path / "eval"
+    eval_pipeline.main(["--system1", result.run_dir, "--episodes", "2", "--steps", "6",
+                        "--replan-every", "3", "--no-render", "--out-dir", str(out)])
+    saved = json.loads((out / "metrics.json").read_text())
+    assert saved["run"]["system2"] == "qwen3_vl" and saved["run"]["system2_trained"] == "qwen3_vl"
