@@ -313,6 +313,8 @@ class Pipeline:
                 "success": after.info["success"],
                 "fallen": after.info["fallen"],
                 "distance": after.metrics["distance"],
+                # The goal after the step: it moves in a task like reach_moving.
+                "target_world_steps": after.info["target_world"],
                 "nonfinite": after.metrics["nonfinite_resets"] > 0,
                 "next_states": after.obs["state"],
             }
@@ -354,8 +356,9 @@ class Pipeline:
         - success, fallen, nonfinite [E, T] (bool; success and fallen latched by the task),
           distance [E, T]: the task's distance to its goal after each step (m; reach:
           fingertip to target, push: box to spot in the table plane);
-        - instruction_id, hand [E] (int32); target_robot, target_world [E, 3] (the goal: the
-          reach target or the push spot);
+        - instruction_id, hand [E] (int32); target_robot, target_world [E, 3] (the goal at
+          reset: the reach target or the push spot); target_world_steps [E, T, 3] the goal
+          after each step (the same every step unless the task moves it, as reach_moving does);
         - episode0_qpos [T + 1, nq]: episode 0's joint positions from its reset on (for video);
         - episode0_frames [T, h, w, 3] (uint8), only for a System-2 that reads images: the head
           camera frame System-2 last encoded for episode 0 at each step (the one of the latest

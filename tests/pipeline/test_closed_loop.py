@@ -139,6 +139,9 @@ def test_rollout_shapes_and_finite(records, pipeline):
     assert records["distance"].shape == (e, t) and np.isfinite(records["distance"]).all()
     assert records["instruction_id"].shape == (e,) and records["hand"].shape == (e,)
     assert records["target_world"].shape == (e, 3) and records["target_robot"].shape == (e, 3)
+    # The static reach target stays where the reset put it.
+    np.testing.assert_array_equal(records["target_world_steps"],
+                                  np.broadcast_to(records["target_world"][:, None], (e, t, 3)))
     assert ((0 <= records["instruction_id"]) & (records["instruction_id"] < len(INSTRUCTIONS))
             ).all()
     assert not records["nonfinite"].any()
