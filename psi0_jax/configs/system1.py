@@ -11,6 +11,7 @@ import os
 
 from psi0_jax.configs.base import check, check_choice
 from psi0_jax.configs.system2_source import System2Config
+from psi0_jax.data.broken_files import ON_ERROR_MODES
 from psi0_jax.data.layouts import ACTION_LAYOUTS, MAX_ACTION_DIM
 
 DTYPES = ("float32", "bfloat16")
@@ -202,6 +203,11 @@ class DataConfig:
     images: bool = False
     image_height: int = 64  # frames are resized to this (the System-2 tiny preset's size)
     image_width: int = 64
+    # What a broken episode file (truncated HDF5, missing field, unreadable MP4) does: "skip"
+    # leaves it out with a warning and lists it in <run_dir>/skipped_files.json, "raise" stops
+    # at it, "auto" skips in a dataset of several files and raises for a single file
+    # (psi0_jax.data.broken_files). EgoDex folders only; LeRobot datasets always raise.
+    on_error: str = "auto"
 
     @property
     def joint_space(self) -> bool:
@@ -226,6 +232,7 @@ class DataConfig:
               f"source {self.source!r} gives layouts {SOURCE_LAYOUTS[self.source]}, "
               f"got {self.action_layout!r}")
         check_choice(self.normalization, NORMALIZATIONS, f"{prefix}.normalization")
+        check_choice(self.on_error, ON_ERROR_MODES, f"{prefix}.on_error")
         check_choice(self.feature_source, FEATURE_SOURCES, f"{prefix}.feature_source")
         check(not self.scene_token or self.source == "lerobot", f"{prefix}.scene_token",
               f"needs data.source='lerobot' (a dataset with observation.environment_state), "

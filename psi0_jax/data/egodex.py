@@ -5,7 +5,9 @@ File format (one episode per file, `<root>/<task>/<index>.hdf5`):
 - `transforms/<joint>`: float (T, 4, 4) SE(3) poses in the ARKit world frame (y up, metres),
   ARKit joint names (`camera`, `leftHand`, `leftThumbTip`, ...).
 - `confidences/<joint>`: float (T,) tracking confidence in [0, 1]; optional in EgoDex, so a
-  joint without one counts as fully confident.
+  joint without one counts as fully confident. A NaN value (a frame without a confidence)
+  counts as confidence 0 and loss weight 0 (`Episode.frame_weights`): the frame stays, so the
+  file is not refused, but it teaches nothing as an action target.
 - file attributes: `llm_description` (the task text); reversible tasks also carry
   `llm_description2` and `which_llm_description` ("1" or "2") saying which one the clip shows.
 
@@ -91,6 +93,9 @@ class Episode:
     states: Float[np.ndarray, "T 48"]  # float32, EGODEX48 order, camera frame (see module doc)
     confidences: Float[np.ndarray, " T"]  # float32, min over the 12 hand joints per frame
     instruction: str  # task text from the file's attributes
+    # float32 loss weight per frame: 0 where a hand joint's confidence is NaN (the tracker
+    # gave none), else 1; None reads as all ones.
+    frame_weights: Float[np.ndarray, " T"] | None = None
     # Egocentric RGB frame per pose sample (uint8), or None unless read with images=True.
     images: UInt8[np.ndarray, "T H W 3"] | None = None
 
@@ -157,9 +162,10 @@ def _with_images(episode: Episode, image_size: tuple[int, int] | None) -> Episod
         )
     count = min(poses, frames)
     check_video_clock(mp4, video.timestamps[:count])
+    weights = None if episode.frame_weights is None else episode.frame_weights[:count]
     return dataclasses.replace(episode, states=episode.states[:count],
                                confidences=episode.confidences[:count],
-                               images=video.frames[:count])
+                               frame_weights=weights, images=video.frames[:count])
 
 
 def check_video_clock(path: str, timestamps: Float[np.ndarray, " T"], fps: float = FPS) -> None:
@@ -202,9 +208,10 @@ def _read_open_file(f: h5py.File, path: str, egocentric: bool) -> Episode:
         poses = {joint: world_to_camera @ pose for joint, pose in poses.items()}
 
     states = poses_to_egodex48(poses)
-    confidences = _read_confidences(f, path, num_frames)
+    confidences, frame_weights = _read_confidences(f, path, num_frames)
     instruction = _read_instruction(f.attrs, path)
-    return Episode(path=path, states=states, confidences=confidences, instruction=instruction)
+    return Episode(path=path, states=states, confidences=confidences, instruction=instruction,
+                   frame_weights=frame_weights)
 
 
 def _read_transform(f: h5py.File, path: str, joint: str) -> Float[np.ndarray, "T 4 4"]:
@@ -229,8 +236,12 @@ def _read_transform(f: h5py.File, path: str, joint: str) -> Float[np.ndarray, "T
     return pose
 
 
-def _read_confidences(f: h5py.File, path: str, num_frames: int) -> Float[np.ndarray, " T"]:
+def _read_confidences(
+    f: h5py.File, path: str, num_frames: int
+) -> tuple[Float[np.ndarray, " T"], Float[np.ndarray, " T"]]:
+    """Per frame: the lowest hand-joint confidence, and the loss weight (0 where one is NaN)."""
     confidence = np.ones(num_frames, np.float64)
+    known = np.ones(num_frames, bool)
     for joint in HAND_JOINTS:
         field = f"confidences/{joint}"
         if field not in f:
@@ -240,14 +251,20 @@ def _read_confidences(f: h5py.File, path: str, num_frames: int) -> Float[np.ndar
             shape = getattr(node, "shape", "a group")
             raise EgoDexFormatError(path, field, f"shape ({num_frames},), got {shape}")
         values = node[()].astype(np.float64)
+        # A NaN is a frame the tracker gave no confidence for: trust it least (confidence 0,
+        # loss weight 0) rather than refuse a file whose poses are fine. An infinity is no
+        # such gap, and is refused below.
+        missing = np.isnan(values)
+        known &= ~missing
+        values = np.where(missing, 0.0, values)
         if not np.isfinite(values).all():
-            raise EgoDexFormatError(path, field, "finite confidences, got NaN/inf")
+            raise EgoDexFormatError(path, field, "finite confidences, got inf")
         if values.min() < 0.0 or values.max() > 1.0:
             raise EgoDexFormatError(
                 path, field, f"values in [0, 1], got [{values.min():.3g}, {values.max():.3g}]"
             )
         confidence = np.minimum(confidence, values)
-    return confidence.astype(np.float32)
+    return confidence.astype(np.float32), known.astype(np.float32)
 
 
 def _attr_text(value: object) -> str:

@@ -21,6 +21,10 @@ once from the MP4 beside each EgoDex file or from a LeRobot dataset's head camer
 (`observation.images.head`), resized to `data.image_height` x `data.image_width`, and kept as
 uint8 rows aligned with the states, so a batch indexes them like the proprio.
 
+Broken files (`data.on_error`, psi0_jax.data.broken_files): in an EgoDex folder of several
+files a broken one is skipped with a warning by default and listed in `skipped_files`; a
+single file, or `on_error="raise"`, raises at the first.
+
 Order: the sample sequence is an endless concatenation of per-epoch permutations, each drawn
 from (seed, epoch) alone, and step s takes positions s*B .. s*B+B-1 of it. A batch is therefore a
 pure function of (seed, step, batch size): a resumed run at `start_step` sees exactly the
@@ -39,7 +43,6 @@ import queue
 import threading
 import warnings
 from collections.abc import Iterable, Iterator
-from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import jax
@@ -48,6 +51,12 @@ from jaxtyping import Bool, Float, Int, UInt8
 
 from psi0_jax.configs.base import ConfigError
 from psi0_jax.configs.system1 import DataConfig
+from psi0_jax.data.broken_files import (
+    SkippedFile,
+    read_files,
+    skipped_summary,
+    write_skipped_files,
+)
 from psi0_jax.data.egodex import Episode, find_episode_files, read_episode
 from psi0_jax.data.layouts import MAX_ACTION_DIM, ActionLayout, get_layout
 from psi0_jax.data.lerobot import HEAD_IMAGE_KEY, INFO_PATH, image_keys, read_lerobot_dataset
@@ -57,7 +66,8 @@ from psi0_jax.data.synthetic_g1 import write_synthetic_g1_dataset
 from psi0_jax.system2.scene_features import SceneProjection
 from psi0_jax.system2.text_features import FeatureSource
 
-BATCH_KEYS = ("context_tokens", "context_mask", "proprio", "actions", "action_mask")
+BATCH_KEYS = ("context_tokens", "context_mask", "proprio", "actions", "action_mask",
+              "action_weight")
 IMAGES_KEY = "images"  # one more key with data.images: uint8 [B, H, W, 3]
 # With data.feature_source='qwen3_vl' the loader gives no context: each window's instruction as
 # int32 [B], a row of `ChunkDataset.instruction_table`, which the trainer's System-2 step turns
@@ -99,6 +109,9 @@ class ChunkDataset:
         window_last_rows: Int[np.ndarray, " W"] | None = None,
         # Camera frame per row of `frames` (data.images), or None.
         image_frames: UInt8[np.ndarray, "F H W 3"] | None = None,
+        # Loss weight per row of `action_frames` (0: a frame without tracking confidence);
+        # None: all ones.
+        frame_weights: Float[np.ndarray, " F"] | None = None,
     ):
         if len(window_starts) == 0:
             raise ValueError("ChunkDataset needs at least one window")
@@ -114,6 +127,12 @@ class ChunkDataset:
             raise ValueError(f"image_frames {image_frames.shape} must be row-aligned with "
                              f"frames {frames.shape}")
         self.image_frames = image_frames
+        if frame_weights is None:
+            frame_weights = np.ones(frames.shape[0], np.float32)
+        if frame_weights.shape != (frames.shape[0],):
+            raise ValueError(f"frame_weights {frame_weights.shape} must be row-aligned with "
+                             f"frames {frames.shape}")
+        self.frame_weights = frame_weights.astype(np.float32)
         if (context_tokens is None) != (context_mask is None):
             raise ValueError("context_tokens and context_mask go together")
         if context_tokens is None and (image_frames is None or scene_frames is not None):
@@ -141,6 +160,8 @@ class ChunkDataset:
         self.action_mask[: layout.dim] = True
         self._chunk_offsets = np.arange(chunk_len) + action_offset
         self._permutations: dict[tuple[int, int], np.ndarray] = {}
+        # Broken files left out when reading (data.on_error="skip"); from_config sets it.
+        self.skipped_files: tuple[SkippedFile, ...] = ()
 
     @property
     def stats(self) -> NormStats:
@@ -160,6 +181,7 @@ class ChunkDataset:
         num_workers: int = 4,
         scene_stats: NormStats | None = None,
         scene_seed: int = 0,
+        skipped_files_path: str | None = None,
     ) -> ChunkDataset:
         """Read every episode under `root`, cut windows, and (unless given) compute NormStats.
 
@@ -168,6 +190,8 @@ class ChunkDataset:
         checkpoint's stats when resuming, so the model keeps seeing the scale it was trained on.
         With `config.scene_token`, `scene_stats` (computed unless given) normalises the
         episodes' environment states, and `scene_seed` seeds their frozen projection.
+        Broken files are skipped or raise as `config.on_error` says; the skipped ones are in
+        `dataset.skipped_files` and, given `skipped_files_path`, written there as JSON.
         """
         config.validate()
         layout = get_layout(config.action_layout)
@@ -187,7 +211,8 @@ class ChunkDataset:
             if given is not None:
                 given.check_layout(layout)
 
-        episodes = _read_episodes(config, root, layout, num_workers)
+        episodes, skipped = _read_episodes(config, root, layout, num_workers,
+                                           skipped_files_path)
         window_frames = config.window_frames
         action_offset = window_frames - config.chunk_len
         # With padding a window may run this many frames past its episode's last one; they
@@ -256,7 +281,7 @@ class ChunkDataset:
             features = [feature_source(episode.instruction) for episode in episodes]
             context_tokens = np.stack([f.tokens for f in features]).astype(np.float32)
             context_mask = np.stack([f.mask for f in features]).astype(bool)
-        return cls(
+        dataset = cls(
             frames=frames,
             action_frames=action_frames,
             window_starts=window_starts,
@@ -274,7 +299,10 @@ class ChunkDataset:
             **scene,
             window_last_rows=window_last_rows,
             image_frames=np.concatenate([e.images for e in episodes]) if config.images else None,
+            frame_weights=np.concatenate([e.frame_weights for e in episodes]),
         )
+        dataset.skipped_files = tuple(skipped)
+        return dataset
 
     def __len__(self) -> int:
         return int(self.window_starts.size)
@@ -307,7 +335,9 @@ class ChunkDataset:
 
         context_tokens f32 [B, N, C] (N = data.model_context_tokens), context_mask bool [B, N],
         proprio f32 [B, MAX_ACTION_DIM],
-        actions f32 [B, H, MAX_ACTION_DIM], action_mask bool [B, MAX_ACTION_DIM];
+        actions f32 [B, H, MAX_ACTION_DIM], action_mask bool [B, MAX_ACTION_DIM],
+        action_weight f32 [B, H], the loss weight of each action's frame (1 unless its
+        tracking confidence is missing; always sent, so one train step serves every dataset);
         with images, also images uint8 [B, H, W, 3], the camera frame of each proprio state.
         Without host context tokens (System-2 on device) context_tokens and context_mask are
         left out and instruction_ids int32 [B] given instead.
@@ -341,6 +371,7 @@ class ChunkDataset:
             "proprio": proprio,
             "actions": actions,
             "action_mask": np.broadcast_to(self.action_mask, (batch_size, MAX_ACTION_DIM)).copy(),
+            "action_weight": self.frame_weights[rows],
         })
         if self.image_frames is not None:
             batch[IMAGES_KEY] = self.image_frames[starts]
@@ -363,8 +394,13 @@ class _Recording:
     actions: Float[np.ndarray, "T D"] | None  # recorded commands; None in task space
     confidences: Float[np.ndarray, " T"]  # all ones where the source records none
     instruction: str
+    frame_weights: Float[np.ndarray, " T"] | None = None  # loss weight per frame; None: ones
     environment_state: Float[np.ndarray, "T S"] | None = None  # joint-space data may have it
     images: UInt8[np.ndarray, "T H W 3"] | None = None  # camera frames, with data.images
+
+    def __post_init__(self) -> None:
+        if self.frame_weights is None:
+            object.__setattr__(self, "frame_weights", np.ones(self.num_frames, np.float32))
 
     @property
     def num_frames(self) -> int:
@@ -372,7 +408,9 @@ class _Recording:
 
 
 def _read_episodes(config: DataConfig, root: str | os.PathLike, layout: ActionLayout,
-                   num_workers: int) -> list[_Recording]:
+                   num_workers: int, skipped_files_path: str | None = None,
+                   ) -> tuple[list[_Recording], list[SkippedFile]]:
+    """The episodes under `root` and the broken files left out (`data.on_error`)."""
     if config.joint_space:
         if config.images and HEAD_IMAGE_KEY not in image_keys(root):
             needs = ("data.feature_source='qwen3_vl' encodes the head camera's frames, so "
@@ -388,15 +426,23 @@ def _read_episodes(config: DataConfig, root: str | os.PathLike, layout: ActionLa
                                         image_size=(config.image_height, config.image_width))
         # Recorded joint data carries no tracking confidence: every frame counts.
         return [_Recording(e.path, e.states, e.actions, np.ones(e.num_frames, np.float32),
-                           e.instruction, e.environment_state, e.images)
-                for e in episodes]
+                           e.instruction, environment_state=e.environment_state,
+                           images=e.images)
+                for e in episodes], []
     files = find_episode_files(root)
     read = functools.partial(read_episode, images=config.images,
                              image_size=(config.image_height, config.image_width))
-    with ThreadPoolExecutor(max_workers=max(1, min(num_workers, len(files)))) as pool:
-        episodes: list[Episode] = list(pool.map(read, files))
-    return [_Recording(e.path, e.states, None, e.confidences, e.instruction, images=e.images)
-            for e in episodes]
+    episodes: list[Episode]
+    episodes, skipped = read_files(read, files, config.on_error, num_workers)
+    if skipped:
+        if skipped_files_path is not None and jax.process_index() == 0:
+            # Every process reads the same files and skips the same ones; one writes the list.
+            write_skipped_files(skipped_files_path, skipped, len(files))
+        warnings.warn(skipped_summary(skipped, len(files), skipped_files_path), stacklevel=3)
+    recordings = [_Recording(e.path, e.states, None, e.confidences, e.instruction,
+                             frame_weights=e.frame_weights, images=e.images)
+                  for e in episodes]
+    return recordings, skipped
 
 
 def _scene_inputs(episodes: list[_Recording], root: str | os.PathLike, config: DataConfig,

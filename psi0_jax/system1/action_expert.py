@@ -27,6 +27,9 @@ Params = Any
 # What System-1 sees: System-2 feature tokens plus proprioception (normalised, padded).
 Observation = dict[str, Array]  # context_tokens [b n c], context_mask [b n], proprio [b p]
 
+# Batch key of the per-action-token loss weight [b, h] (psi0_jax.data.loader sends it).
+ACTION_WEIGHT_KEY = "action_weight"
+
 
 @dataclasses.dataclass(frozen=True)
 class ActionExpert:
@@ -146,6 +149,8 @@ class ActionExpert:
     ) -> tuple[Float[Array, ""], dict[str, Array]]:
         """Flow-matching loss of one batch (keys as produced by `psi0_jax.data.loader`).
 
+        A batch without `action_weight` (built by hand) weighs every action token 1.
+
         With `unroll_stacked` the stacked weights are sliced apart inside the loss, so the
         gradient comes back stacked, in the layout the optimizer holds."""
         expert = self
@@ -153,7 +158,7 @@ class ActionExpert:
             expert, params = self.unrolled(params)
         return flow.flow_matching_loss(
             expert.velocity_fn(params, batch), batch["actions"], batch["action_mask"], key,
-            expert.flow_config,
+            expert.flow_config, frame_weight=batch.get(ACTION_WEIGHT_KEY),
         )
 
     def sample(

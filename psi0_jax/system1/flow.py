@@ -154,6 +154,7 @@ def flow_matching_loss(
     action_mask: Bool[Array, "b a"],
     key: PRNGKeyArray,
     config: FlowConfig,
+    frame_weight: Float[Array, "b h"] | None = None,
 ) -> tuple[Float[Array, ""], dict[str, Array]]:
     """Mean squared error between v_theta(x(tau), tau) and a - eps over real action elements.
 
@@ -170,8 +171,18 @@ def flow_matching_loss(
     `config.rtc_prefix_loss_weight` w > 0 the prefix tokens stay in the loss with weight w
     against 1 for the others: the loss is sum(weight * error^2) / sum(weight) over the real
     elements, and w = 0 is the masked loss above.
+
+    `frame_weight` (per action token, >= 0; e.g. 0 where the recording's tracking gave no
+    confidence) makes the loss the weighted mean sum(w * error^2) / sum(w) over the real
+    elements; all ones gives exactly the unweighted loss, so a loader can always send it and
+    the train step compiles once whatever the data.
     """
     check_prefix_loss_weight(config)
+    if frame_weight is not None and frame_weight.shape != actions.shape[:2]:
+        raise ValueError(
+            f"frame_weight has shape {frame_weight.shape}, expected [batch, chunk] = "
+            f"{actions.shape[:2]}"
+        )
     if action_mask.shape != (actions.shape[0], actions.shape[-1]):
         raise ValueError(
             f"action_mask has shape {action_mask.shape}, expected [batch, action_dim] = "
@@ -199,7 +210,7 @@ def flow_matching_loss(
     mask = jnp.broadcast_to(action_mask[:, None, :], actions.shape)
     if learned_tokens is not None and config.rtc_prefix_loss_weight > 0.0:
         loss = _prefix_weighted_loss(predicted, target, mask, learned_tokens,
-                                     config.rtc_prefix_loss_weight)
+                                     config.rtc_prefix_loss_weight, frame_weight)
         mask = mask & learned_tokens[:, :, None]
         return loss, {
             "loss": loss,
@@ -216,9 +227,16 @@ def flow_matching_loss(
     # square's derivative 2 * error would otherwise turn a padded NaN into a NaN gradient.
     error = jnp.where(mask, predicted.astype(jnp.float32) - target.astype(jnp.float32), 0.0)
     squared = jnp.square(error)
-    num_real = jnp.sum(mask.astype(jnp.float32))
-    # An all-padding batch would divide by zero; its loss is defined as 0.
-    loss = jnp.sum(squared) / jnp.maximum(num_real, 1.0)
+    if frame_weight is None:
+        num_real = jnp.sum(mask.astype(jnp.float32))
+        # An all-padding batch would divide by zero; its loss is defined as 0.
+        loss = jnp.sum(squared) / jnp.maximum(num_real, 1.0)
+    else:
+        weight = jnp.where(mask, frame_weight.astype(jnp.float32)[:, :, None], 0.0)
+        total = jnp.sum(weight)
+        # A batch of zero weight (all padding, or no confident frame) has loss 0; the
+        # denominator is not clamped at 1, since fractional weights may sum below it.
+        loss = jnp.sum(squared * weight) / jnp.where(total > 0.0, total, 1.0)
     metrics = {
         "loss": loss,
         "velocity_norm": _masked_row_norm(predicted, mask, learned_tokens),
@@ -232,11 +250,15 @@ def flow_matching_loss(
 
 def _prefix_weighted_loss(predicted: Float[Array, "b h a"], target: Float[Array, "b h a"],
                           real: Bool[Array, "b h a"], learned_tokens: Bool[Array, "b h"],
-                          prefix_weight: float) -> Float[Array, ""]:
+                          prefix_weight: float,
+                          frame_weight: Float[Array, "b h"] | None = None) -> Float[Array, ""]:
     """sum(weight * error^2) / sum(weight) over the real elements, weight 1 on learned tokens
-    and `prefix_weight` on the prefix (float32 sums, padded dims removed by `where` as in
-    `flow_matching_loss`)."""
-    weight = jnp.where(learned_tokens, 1.0, jnp.float32(prefix_weight))[:, :, None]
+    and `prefix_weight` on the prefix, times `frame_weight` if given (float32 sums, padded
+    dims removed by `where` as in `flow_matching_loss`)."""
+    weight = jnp.where(learned_tokens, 1.0, jnp.float32(prefix_weight))
+    if frame_weight is not None:
+        weight = weight * frame_weight.astype(jnp.float32)
+    weight = weight[:, :, None]
     weight = jnp.where(real, weight, 0.0)
     error = jnp.where(real, predicted.astype(jnp.float32) - target.astype(jnp.float32), 0.0)
     total = jnp.sum(weight)

@@ -19,6 +19,7 @@ from tqdm import tqdm
 from psi0_jax.configs.base import to_dict, to_json
 from psi0_jax.configs.registry import TRAIN_CONFIGS
 from psi0_jax.configs.system1 import TrainConfig
+from psi0_jax.data.broken_files import SKIPPED_FILES_NAME
 from psi0_jax.data.loader import ChunkDataset, prefetch_to_device, resolve_data_root
 from psi0_jax.data.normalize import NormStats
 from psi0_jax.runs import checkpoints, distributed, sharding
@@ -77,7 +78,8 @@ def build_dataset(config: TrainConfig, run_dir: str, stats: NormStats | None = N
         action_stats = None  # task-space actions are future states: they share `stats`
     return ChunkDataset.from_config(config.data, root, feature_source_for(config), stats,
                                     action_stats, scene_stats=scene_stats,
-                                    scene_seed=FEATURE_SEED)
+                                    scene_seed=FEATURE_SEED,
+                                    skipped_files_path=os.path.join(run_dir, SKIPPED_FILES_NAME))
 
 
 def make_assets(config: TrainConfig, dataset: ChunkDataset, num_params: int,

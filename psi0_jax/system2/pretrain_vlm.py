@@ -37,6 +37,7 @@ from jaxtyping import Float, UInt8
 
 from psi0_jax.configs.base import to_dict, to_json
 from psi0_jax.configs.system2 import PRETRAIN_VLM_CONFIGS, PretrainVLMConfig
+from psi0_jax.data.broken_files import SKIPPED_FILES_NAME
 from psi0_jax.data.layouts import ActionLayout
 from psi0_jax.data.loader import ChunkDataset, resolve_data_root
 from psi0_jax.data.normalize import NormStats
@@ -196,7 +197,8 @@ def pretrain(config: PretrainVLMConfig) -> PretrainResult:
     # System-1's context tokens are not used here; the loader wants a source, the stand-in is free.
     dataset = ChunkDataset.from_config(config.data, root,
                                        TextProjectionFeatures(config.data.num_context_tokens, 8),
-                                       stats)
+                                       stats,
+                                       skipped_files_path=os.path.join(run_dir, SKIPPED_FILES_NAME))
     fast_dir = os.path.join(run_dir, FAST_DIR)
     if config.resume:
         fast_tokenizer = fast.FastTokenizer.load(fast_dir)

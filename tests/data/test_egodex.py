@@ -210,8 +210,9 @@ def _break_camera_frames(path):
 
 
 def _break_confidence(path):
+    # An infinity is corrupt data (a NaN is a missing value, weighted 0 instead).
     with h5py.File(path, "a") as f:
-        f["confidences/leftHand"][3] = np.nan
+        f["confidences/leftHand"][3] = np.inf
     return "confidences/leftHand"
 
 

@@ -107,7 +107,8 @@ def test_training_features_equal_the_closed_loops(run):
     before = params_fingerprint(frozen.params)
     trained = jax.jit(lambda p, t, b: encode_batch(frozen.source, p, t, b))(
         frozen.params, frozen.token_ids, batch)
-    assert set(trained) == {"context_tokens", "context_mask", "proprio", "actions", "action_mask"}
+    assert set(trained) == {"context_tokens", "context_mask", "proprio", "actions", "action_mask",
+                            "action_weight"}
     assert params_fingerprint(frozen.params) == before
 
     system1 = load_action_expert(result.run_dir)
