@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import shutil
 import warnings
@@ -13,7 +14,7 @@ import numpy as np
 import pytest
 
 from psi0_jax.configs.base import ConfigError
-from psi0_jax.configs.registry import TRAIN_CONFIGS
+from psi0_jax.configs.registry import TRAIN_CONFIGS, get_train_config
 from psi0_jax.configs.system1 import DataConfig, FlowConfig
 from psi0_jax.data.broken_files import (
     SKIPPED_FILES_NAME,
@@ -30,6 +31,8 @@ from psi0_jax.data.synthetic_egodex import write_synthetic_dataset
 from psi0_jax.data.video import VideoFormatError
 from psi0_jax.runs.cli import config_from_cli
 from psi0_jax.system1 import flow
+from psi0_jax.system1.action_expert import ACTION_WEIGHT_KEY, ActionExpert
+from psi0_jax.system1.trainer import feature_source_for
 from psi0_jax.system2.text_features import TextProjectionFeatures
 
 NUM_FILES, EPISODE_LEN, CHUNK, TOKENS = 6, 20, 4, 4
@@ -94,7 +97,8 @@ def test_skip_loads_the_rest_and_reports_file_field_reason(broken_root, tmp_path
     assert dataset.num_episodes == NUM_FILES - 3
     assert set(dataset.episode_paths) == set(paths[3:])
     skipped = dataset.skipped_files
-    assert [s.path for s in skipped] == paths[:3]
+    # The file named is the broken one: the MP4 itself when the video is what failed.
+    assert [s.path for s in skipped] == [paths[0], paths[1], video_path(paths[2])]
     assert [s.field for s in skipped] == ["/", "transforms/leftThumbTip", skipped[2].field]
     assert "truncated or corrupt" in skipped[0].reason
     assert "missing" in skipped[1].reason
@@ -104,7 +108,7 @@ def test_skip_loads_the_rest_and_reports_file_field_reason(broken_root, tmp_path
     messages = [str(w.message) for w in caught]
     per_file = [m for m in messages if m.startswith("skipping broken file")]
     assert len(per_file) == 3 and all("\n" not in m for m in per_file)
-    assert all(any(p in m for m in per_file) for p in paths[:3])
+    assert all(any(s.path in m for m in per_file) for s in skipped)
     summary = [m for m in messages if m.startswith("skipped 3 of 6")]
     assert len(summary) == 1 and report in summary[0] and paths[0] in summary[0]
     assert read_skipped_files(report) == list(skipped)
@@ -237,11 +241,13 @@ def _loss_inputs():
 def test_all_ones_weight_gives_exactly_the_unweighted_loss(config):
     velocity_fn, actions, mask, _, key = _loss_inputs()
     ones = jnp.ones(actions.shape[:2], jnp.float32)
-    plain = jax.jit(lambda k: flow.flow_matching_loss(velocity_fn, actions, mask, k, config))
-    weighted = jax.jit(lambda k, w: flow.flow_matching_loss(velocity_fn, actions, mask, k,
-                                                             config, frame_weight=w))
-    loss, metrics = plain(key)
-    loss_w, metrics_w = weighted(key, ones)
+    # Everything as arguments, as in the train step (closed-over constants would let XLA
+    # fold one program and not the other).
+    plain = jax.jit(lambda a, m, k: flow.flow_matching_loss(velocity_fn, a, m, k, config))
+    weighted = jax.jit(lambda a, m, k, w: flow.flow_matching_loss(velocity_fn, a, m, k, config,
+                                                                   frame_weight=w))
+    loss, metrics = plain(actions, mask, key)
+    loss_w, metrics_w = weighted(actions, mask, key, ones)
     assert np.asarray(loss).tobytes() == np.asarray(loss_w).tobytes()
     for name in metrics:
         np.testing.assert_array_equal(np.asarray(metrics[name]), np.asarray(metrics_w[name]))
@@ -269,3 +275,21 @@ def test_zero_weight_removes_a_frame_like_a_mask():
     with pytest.raises(ValueError, match="frame_weight"):
         flow.flow_matching_loss(velocity_fn, actions, mask, key, config,
                                 frame_weight=jnp.ones((4, 5)))
+
+
+def test_model_loss_of_a_loader_batch_is_unchanged_by_its_all_ones_weight(clean_root):
+    """A clean dataset's batch carries action_weight all 1: System-1's loss (the debug model)
+    is bit for bit the loss of the same batch without the key."""
+    root, _ = clean_root
+    config = get_train_config("debug")
+    data = dataclasses.replace(config.data, source="egodex", path=root)
+    dataset = ChunkDataset.from_config(data, root, feature_source_for(config))
+    batch = {k: jnp.asarray(v) for k, v in dataset.batch_at(0, 4, seed=0).items()}
+    assert (np.asarray(batch["action_weight"]) == 1.0).all()
+    expert = ActionExpert(config.model, config.flow)
+    params = expert.init(jax.random.key(0), data.chunk_len, data.num_context_tokens)
+    loss = jax.jit(expert.loss)
+    without = {k: v for k, v in batch.items() if k != ACTION_WEIGHT_KEY}
+    key = jax.random.key(1)
+    assert np.asarray(loss(params, batch, key)[0]).tobytes() == np.asarray(
+        loss(params, without, key)[0]).tobytes()
