@@ -8,7 +8,7 @@ CKPT   ?=
 STAMP  := $(VENV)/.installed-stamp
 config_flag = $(if $(CONFIG),--config $(CONFIG),)
 
-.PHONY: install test test-all demo demos pretrain pretrain-vlm posttrain finetune rl rl-sweep eval-rl sim2sim eval serve bench lint clean
+.PHONY: install test test-all demo demos pretrain pretrain-vlm features posttrain finetune rl rl-sweep eval-rl sim2sim eval serve bench lint clean
 
 $(STAMP): pyproject.toml constraints.txt
 	python3 -m venv $(VENV)
@@ -42,6 +42,12 @@ pretrain: install
 # Psi-0 stage 1 (System-2): Qwen3-VL on FAST action tokens; CONFIG=debug|demo
 pretrain-vlm: install
 	$(PY) -m psi0_jax.system2.pretrain_vlm $(config_flag) $(ARGS)
+
+# System-2 features of every frame of a dataset, stored beside it for --data.feature-cache, e.g.
+# make features DATA=runs/demos/debug ARGS="--system2.image-height 32 --system2.image-width 32"
+features: install
+	$(if $(DATA),,$(error DATA=<dataset root> is required))
+	$(PY) -m psi0_jax.system2.feature_cache --data.path $(DATA) $(ARGS)
 
 # Joint-space stages (default configs posttrain_g1 / finetune_g1; CONFIG=posttrain_debug and
 # finetune_debug chain from `make pretrain CONFIG=debug` on CPU). ARGS="--init-from ''": scratch.

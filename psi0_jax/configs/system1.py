@@ -34,6 +34,9 @@ NORMALIZATIONS = ("zscore", "quantile")
 # System-2 sources System-1 trains on: the hashed-word stand-in (host features per episode) or
 # Qwen3-VL over each window's camera frame and instruction (TrainConfig.system2 configures it).
 FEATURE_SOURCES = ("text_projection", "qwen3_vl")
+# DataConfig.feature_cache: whether System-1 reads System-2's features from `make features`'s
+# cache beside the dataset instead of running the VLM every batch.
+FEATURE_CACHE_MODES = ("off", "auto", "require")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -181,6 +184,13 @@ class DataConfig:
     # (see README), or "qwen3_vl", the frozen VLM over each window's head camera frame and its
     # instruction (needs data.images; configured by TrainConfig.system2)
     feature_source: str = "text_projection"
+    # With feature_source 'qwen3_vl': "off" runs System-2 on every batch; "require" reads each
+    # window's frame's tokens from the cache `make features` wrote beside the dataset (no VLM
+    # and no video decoding in training) and refuses a missing, half-written or mismatched one,
+    # naming the field that differs; "auto" reads a matching cache if there is one, else runs
+    # System-2 (saying why). Either refuses a cache of this System-2 that no longer fits the
+    # dataset (episodes, lengths or instructions changed): rerun make features.
+    feature_cache: str = "off"
     # One more context token from the dataset's observation.environment_state (target and object
     # positions, the part of the scene a camera would show; psi0_jax.system2.scene_features).
     # Needs a LeRobot dataset that records it (make demos does).
@@ -227,6 +237,10 @@ class DataConfig:
               f"got {self.action_layout!r}")
         check_choice(self.normalization, NORMALIZATIONS, f"{prefix}.normalization")
         check_choice(self.feature_source, FEATURE_SOURCES, f"{prefix}.feature_source")
+        check_choice(self.feature_cache, FEATURE_CACHE_MODES, f"{prefix}.feature_cache")
+        check(self.feature_cache == "off" or self.feature_source == "qwen3_vl",
+              f"{prefix}.feature_cache", f"caches hold System-2 (qwen3_vl) features; with "
+              f"data.feature_source={self.feature_source!r} set it to 'off'")
         check(not self.scene_token or self.source == "lerobot", f"{prefix}.scene_token",
               f"needs data.source='lerobot' (a dataset with observation.environment_state), "
               f"got source {self.source!r}")

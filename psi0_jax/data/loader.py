@@ -49,6 +49,7 @@ from jaxtyping import Bool, Float, Int, UInt8
 from psi0_jax.configs.base import ConfigError
 from psi0_jax.configs.system1 import DataConfig
 from psi0_jax.data.egodex import Episode, find_episode_files, read_episode
+from psi0_jax.data.feature_cache import FeatureCache, FrameContext, summarize_dataset
 from psi0_jax.data.layouts import MAX_ACTION_DIM, ActionLayout, get_layout
 from psi0_jax.data.lerobot import HEAD_IMAGE_KEY, INFO_PATH, image_keys, read_lerobot_dataset
 from psi0_jax.data.normalize import NormStats, StreamingStats, normalize
@@ -99,6 +100,9 @@ class ChunkDataset:
         window_last_rows: Int[np.ndarray, " W"] | None = None,
         # Camera frame per row of `frames` (data.images), or None.
         image_frames: UInt8[np.ndarray, "F H W 3"] | None = None,
+        # Cached System-2 tokens per row of `frames` (data.feature_cache): batches then carry
+        # their frame's context, and neither frames nor instructions go to System-2.
+        frame_context: FrameContext | None = None,
     ):
         if len(window_starts) == 0:
             raise ValueError("ChunkDataset needs at least one window")
@@ -116,9 +120,15 @@ class ChunkDataset:
         self.image_frames = image_frames
         if (context_tokens is None) != (context_mask is None):
             raise ValueError("context_tokens and context_mask go together")
-        if context_tokens is None and (image_frames is None or scene_frames is not None):
+        if frame_context is not None and (context_tokens is not None
+                                          or frame_context.num_frames != frames.shape[0]):
+            raise ValueError(f"frame_context ({frame_context.num_frames} frames) must be "
+                             f"row-aligned with frames {frames.shape}, without context_tokens")
+        if (context_tokens is None and frame_context is None
+                and (image_frames is None or scene_frames is not None)):
             raise ValueError("without host context tokens System-2 reads the frames: needs "
                              "image_frames and no scene token")
+        self.frame_context = frame_context
         self.context_tokens = context_tokens
         self.context_mask = context_mask
         # Distinct instructions in first-seen order, and each episode's row in that table.
@@ -160,13 +170,16 @@ class ChunkDataset:
         num_workers: int = 4,
         scene_stats: NormStats | None = None,
         scene_seed: int = 0,
+        feature_cache: FeatureCache | None = None,
     ) -> ChunkDataset:
         """Read every episode under `root`, cut windows, and (unless given) compute NormStats.
 
         `stats` normalises the states (proprio), and in task space the actions too;
         `action_stats` normalises joint-space actions (give both or neither). Pass the
         checkpoint's stats when resuming, so the model keeps seeing the scale it was trained on.
-        With `config.scene_token`, `scene_stats` (computed unless given) normalises the
+        With a `feature_cache` (System-2 on device, `data.feature_cache`), each window's context
+        is its frame's cached tokens, checked against the episodes read here, and no video is
+        decoded. With `config.scene_token`, `scene_stats` (computed unless given) normalises the
         episodes' environment states, and `scene_seed` seeds their frozen projection.
         """
         config.validate()
@@ -187,7 +200,12 @@ class ChunkDataset:
             if given is not None:
                 given.check_layout(layout)
 
-        episodes = _read_episodes(config, root, layout, num_workers)
+        cached = feature_cache is not None
+        episodes = _read_episodes(dataclasses.replace(config, images=config.images and not cached),
+                                  root, layout, num_workers)
+        frame_context = None if feature_cache is None else feature_cache.frame_context(
+            summarize_dataset(root, [e.path for e in episodes], [e.num_frames for e in episodes],
+                              [e.instruction for e in episodes]))
         window_frames = config.window_frames
         action_offset = window_frames - config.chunk_len
         # With padding a window may run this many frames past its episode's last one; they
@@ -273,7 +291,9 @@ class ChunkDataset:
             instructions=tuple(e.instruction for e in episodes),
             **scene,
             window_last_rows=window_last_rows,
-            image_frames=np.concatenate([e.images for e in episodes]) if config.images else None,
+            image_frames=(np.concatenate([e.images for e in episodes])
+                          if config.images and not cached else None),
+            frame_context=frame_context,
         )
 
     def __len__(self) -> int:
@@ -325,7 +345,10 @@ class ChunkDataset:
         if self.window_last_rows is not None:
             rows = np.minimum(rows, self.window_last_rows[windows][:, None])
         actions[:, :, :dim] = self.action_frames[rows]
-        if self.context_tokens is None:
+        if self.frame_context is not None:
+            context_tokens, context_mask = self.frame_context.gather(starts)
+            batch = {"context_tokens": context_tokens, "context_mask": context_mask}
+        elif self.context_tokens is None:
             batch = {INSTRUCTION_IDS_KEY: self.episode_instruction[episode]}
         else:
             context_tokens = self.context_tokens[episode]
@@ -369,6 +392,14 @@ class _Recording:
     @property
     def num_frames(self) -> int:
         return int(self.states.shape[0])
+
+
+def read_recordings(config: DataConfig, root: str | os.PathLike,
+                    num_workers: int = 4) -> list[_Recording]:
+    """Every episode under `root` as the loader reads it (states, actions, instruction and,
+    with `config.images`, the camera frames at `config.image_height` x `image_width`), in the
+    loader's order: what a feature cache is built from and checked against."""
+    return _read_episodes(config, root, get_layout(config.action_layout), num_workers)
 
 
 def _read_episodes(config: DataConfig, root: str | os.PathLike, layout: ActionLayout,

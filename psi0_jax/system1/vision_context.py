@@ -15,6 +15,11 @@ params never enter the differentiated function, so they get no gradient, no opti
 and no EMA copy without needing a stop_gradient; and the encoder compiles once (one frame size,
 one bucket). Both programs run back to back on the device, and the features never visit the
 host. The System-2 params are an argument of the encoder, not a constant folded into it.
+
+With a feature cache (`data.feature_cache`, built by `make features`) System-2 does not run at
+all: the loader hands over each window's frame's cached tokens, in the same batch keys, dtypes
+and shapes the encoder gives, so the train step is the same compiled program either way. The
+weights are still loaded, because the cache is trusted only if its fingerprint equals theirs.
 """
 
 from __future__ import annotations
@@ -29,9 +34,12 @@ from jax.sharding import Mesh
 from jaxtyping import Array, Int
 
 from psi0_jax.configs.base import to_dict
+from psi0_jax.configs.system1 import DataConfig
 from psi0_jax.configs.system2_source import System2Config
+from psi0_jax.data import feature_cache as store
 from psi0_jax.data.loader import IMAGES_KEY, INSTRUCTION_IDS_KEY
 from psi0_jax.runs import sharding
+from psi0_jax.system2.feature_cache import system2_fingerprint
 from psi0_jax.system2.features import System2Features, params_fingerprint
 from psi0_jax.system2.sources import make_system2
 
@@ -50,18 +58,47 @@ class FrozenSystem2:
     fingerprint: str  # params_fingerprint(params)
 
 
-def build_frozen_system2(config: System2Config, instructions: Sequence[str]) -> FrozenSystem2:
-    """`config`'s source (its preset's seeded random weights, or `model_dir`'s) over the
-    dataset's distinct `instructions`."""
+def load_system2(config: System2Config) -> FrozenSystem2:
+    """`config`'s source (its preset's seeded random weights, or `model_dir`'s) with no
+    instruction table yet: enough to record it and to check a feature cache against it."""
+    source = make_system2(config)
+    params = source.init_params()
+    return FrozenSystem2(config=config, source=source, params=params, instruction_table=(),
+                         token_ids=np.zeros((0, source.text_buckets[0]), np.int32),
+                         fingerprint=params_fingerprint(params))
+
+
+def with_instructions(frozen: FrozenSystem2, instructions: Sequence[str]) -> FrozenSystem2:
+    """`frozen` with the dataset's distinct `instructions` tokenized into its table."""
     instructions = tuple(instructions)
     if not instructions:
         raise ValueError("the dataset has no instructions to tokenize")
-    source = make_system2(config, instructions)
-    params = source.init_params()
-    return FrozenSystem2(config=config, source=source, params=params,
-                         instruction_table=instructions,
-                         token_ids=np.asarray(source.tokenize(instructions), np.int32),
-                         fingerprint=params_fingerprint(params))
+    return dataclasses.replace(frozen, instruction_table=instructions,
+                               token_ids=np.asarray(frozen.source.tokenize(instructions), np.int32))
+
+
+def build_frozen_system2(config: System2Config, instructions: Sequence[str]) -> FrozenSystem2:
+    """`load_system2(config)` over the dataset's distinct `instructions`."""
+    return with_instructions(load_system2(config), instructions)
+
+
+def open_feature_cache(data: DataConfig, root: str, frozen: FrozenSystem2,
+                       log: Callable[[str], None] = print) -> store.FeatureCache | None:
+    """The cache `data.feature_cache` asks for: None when off, or (auto) when no cache matches
+    `frozen`; raises FeatureCacheError (require) naming what is missing or differs."""
+    if data.feature_cache == "off":
+        return None
+    fingerprint = system2_fingerprint(frozen.source, frozen.config, frozen.fingerprint)
+    rebuild = store.rebuild_command(root, frozen.config, data.source, data.action_layout)
+    try:
+        cache = store.find_cache(root, fingerprint, rebuild)
+    except store.FeatureCacheError as error:
+        if data.feature_cache == "require":
+            raise store.FeatureCacheError(f"config field 'data.feature_cache': {error}") from None
+        log(f"[psi0_jax] data.feature_cache='auto': running System-2 on every batch, since {error}")
+        return None
+    log(f"[psi0_jax] System-2 features from the cache {cache.folder}")
+    return cache
 
 
 def encode_batch(source: System2Features, params: Any, token_table: Int[Array, "I L"],

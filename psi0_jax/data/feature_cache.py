@@ -1,0 +1,305 @@
+"""System-2 feature caches on disk: per-frame context tokens stored beside a dataset.
+
+Layout (under the dataset root):
+
+    features/<key>/manifest.json
+    features/<key>/episode_000000.tokens.npy   float16 (or float32) [T, N, D]
+    features/<key>/episode_000000.mask.npy     bool [T, N]
+
+`<key>` is a hash of the fingerprint, the System-2 inputs that decide the features (weights,
+layer, image size, text buckets, prompt template, tokenizer, image processor, width), so caches
+of several System-2 configurations live side by side and a lookup never opens the wrong one.
+The manifest holds the fingerprint itself (so a refusal can name the field that differs), the
+System-2 config that built it, and what the dataset looked like (episode count, frame counts,
+instructions), so a dataset that changed since is refused too.
+
+Why one pair of .npy files per episode: np.load(mmap_mode="r") maps them, so training reads
+the rows a batch needs instead of holding every frame's tokens in memory, and a dataset's own
+unit (the episode) stays the unit of the check.
+
+Atomicity: a build writes into `features/<key>.partial` and renames it into place once the
+manifest is written last, so a folder named `<key>` is always complete. A killed build leaves
+only the staging folder, which the next build deletes before starting over.
+
+This module is storage only (numpy, no model code); `psi0_jax.system2.feature_cache` builds
+caches and `psi0_jax.system1.vision_context` opens them for training.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import shutil
+import uuid
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+from jaxtyping import Bool, Float, Int
+
+from psi0_jax.configs.system2_source import System2Config
+
+FEATURES_DIR = "features"
+MANIFEST_NAME = "manifest.json"
+STAGING_SUFFIX = ".partial"
+FORMAT_VERSION = 1
+CACHE_DTYPES = ("float16", "float32")
+
+
+class FeatureCacheError(ValueError):
+    """A feature cache that cannot be used: missing, of another System-2, of another dataset,
+    half-written or damaged. The message names the field or file and the rebuild command."""
+
+
+def cache_key(fingerprint: dict[str, Any]) -> str:
+    """The folder name of the cache for `fingerprint` (a JSON-able dict)."""
+    text = json.dumps(fingerprint, sort_keys=True, separators=(",", ":"))
+    return hashlib.blake2b(text.encode(), digest_size=8).hexdigest()
+
+
+def features_root(root: str | os.PathLike) -> str:
+    return os.path.join(os.fspath(root), FEATURES_DIR)
+
+
+def cache_path(root: str | os.PathLike, key: str) -> str:
+    return os.path.join(features_root(root), key)
+
+
+def staging_path(root: str | os.PathLike, key: str) -> str:
+    return cache_path(root, key) + STAGING_SUFFIX
+
+
+def episode_files(index: int) -> tuple[str, str]:
+    return f"episode_{index:06d}.tokens.npy", f"episode_{index:06d}.mask.npy"
+
+
+def rebuild_command(root: str | os.PathLike, system2: System2Config, data_source: str = "lerobot",
+                    action_layout: str = "g1_36") -> str:
+    """The `make features` line that builds the cache for `system2` over the dataset at `root`:
+    the System-2 fields that differ from their defaults become flags, so the command builds the
+    same fingerprint the caller asked for."""
+    flags = []
+    if data_source != "lerobot":
+        flags.append(f"--data.source {data_source}")
+    if action_layout != "g1_36":
+        flags.append(f"--data.action-layout {action_layout}")
+    defaults = System2Config(source="qwen3_vl")
+    for field in dataclasses.fields(System2Config):
+        value = getattr(system2, field.name)
+        if value != getattr(defaults, field.name):
+            shown = " ".join(map(str, value)) if isinstance(value, tuple) else value
+            flags.append(f"--system2.{field.name.replace('_', '-')} {shown if shown != '' else repr('')}")
+    args = f' ARGS="{" ".join(flags)}"' if flags else ""
+    return f"make features DATA={os.fspath(root)}{args}"
+
+
+@dataclasses.dataclass(frozen=True)
+class DatasetSummary:
+    """What a cache checks a dataset against: its episodes, in order, with their lengths and
+    instructions (paths relative to the dataset root, so a moved dataset keeps its cache)."""
+
+    episodes: tuple[str, ...]
+    frame_counts: tuple[int, ...]
+    instructions: tuple[str, ...]
+
+    def to_json_dict(self) -> dict[str, Any]:
+        return {"num_episodes": len(self.episodes), "episodes": list(self.episodes),
+                "frame_counts": list(self.frame_counts), "instructions": list(self.instructions)}
+
+
+def summarize_dataset(root: str | os.PathLike, paths: Sequence[str], frame_counts: Sequence[int],
+                      instructions: Sequence[str]) -> DatasetSummary:
+    root = os.path.abspath(os.fspath(root))
+    return DatasetSummary(tuple(os.path.relpath(os.path.abspath(p), root) for p in paths),
+                          tuple(int(n) for n in frame_counts), tuple(instructions))
+
+
+def write_episode(staging: str, index: int, tokens: Float[np.ndarray, "T N D"],
+                  mask: Bool[np.ndarray, "T N"], dtype: str) -> dict[str, Any]:
+    """Episode `index`'s arrays into the staging folder; returns its manifest entry."""
+    stored = tokens.astype(dtype)
+    if not np.isfinite(stored).all():
+        raise FeatureCacheError(
+            f"episode {index}: System-2 features overflow {dtype} (largest magnitude "
+            f"{float(np.abs(tokens).max()):.3g}); build with --dtype float32")
+    tokens_name, mask_name = episode_files(index)
+    for name, array in ((tokens_name, stored), (mask_name, mask.astype(bool))):
+        with open(os.path.join(staging, name), "wb") as f:
+            np.save(f, array)
+            f.flush()
+            os.fsync(f.fileno())
+    return {"episode": index, "frames": int(tokens.shape[0]), "tokens": tokens_name,
+            "mask": mask_name}
+
+
+def begin_staging(root: str | os.PathLike, key: str) -> str:
+    """A fresh, empty staging folder for `key`: whatever a killed build left there is deleted
+    (it is never complete: the rename that completes a build removes the staging name)."""
+    staging = staging_path(root, key)
+    if os.path.lexists(staging):
+        shutil.rmtree(staging)
+    os.makedirs(staging)
+    return staging
+
+
+def commit_staging(staging: str, manifest: dict[str, Any]) -> str:
+    """Write the manifest last, then rename the staging folder into place (replacing an older
+    cache of the same key). Returns the cache folder."""
+    final = staging[: -len(STAGING_SUFFIX)]
+    tmp = os.path.join(staging, MANIFEST_NAME + ".tmp")
+    with open(tmp, "w") as f:
+        json.dump(manifest, f, indent=2)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, os.path.join(staging, MANIFEST_NAME))
+    if os.path.lexists(final):
+        # Two renames: between them the key is briefly absent (a later build makes it again),
+        # never half-written.
+        old = f"{final}.old-{uuid.uuid4().hex[:8]}"
+        os.rename(final, old)
+        os.rename(staging, final)
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        os.rename(staging, final)
+    return final
+
+
+def read_manifest(folder: str) -> dict[str, Any]:
+    path = os.path.join(folder, MANIFEST_NAME)
+    try:
+        with open(path) as f:
+            manifest = json.load(f)
+    except FileNotFoundError:
+        raise FeatureCacheError(f"{path}: missing (the cache folder is damaged)") from None
+    except json.JSONDecodeError as error:
+        raise FeatureCacheError(f"{path}: not valid JSON ({error})") from None
+    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT_VERSION:
+        raise FeatureCacheError(f"{path}: not a feature cache manifest of format {FORMAT_VERSION}")
+    return manifest
+
+
+def fingerprint_differences(found: dict[str, Any], wanted: dict[str, Any]) -> list[str]:
+    """'field: cache X, config Y' for every fingerprint entry that differs."""
+    return [f"{name}: cache {found.get(name)!r}, config {wanted.get(name)!r}"
+            for name in sorted(set(found) | set(wanted)) if found.get(name) != wanted.get(name)]
+
+
+def other_caches(root: str | os.PathLike, key: str) -> list[tuple[str, dict[str, Any]]]:
+    """Complete caches of other keys under `root`, with their manifests."""
+    base = features_root(root)
+    if not os.path.isdir(base):
+        return []
+    found = []
+    for name in sorted(os.listdir(base)):
+        folder = os.path.join(base, name)
+        if name == key or not os.path.isdir(folder) or "." in name:
+            continue
+        try:
+            found.append((name, read_manifest(folder)))
+        except FeatureCacheError:
+            continue
+    return found
+
+
+class FrameContext:
+    """Cached context tokens, row-aligned with a loader's concatenated frames: `gather(rows)`
+    gives the tokens and mask of those frames, read from the memory-mapped episode files."""
+
+    def __init__(self, tokens: Sequence[np.ndarray], masks: Sequence[np.ndarray]):
+        self.tokens = list(tokens)
+        self.masks = list(masks)
+        self.offsets = np.cumsum([0] + [len(t) for t in self.tokens])
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.offsets[-1])
+
+    def gather(self, rows: Int[np.ndarray, " B"]
+               ) -> tuple[Float[np.ndarray, "B N D"], Bool[np.ndarray, "B N"]]:
+        episodes = np.searchsorted(self.offsets, rows, side="right") - 1
+        local = rows - self.offsets[episodes]
+        tokens = np.stack([self.tokens[e][t] for e, t in zip(episodes, local, strict=True)])
+        masks = np.stack([self.masks[e][t] for e, t in zip(episodes, local, strict=True)])
+        return tokens.astype(np.float32), masks.astype(bool)
+
+
+@dataclasses.dataclass(frozen=True)
+class FeatureCache:
+    """A complete cache whose fingerprint equals the configured System-2's."""
+
+    folder: str
+    manifest: dict[str, Any]
+    rebuild: str  # the command that rebuilds it, for error messages
+
+    def frame_context(self, dataset: DatasetSummary) -> FrameContext:
+        """The cache's arrays for `dataset`, after checking it is the dataset the cache was
+        built from and that every file is whole."""
+        recorded = self.manifest["dataset"]
+        for name, now in (("episodes", list(dataset.episodes)),
+                          ("frame_counts", list(dataset.frame_counts)),
+                          ("instructions", list(dataset.instructions))):
+            if recorded.get(name) != now:
+                raise FeatureCacheError(
+                    f"{self.folder}: built for another version of the dataset (its {name} "
+                    f"differ: cache {_short(recorded.get(name))}, dataset {_short(now)}); "
+                    f"rebuild it with: {self.rebuild}")
+        shape = tuple(self.manifest["token_shape"])
+        tokens, masks = [], []
+        for entry, frames in zip(self.manifest["files"], dataset.frame_counts, strict=True):
+            token_file = os.path.join(self.folder, entry["tokens"])
+            mask_file = os.path.join(self.folder, entry["mask"])
+            token_array = _open_array(token_file, (frames, *shape), self.manifest["dtype"],
+                                      self.rebuild)
+            mask_array = _open_array(mask_file, (frames, shape[0]), "bool", self.rebuild)
+            tokens.append(token_array)
+            masks.append(mask_array)
+        return FrameContext(tokens, masks)
+
+
+def _short(value: Any) -> str:
+    text = repr(value)
+    return text if len(text) <= 120 else text[:117] + "..."
+
+
+def _open_array(path: str, shape: tuple[int, ...], dtype: str, rebuild: str) -> np.ndarray:
+    try:
+        array = np.load(path, mmap_mode="r")
+    except (OSError, ValueError) as error:
+        raise FeatureCacheError(f"{path}: unreadable or truncated ({error}); rebuild the cache "
+                                f"with: {rebuild}") from None
+    if array.shape != shape or array.dtype != np.dtype(dtype):
+        raise FeatureCacheError(f"{path}: expected {dtype} {list(shape)}, found {array.dtype} "
+                                f"{list(array.shape)}; rebuild the cache with: {rebuild}")
+    return array
+
+
+def find_cache(root: str | os.PathLike, fingerprint: dict[str, Any], rebuild: str) -> FeatureCache:
+    """The complete cache under `root` for `fingerprint`, or a FeatureCacheError saying why
+    there is none: a half-written build, or caches of another System-2 (naming the fields that
+    differ), or nothing at all."""
+    key = cache_key(fingerprint)
+    folder = cache_path(root, key)
+    if os.path.isdir(folder):
+        manifest = read_manifest(folder)
+        differences = fingerprint_differences(manifest.get("fingerprint", {}), fingerprint)
+        if differences:  # a hand-edited or colliding manifest
+            raise FeatureCacheError(f"{folder}: its fingerprint differs from the configured "
+                                    f"System-2 ({'; '.join(differences)}); rebuild it with: "
+                                    f"{rebuild}")
+        return FeatureCache(folder, manifest, rebuild)
+    if os.path.isdir(staging_path(root, key)):
+        raise FeatureCacheError(
+            f"{staging_path(root, key)}: a feature cache build for this System-2 was killed "
+            f"half-way; run it again (it deletes the half-written folder first): {rebuild}")
+    others = other_caches(root, key)
+    if others:
+        name, manifest = min(others, key=lambda item: len(fingerprint_differences(
+            item[1].get("fingerprint", {}), fingerprint)))
+        differences = fingerprint_differences(manifest.get("fingerprint", {}), fingerprint)
+        raise FeatureCacheError(
+            f"{features_root(root)}: the feature cache there ({name}) was built by another "
+            f"System-2 ({'; '.join(differences)}); build one for this System-2 with: {rebuild}")
+    raise FeatureCacheError(f"{features_root(root)}: no System-2 feature cache for this "
+                            f"dataset; build it with: {rebuild}")
