@@ -149,8 +149,11 @@ def train(config: TrainConfig, devices: list[jax.Device] | None = None) -> Train
     # System-2's weights come first: a feature cache is checked against their fingerprint.
     system2 = load_system2(config.system2) if feature_source_for(config) is None else None
     dataset = build_dataset(config, run_dir, state_stats, action_stats, scene_stats, system2)
-    if system2 is not None and dataset.frame_context is None:
-        system2 = with_instructions(system2, dataset.instruction_table)
+    if system2 is not None:
+        # From a cache, System-2 never runs: only its fingerprint and config are recorded, so
+        # its weights need not stay in memory for the whole run.
+        system2 = (with_instructions(system2, dataset.instruction_table)
+                   if dataset.frame_context is None else dataclasses.replace(system2, params=None))
     if primary:
         with open(os.path.join(run_dir, "config.json"), "w") as f:
             f.write(to_json(config))
