@@ -211,3 +211,27 @@ def test_config_checks_name_the_field(tmp_path):
         base = feature_cache.FeatureCacheConfig(data=dataclasses.replace(config.data, path="x"))
         with pytest.raises(ConfigError, match=field.replace(".", r"\.")):
             dataclasses.replace(base, **changes).validate()
+
+
+def test_a_build_interrupted_after_its_first_episode_leaves_only_staging(tmp_path, monkeypatch):
+    config = vlm_config(write_dataset(tmp_path / "data", images=True), str(tmp_path / "run"))
+    write = store.write_episode
+
+    def killed_at_episode_1(staging, index, *args):
+        if index == 1:
+            raise KeyboardInterrupt  # what a Ctrl-C between two episode files raises
+        return write(staging, index, *args)
+
+    monkeypatch.setattr(store, "write_episode", killed_at_episode_1)
+    with pytest.raises(KeyboardInterrupt):
+        feature_cache.main(cli_args(config))
+    monkeypatch.setattr(store, "write_episode", write)
+    leftovers = os.listdir(os.path.join(config.data.path, store.FEATURES_DIR))
+    assert len(leftovers) == 1 and leftovers[0].endswith(store.STAGING_SUFFIX)
+    frozen = load_system2(config.system2)
+    with pytest.raises(store.FeatureCacheError, match="killed half-way"):
+        trainer.build_dataset(cached(config), str(tmp_path / "run"), system2=frozen)
+    result = feature_cache.main(cli_args(config))
+    assert os.listdir(os.path.join(config.data.path, store.FEATURES_DIR)) == [result.key]
+    assert trainer.build_dataset(cached(config), str(tmp_path / "run"),
+                                 system2=frozen).frame_context.num_frames == sum(LENGTHS)
