@@ -116,22 +116,39 @@ def summarize_dataset(root: str | os.PathLike, paths: Sequence[str], frame_count
                           tuple(int(n) for n in frame_counts), tuple(instructions))
 
 
-def write_episode(staging: str, index: int, tokens: Float[np.ndarray, "T N D"],
-                  mask: Bool[np.ndarray, "T N"], dtype: str) -> dict[str, Any]:
-    """Episode `index`'s arrays into the staging folder; returns its manifest entry."""
-    stored = tokens.astype(dtype)
-    if not np.isfinite(stored).all():
-        raise FeatureCacheError(
-            f"episode {index}: System-2 features overflow {dtype} (largest magnitude "
-            f"{float(np.abs(tokens).max()):.3g}); build with --dtype float32")
-    tokens_name, mask_name = episode_files(index)
-    for name, array in ((tokens_name, stored), (mask_name, mask.astype(bool))):
-        with open(os.path.join(staging, name), "wb") as f:
-            np.save(f, array)
-            f.flush()
-            os.fsync(f.fileno())
-    return {"episode": index, "frames": int(tokens.shape[0]), "tokens": tokens_name,
-            "mask": mask_name}
+class EpisodeWriter:
+    """Episode `index`'s two arrays in the staging folder, written as rows arrive (memory-mapped
+    .npy files, so a build holds one batch of tokens in memory, not the dataset's)."""
+
+    def __init__(self, staging: str, index: int, frames: int, token_shape: tuple[int, int],
+                 dtype: str):
+        self.index, self.frames, self.dtype = index, frames, dtype
+        self.tokens_name, self.mask_name = episode_files(index)
+        self.paths = [os.path.join(staging, self.tokens_name), os.path.join(staging, self.mask_name)]
+        self.tokens = np.lib.format.open_memmap(self.paths[0], "w+", dtype,
+                                                (frames, *token_shape))
+        self.mask = np.lib.format.open_memmap(self.paths[1], "w+", bool, (frames, token_shape[0]))
+
+    def write(self, begin: int, tokens: Float[np.ndarray, "R N D"],
+              mask: Bool[np.ndarray, "R N"]) -> None:
+        """Rows begin .. begin + R of the episode."""
+        stored = tokens.astype(self.dtype)
+        if not np.isfinite(stored).all():
+            raise FeatureCacheError(
+                f"episode {self.index}: System-2 features overflow {self.dtype} (largest "
+                f"magnitude {float(np.abs(tokens).max()):.3g}); build with --dtype float32")
+        self.tokens[begin : begin + len(tokens)] = stored
+        self.mask[begin : begin + len(mask)] = mask
+
+    def close(self) -> dict[str, Any]:
+        """Flush to disk; returns the episode's manifest entry."""
+        for array, path in ((self.tokens, self.paths[0]), (self.mask, self.paths[1])):
+            array.flush()
+            with open(path, "rb+") as f:
+                os.fsync(f.fileno())
+        self.tokens = self.mask = None
+        return {"episode": self.index, "frames": self.frames, "tokens": self.tokens_name,
+                "mask": self.mask_name}
 
 
 def begin_staging(root: str | os.PathLike, key: str) -> str:

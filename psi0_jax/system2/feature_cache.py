@@ -13,8 +13,10 @@ the result is cast exactly as the training path casts it (float32), then stored 
 Storage dtype: float16 by default. The VLM runs in bf16, so its hidden states carry 8 bits of
 mantissa before the float32 projection to System-1's width; float16 keeps 11, a relative
 rounding of at most 2^-11 (~4.9e-4) on each stored value, at half float32's disk and read
-traffic. `--dtype float32` stores the training path's values as they are (equal up to the
-last bits that XLA's batch-size-dependent kernels may change).
+traffic. `--dtype float32` stores the training path's values as they are: bit-identical to
+a live encode at the same batch size. At another batch size the live path itself differs by
+up to ~3e-4 relative (XLA's bf16 kernels round differently; measured on CPU with the tiny
+preset), the same order as float16's rounding, which is why float16 is the default.
 
 Re-running is cheap: a complete cache of the same fingerprint whose dataset check passes is
 left alone ("up to date"); a half-written one (a killed build), a damaged one or one of an
@@ -27,7 +29,7 @@ import dataclasses
 import hashlib
 import os
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from typing import Any
 
 import jax
@@ -97,21 +99,19 @@ def dataset_config(config: FeatureCacheConfig) -> DataConfig:
 
 
 def encode_frames(source: System2Features, params: Params, images: np.ndarray,
-                  token_ids: np.ndarray, batch_size: int) -> tuple[np.ndarray, np.ndarray]:
-    """float32 tokens [F, N, D] and mask [F, N] of frames [F, H, W, 3] with their prompt ids
-    [F, L], in batches of `batch_size` (the last padded by repeating its final row)."""
+                  token_ids: np.ndarray, batch_size: int
+                  ) -> Iterator[tuple[int, np.ndarray, np.ndarray]]:
+    """(first row, float32 tokens [R, N, D], mask [R, N]) of frames [F, H, W, 3] with their
+    prompt ids [F, L], batch by batch (the last padded by repeating its final row, so the
+    encoder compiles once)."""
     encode = jax.jit(lambda p, x, t: tuple(source.encode(p, x, t)))
     count = images.shape[0]
-    tokens = np.zeros((count, source.num_tokens, source.feature_dim), np.float32)
-    mask = np.zeros((count, source.num_tokens), bool)
     for begin in range(0, count, batch_size):
         rows = np.minimum(np.arange(begin, begin + batch_size), count - 1)
-        out_tokens, out_mask = jax.device_get(encode(params, images[rows], token_ids[rows]))
+        tokens, mask = jax.device_get(encode(params, images[rows], token_ids[rows]))
         end = min(begin + batch_size, count)
         # The training path casts to float32 the same way (vision_context.encode_batch).
-        tokens[begin:end] = np.asarray(out_tokens, np.float32)[: end - begin]
-        mask[begin:end] = np.asarray(out_mask)[: end - begin]
-    return tokens, mask
+        yield begin, np.asarray(tokens, np.float32)[: end - begin], np.asarray(mask)[: end - begin]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -153,13 +153,21 @@ def build_feature_cache(config: FeatureCacheConfig, log=print) -> BuildResult:
     images = np.concatenate([e.images for e in episodes])
     rows = np.concatenate([np.full(e.num_frames, table.index(e.instruction)) for e in episodes])
     start = time.perf_counter()
-    tokens, mask = encode_frames(source, params, images, prompt_ids[rows], config.batch_size)
-    files, offset = [], 0
-    for index, episode in enumerate(episodes):
-        end = offset + episode.num_frames
-        files.append(store.write_episode(staging, index, tokens[offset:end], mask[offset:end],
-                                         config.dtype))
-        offset = end
+    offsets = np.cumsum([0] + [e.num_frames for e in episodes])
+    writers = [store.EpisodeWriter(staging, index, episode.num_frames,
+                                   (source.num_tokens, source.feature_dim), config.dtype)
+               for index, episode in enumerate(episodes)]
+    for begin, tokens, mask in encode_frames(source, params, images, prompt_ids[rows],
+                                             config.batch_size):
+        # A batch may straddle episodes: each writer takes its own rows.
+        for index in range(np.searchsorted(offsets, begin, "right") - 1, len(episodes)):
+            lo, hi = max(begin, offsets[index]), min(begin + len(tokens), offsets[index + 1])
+            if lo >= hi:
+                break
+            writers[index].write(int(lo - offsets[index]), tokens[lo - begin : hi - begin],
+                                 mask[lo - begin : hi - begin])
+    files = [writer.close() for writer in writers]
+    offset = int(offsets[-1])
     manifest = {
         "format": store.FORMAT_VERSION,
         "key": key,

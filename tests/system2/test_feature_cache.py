@@ -81,11 +81,25 @@ def live_and_cached_batches(config, run_dir):
     live = trainer.build_dataset(config, run_dir)
     batch = live.batch_at(0, 4, seed=0)
     frozen = build_frozen_system2(config.system2, live.instruction_table)
-    encoded = jax.jit(lambda p, t, b: encode_batch(frozen.source, p, t, b))(
-        frozen.params, frozen.token_ids, batch)
+    encode = jax.jit(lambda p, t, b: encode_batch(frozen.source, p, t, b))
+    encoded = encode(frozen.params, frozen.token_ids, batch)
     from_cache = trainer.build_dataset(cached(config), run_dir, system2=load_system2(config.system2))
     assert from_cache.frame_context is not None and from_cache.image_frames is None
-    return jax.device_get(encoded), from_cache.batch_at(0, 4, seed=0)
+    # Every frame, too (the build's batches straddle episodes), live in batches of the same size
+    # 4: XLA's bf16 kernels round differently at other batch sizes (up to ~3e-4 relative on
+    # CPU), live or cached alike.
+    count = sum(LENGTHS)
+    frame_instruction = live.episode_instruction[np.repeat(np.arange(len(LENGTHS)), LENGTHS)]
+    every = []
+    for begin in range(0, count, 4):
+        rows = np.minimum(np.arange(begin, begin + 4), count - 1)
+        every.append(jax.device_get(encode(frozen.params, frozen.token_ids, {
+            "images": live.image_frames[rows], "instruction_ids": frame_instruction[rows]})))
+    every_live = {key: np.concatenate([e[key] for e in every])[:count]
+                  for key in ("context_tokens", "context_mask")}
+    tokens, mask = from_cache.frame_context.gather(np.arange(count))
+    return (jax.device_get(encoded), from_cache.batch_at(0, 4, seed=0),
+            (every_live, {"context_tokens": tokens, "context_mask": mask}))
 
 
 @pytest.mark.parametrize("dtype", ["float16", "float32"])
@@ -96,17 +110,19 @@ def test_cached_context_equals_the_live_encoders(built, tmp_path, dtype):
                                ignore=shutil.ignore_patterns(store.FEATURES_DIR))
         config = dataclasses.replace(config, data=dataclasses.replace(config.data, path=str(path)))
         feature_cache.main(cli_args(config, "--dtype", "float32"))
-    live, from_cache = live_and_cached_batches(config, str(tmp_path / "run"))
+    live, from_cache, (every_live, every_cached) = live_and_cached_batches(
+        config, str(tmp_path / "run"))
     assert set(from_cache) == set(live)
     for key in ("proprio", "actions", "action_mask"):
         np.testing.assert_array_equal(from_cache[key], live[key])
-    np.testing.assert_array_equal(from_cache["context_mask"], live["context_mask"])
     assert from_cache["context_tokens"].dtype == np.float32
     # float16 rounds each value by at most 2^-11 relative; float32 differs at most in the last
-    # bits a batch of another size may change in XLA's kernels.
+    # bits a batch of another size may change in XLA's kernels (none on this CPU).
     rtol = 2.0**-11 if dtype == "float16" else 1e-6
-    np.testing.assert_allclose(from_cache["context_tokens"], live["context_tokens"], rtol=rtol,
-                               atol=1e-6)
+    for cached_batch, live_batch in ((from_cache, live), (every_cached, every_live)):
+        np.testing.assert_array_equal(cached_batch["context_mask"], live_batch["context_mask"])
+        np.testing.assert_allclose(cached_batch["context_tokens"], live_batch["context_tokens"],
+                                   rtol=rtol, atol=1e-6)
 
 
 def test_training_reads_the_cache_without_running_system2(built, tmp_path, monkeypatch):
@@ -213,19 +229,19 @@ def test_config_checks_name_the_field(tmp_path):
             dataclasses.replace(base, **changes).validate()
 
 
-def test_a_build_interrupted_after_its_first_episode_leaves_only_staging(tmp_path, monkeypatch):
+def test_a_build_interrupted_in_its_second_episode_leaves_only_staging(tmp_path, monkeypatch):
     config = vlm_config(write_dataset(tmp_path / "data", images=True), str(tmp_path / "run"))
-    write = store.write_episode
+    write = store.EpisodeWriter.write
 
-    def killed_at_episode_1(staging, index, *args):
-        if index == 1:
-            raise KeyboardInterrupt  # what a Ctrl-C between two episode files raises
-        return write(staging, index, *args)
+    def killed_in_episode_1(writer, *args):
+        if writer.index == 1:
+            raise KeyboardInterrupt  # what a Ctrl-C while the second episode encodes raises
+        return write(writer, *args)
 
-    monkeypatch.setattr(store, "write_episode", killed_at_episode_1)
+    monkeypatch.setattr(store.EpisodeWriter, "write", killed_in_episode_1)
     with pytest.raises(KeyboardInterrupt):
         feature_cache.main(cli_args(config))
-    monkeypatch.setattr(store, "write_episode", write)
+    monkeypatch.setattr(store.EpisodeWriter, "write", write)
     leftovers = os.listdir(os.path.join(config.data.path, store.FEATURES_DIR))
     assert len(leftovers) == 1 and leftovers[0].endswith(store.STAGING_SUFFIX)
     frozen = load_system2(config.system2)
