@@ -32,7 +32,6 @@ import hashlib
 import json
 import os
 import shutil
-import uuid
 from collections.abc import Sequence
 from typing import Any
 
@@ -40,6 +39,7 @@ import numpy as np
 from jaxtyping import Bool, Float, Int
 
 from psi0_jax.configs.system2_source import System2Config
+from psi0_jax.data.lerobot.write import commit_staged_dir
 
 FEATURES_DIR = "features"
 MANIFEST_NAME = "manifest.json"
@@ -171,15 +171,9 @@ def commit_staging(staging: str, manifest: dict[str, Any]) -> str:
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, os.path.join(staging, MANIFEST_NAME))
-    if os.path.lexists(final):
-        # Two renames: between them the key is briefly absent (a later build makes it again),
-        # never half-written.
-        old = f"{final}.old-{uuid.uuid4().hex[:8]}"
-        os.rename(final, old)
-        os.rename(staging, final)
-        shutil.rmtree(old, ignore_errors=True)
-    else:
-        os.rename(staging, final)
+    # Between its two renames the key is briefly absent (a later build makes it again), never
+    # half-written.
+    commit_staged_dir(staging, final)
     return final
 
 

@@ -2,7 +2,7 @@
 out the indices, tasks, per-frame tables and stats both versions share, and `_write_v21` /
 `_write_v3` lay the files out. Writing is atomic at the dataset level: every file goes into a
 sibling staging folder (each file itself under a temporary name, renamed when complete) and the
-folder is renamed onto `root` only when everything is written (`_commit`), so an interrupted
+folder is renamed onto `root` only when everything is written (`commit_staged_dir`), so an interrupted
 write never leaves a dataset that looks complete, and an existing dataset being overwritten
 stays readable until the new one replaces it.
 
@@ -145,7 +145,7 @@ def write_lerobot_dataset(
         else:
             _write_v3(staging, plan, robot_type, chunk_size, data_file_size_mb,
                       video_file_size_mb)
-        _commit(staging, root)
+        commit_staged_dir(staging, root)
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
         raise
@@ -525,7 +525,7 @@ def _write_jsonl(path: str, rows: Iterable[Any]) -> None:
     _write_text(path, "".join(json.dumps(row, ensure_ascii=False) + "\n" for row in rows))
 
 
-def _commit(staging: str, root: str) -> None:
+def commit_staged_dir(staging: str, root: str) -> None:
     """Move the complete staging folder onto `root`, replacing what was there."""
     if os.path.lexists(root):
         # Two renames: between them `root` is briefly absent (never half-written); a crash
