@@ -20,7 +20,7 @@ The reach expert, per 30 Hz control step (a pure function of the task state):
 - the 8 commands ask to stand still: torso level, nominal height, zero velocity, and the current
   heading as target yaw.
 
-`record_demonstrations` runs `lax.scan` over time inside `vmap` over episodes, in one `jit`.
+`record_demonstrations` runs `lax.scan` over time of frames vmapped over episodes, in one `jit`.
 Each frame t records the proprioception `states[t]` the expert saw and the action `actions[t]`
 it sent (the LeRobot convention: both rows share a timestamp), at the task's 30 Hz; with a
 camera, also the head camera's frame of the same physics state, ray-cast inside the program
@@ -94,31 +94,29 @@ def make_demo_rollout(task: LocoManipulationTask, expert: ExpertPolicy, num_epis
                       episode_steps: int, camera: CameraConfig | None = None,
                       depth: bool = False) -> Callable[[Key[Array, ""]], dict[str, Array]]:
     """One jitted program: reset `num_episodes` worlds and roll the expert `episode_steps`
-    control steps in each (vmap over episodes, `lax.scan` over time). With `camera`, every
-    frame also renders the head camera (and its depth with `depth`)."""
+    control steps in all of them (`lax.scan` over time of frames vmapped over episodes). With
+    `camera`, every frame also renders the head camera (and its depth with `depth`)."""
     # Built on the host once: the geoms to cast against and the camera, resolved by name.
     render = None if camera is None else make_camera_renderer(task.mj_model, camera,
                                                               c.HEAD_CAMERA)
 
-    def one_episode(key: Key[Array, ""]) -> dict[str, Array]:
-        start = task.reset(key)
+    def frame(state: State) -> tuple[State, dict[str, Array]]:
+        action = expert(state)
+        after = task.step(state, action)
+        record = {"states": state.obs["state"], "actions": action,
+                  "scene_states": task.scene_state(state.obs),
+                  "success": after.info["success"], "fallen": after.info["fallen"],
+                  "distance": after.metrics["distance"],
+                  "nonfinite": after.metrics["nonfinite_resets"] > 0}
+        if render is not None:
+            rgb, z_depth, _ = render(state.pipeline_state)
+            record["images"] = rgb
+            if depth:
+                record["depth"] = z_depth
+        return after, record
 
-        def frame(state: State, _):
-            action = expert(state)
-            after = task.step(state, action)
-            record = {"states": state.obs["state"], "actions": action,
-                      "scene_states": task.scene_state(state.obs),
-                      "success": after.info["success"], "fallen": after.info["fallen"],
-                      "distance": after.metrics["distance"],
-                      "nonfinite": after.metrics["nonfinite_resets"] > 0}
-            if render is not None:
-                rgb, z_depth, _ = render(state.pipeline_state)
-                record["images"] = rgb
-                if depth:
-                    record["depth"] = z_depth
-            return after, record
-
-        final, trajectory = jax.lax.scan(frame, start, None, length=episode_steps)
+    def summary(start: State, final: State, trajectory: dict[str, Array]) -> dict[str, Array]:
+        """One episode's record from its [T, ...] trajectory."""
         succeeded = jnp.any(trajectory["success"])
         # The step at which the predicate first held (episode_steps if never).
         success_step = jnp.where(succeeded, jnp.argmax(trajectory["success"]), episode_steps)
@@ -143,7 +141,14 @@ def make_demo_rollout(task: LocoManipulationTask, expert: ExpertPolicy, num_epis
 
     @jax.jit
     def rollout(key: Key[Array, ""]) -> dict[str, Array]:
-        return jax.vmap(one_episode)(jax.random.split(key, num_episodes))
+        # A scan of batched frames rather than a vmap of per-episode scans: the same program,
+        # but vmapping a scan makes JAX re-batch the traced MJX step until its carry's batch
+        # axes settle, which takes longer than tracing the step itself.
+        start = jax.vmap(task.reset)(jax.random.split(key, num_episodes))
+        final, trajectory = jax.lax.scan(lambda state, _: jax.vmap(frame)(state), start, None,
+                                         length=episode_steps)
+        trajectory = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), trajectory)  # [E, T, ...]
+        return jax.vmap(summary)(start, final, trajectory)
 
     return rollout
 
