@@ -33,9 +33,12 @@ IMAGE_SOURCES = ("synthetic", "egodex", "lerobot")
 SOURCE_LAYOUTS = {"synthetic": ("egodex48",), "egodex": ("egodex48",),
                   "lerobot": tuple(ACTION_LAYOUTS), "synthetic_g1": ("g1_36",)}
 NORMALIZATIONS = ("zscore", "quantile")
-# System-2 sources System-1 trains on: the hashed-word stand-in (host features per episode) or
-# Qwen3-VL over each window's camera frame and instruction (TrainConfig.system2 configures it).
-FEATURE_SOURCES = ("text_projection", "qwen3_vl")
+# System-2 sources System-1 trains on: the hashed-word stand-in (host features per episode),
+# Qwen3-VL over each window's camera frame and instruction, or points3d's scene tokens from the
+# frame's depth (the last two run on device; TrainConfig.system2 configures them).
+FEATURE_SOURCES = ("text_projection", "qwen3_vl", "points3d")
+# The feature sources that read the loader's frames on device (system1.vision_context).
+DEVICE_FEATURE_SOURCES = ("qwen3_vl", "points3d")
 # DataConfig.feature_cache: whether System-1 reads System-2's features from `make features`'s
 # cache beside the dataset instead of running the VLM every batch.
 FEATURE_CACHE_MODES = ("off", "auto", "require")
@@ -235,8 +238,9 @@ class DataConfig:
     batch_size: int = 8  # global batch size, split across data-parallel devices
     num_context_tokens: int = 8  # System-2 feature tokens per sample
     # System-2 whose features are the context: "text_projection", the built-in blind stand-in
-    # (see README), or "qwen3_vl", the frozen VLM over each window's head camera frame and its
-    # instruction (needs data.images; configured by TrainConfig.system2)
+    # (see README), "qwen3_vl", the frozen VLM over each window's head camera frame and its
+    # instruction (needs data.images), or "points3d", 3D scene tokens from the frame's depth
+    # and colour (needs data.images and data.depth); both configured by TrainConfig.system2
     feature_source: str = "text_projection"
     # With feature_source 'qwen3_vl': "off" runs System-2 on every batch; "require" reads each
     # window's frame's tokens from the cache `make features` wrote beside the dataset (no VLM
@@ -264,6 +268,11 @@ class DataConfig:
     # head camera video column (`make demos ARGS="--camera"` records it). Off, no video is
     # read and batches hold BATCH_KEYS alone.
     images: bool = False
+    # Also give the head camera's z-depth of the same frame, as batch["depth"] float32
+    # [B, H, W] in metres (0: nothing hit), resized (nearest) to the frames' size: a LeRobot
+    # dataset's observation.images.head_depth (`make demos ARGS="--camera --depth"`). Needs
+    # data.images; System-2 points3d reads it.
+    depth: bool = False
     image_height: int = 64  # frames are resized to this (the System-2 tiny preset's size)
     image_width: int = 64
     # LeRobot video frames are matched to the parquet rows by timestamp, each row taking the
@@ -321,6 +330,11 @@ class DataConfig:
               f"LeRobot dataset recorded with the head camera), got source {self.source!r}")
         check(self.image_height > 0 and self.image_width > 0, f"{prefix}.image_height",
               f"image of zero size: {self.image_height}x{self.image_width}")
+        check(not self.depth or self.images, f"{prefix}.depth",
+              "depth comes with the camera frames: set data.images=True as well")
+        check(not self.depth or self.source == "lerobot", f"{prefix}.depth",
+              f"needs a LeRobot dataset recorded with the head camera's depth (make demos "
+              f"ARGS=\"--camera --depth\"), got source {self.source!r}")
         check(self.frame_tolerance_s >= 0, f"{prefix}.frame_tolerance_s",
               f"must be >= 0 seconds (0: half a frame period), got {self.frame_tolerance_s}")
         check(self.prefetch >= 0, f"{prefix}.prefetch", "must be >= 0")
@@ -423,7 +437,7 @@ class TrainConfig:
         check(self.optim.warmup_steps <= self.num_steps, "optim.warmup_steps",
               f"{self.optim.warmup_steps} exceeds num_steps={self.num_steps}")
         check(not (self.overwrite and self.resume), "resume", "resume and overwrite exclude each other")
-        if self.data.feature_source == "qwen3_vl":
+        if self.data.feature_source in DEVICE_FEATURE_SOURCES:
             self.check_system2()
         if self.init_from:
             # --overwrite would delete the weights before they are read.
@@ -433,20 +447,27 @@ class TrainConfig:
                   f"{self.init_from!r} lies inside this run's own directory {run_dir!r}")
 
     def check_system2(self) -> None:
-        """With data.feature_source='qwen3_vl': System-2 reads the loader's frames at its own
-        size (the closed loop renders the camera at that size, so both see the same pixels),
-        and its tokens fill exactly the context System-1 is built for."""
+        """With a System-2 on device (data.feature_source 'qwen3_vl' or 'points3d'): System-2
+        reads the loader's frames at its own size (the closed loop renders the camera at that
+        size, so both see the same pixels), and its tokens fill exactly the context System-1
+        is built for."""
         system2, data = self.system2, self.data
+        source = data.feature_source
         system2.validate("system2")
-        check(system2.source == "qwen3_vl", "system2.source",
-              f"data.feature_source='qwen3_vl' needs system2.source='qwen3_vl', got "
+        check(system2.source == source, "system2.source",
+              f"data.feature_source={source!r} needs system2.source={source!r}, got "
               f"{system2.source!r}")
         check(data.images, "data.images",
-              "data.feature_source='qwen3_vl' encodes each window's camera frame: set "
+              f"data.feature_source={source!r} encodes each window's camera frame: set "
               "data.images=True (a dataset recorded with make demos ARGS=\"--camera\")")
+        if source == "points3d":
+            check(data.depth, "data.depth",
+                  "data.feature_source='points3d' unprojects each window's depth: set "
+                  "data.depth=True (a dataset recorded with make demos ARGS=\"--camera "
+                  "--depth\")")
         check(not data.scene_token, "data.scene_token",
               "the privileged scene token goes with the text stand-in (System-2 'oracle'); "
-              "data.feature_source='qwen3_vl' reads the camera instead")
+              f"data.feature_source={source!r} reads the camera instead")
         check((data.image_height, data.image_width) == (system2.image_height, system2.image_width),
               "data.image_height",
               f"frames are read at {data.image_height}x{data.image_width} but System-2 takes "
@@ -455,9 +476,11 @@ class TrainConfig:
         check(system2.feature_dim == self.model.context_dim, "system2.feature_dim",
               f"{system2.feature_dim} (0 = the VLM's hidden size) must equal "
               f"model.context_dim={self.model.context_dim}")
-        check(data.num_context_tokens == system2.text_buckets[-1], "data.num_context_tokens",
-              f"{data.num_context_tokens}, but Qwen3-VL gives max(system2.text_buckets)="
-              f"{system2.text_buckets[-1]} tokens")
+        given = ("max(system2.text_buckets)" if source == "qwen3_vl" else
+                 "system2.num_tokens + system2.num_points")
+        check(data.num_context_tokens == system2.context_tokens, "data.num_context_tokens",
+              f"{data.num_context_tokens}, but {source} gives {given}="
+              f"{system2.context_tokens} tokens")
 
     @property
     def resolved_run_dir(self) -> str:

@@ -19,7 +19,9 @@ frame while the instruction tokens stay per episode.
 Images (`data.images`): the egocentric camera frame of each window's proprio frame t, read
 once from the MP4 beside each EgoDex file or from a LeRobot dataset's head camera video column
 (`observation.images.head`), resized to `data.image_height` x `data.image_width`, and kept as
-uint8 rows aligned with the states, so a batch indexes them like the proprio.
+uint8 rows aligned with the states, so a batch indexes them like the proprio. Depth
+(`data.depth`, with images): the same camera's z-depth of the same frame (LeRobot's
+`observation.images.head_depth`), in metres at the frames' size, the same way.
 
 Broken files (`data.on_error`, psi0_jax.data.broken_files): in an EgoDex folder of several
 files a broken one is skipped with a warning by default and listed in `skipped_files`; a
@@ -63,6 +65,7 @@ from psi0_jax.data.episodes import JointEpisode
 from psi0_jax.data.feature_cache import FeatureCache, FrameContext, summarize_dataset
 from psi0_jax.data.layouts import MAX_ACTION_DIM, ActionLayout, get_layout
 from psi0_jax.data.lerobot import (
+    HEAD_DEPTH_KEY,
     HEAD_IMAGE_KEY,
     INFO_PATH,
     image_keys,
@@ -78,6 +81,7 @@ from psi0_jax.system2.text_features import FeatureSource
 BATCH_KEYS = ("context_tokens", "context_mask", "proprio", "actions", "action_mask",
               "action_weight")
 IMAGES_KEY = "images"  # one more key with data.images: uint8 [B, H, W, 3]
+DEPTH_KEY = "depth"  # and with data.depth: float32 [B, H, W], metres (0: nothing hit)
 # With data.feature_source='qwen3_vl' the loader gives no context: each window's instruction as
 # int32 [B], a row of `ChunkDataset.instruction_table`, which the trainer's System-2 step turns
 # into context tokens together with the window's frame (system1.vision_context).
@@ -118,6 +122,8 @@ class ChunkDataset:
         window_last_rows: Int[np.ndarray, " W"] | None = None,
         # Camera frame per row of `frames` (data.images), or None.
         image_frames: UInt8[np.ndarray, "F H W 3"] | None = None,
+        # The camera's z-depth per row of `frames` (data.depth), or None.
+        depth_frames: Float[np.ndarray, "F H W"] | None = None,
         # Loss weight per row of `action_frames` (0: a frame without tracking confidence);
         # None: all ones.
         frame_weights: Float[np.ndarray, " F"] | None = None,
@@ -139,6 +145,12 @@ class ChunkDataset:
             raise ValueError(f"image_frames {image_frames.shape} must be row-aligned with "
                              f"frames {frames.shape}")
         self.image_frames = image_frames
+        if depth_frames is not None and (image_frames is None or depth_frames.shape
+                                         != image_frames.shape[:3]):
+            raise ValueError(f"depth_frames {depth_frames.shape} must match image_frames "
+                             f"{None if image_frames is None else image_frames.shape} "
+                             "frame for frame and pixel for pixel")
+        self.depth_frames = depth_frames
         if frame_weights is None:
             frame_weights = np.ones(frames.shape[0], np.float32)
         if frame_weights.shape != (frames.shape[0],):
@@ -234,7 +246,8 @@ class ChunkDataset:
 
         cached = feature_cache is not None
         episodes, skipped = _read_episodes(
-            dataclasses.replace(config, images=config.images and not cached), root, layout,
+            dataclasses.replace(config, images=config.images and not cached,
+                            depth=config.depth and not cached), root, layout,
             num_workers, skipped_files_path)
         frame_context = None if feature_cache is None else feature_cache.frame_context(
             summarize_dataset(root, [e.path for e in episodes], [e.num_frames for e in episodes],
@@ -326,6 +339,8 @@ class ChunkDataset:
             window_last_rows=window_last_rows,
             image_frames=(np.concatenate([e.images for e in episodes])
                           if config.images and not cached else None),
+            depth_frames=(np.concatenate([e.depth for e in episodes])
+                          if config.depth and not cached else None),
             frame_weights=np.concatenate([e.frame_weights for e in episodes]),
             frame_context=frame_context,
         )
@@ -366,7 +381,8 @@ class ChunkDataset:
         actions f32 [B, H, MAX_ACTION_DIM], action_mask bool [B, MAX_ACTION_DIM],
         action_weight f32 [B, H], the loss weight of each action's frame (1 unless its
         tracking confidence is missing; always sent, so one train step serves every dataset);
-        with images, also images uint8 [B, H, W, 3], the camera frame of each proprio state.
+        with images, also images uint8 [B, H, W, 3], the camera frame of each proprio state,
+        and with depth, depth float32 [B, H, W], its z-depth in metres.
         Without host context tokens (System-2 on device) context_tokens and context_mask are
         left out and instruction_ids int32 [B] given instead.
         """
@@ -406,6 +422,8 @@ class ChunkDataset:
         })
         if self.image_frames is not None:
             batch[IMAGES_KEY] = self.image_frames[starts]
+        if self.depth_frames is not None:
+            batch[DEPTH_KEY] = self.depth_frames[starts]
         return batch
 
     def batches(self, batch_size: int, seed: int, start_step: int = 0) -> Iterator[Batch]:
@@ -428,6 +446,7 @@ class _Recording:
     frame_weights: Float[np.ndarray, " T"] | None = None  # loss weight per frame; None: ones
     environment_state: Float[np.ndarray, "T S"] | None = None  # joint-space data may have it
     images: UInt8[np.ndarray, "T H W 3"] | None = None  # camera frames, with data.images
+    depth: Float[np.ndarray, "T H W"] | None = None  # their z-depth (metres), with data.depth
 
     def __post_init__(self) -> None:
         if self.frame_weights is None:
@@ -456,6 +475,7 @@ def iter_recordings(config: DataConfig, root: str | os.PathLike) -> Iterator[_Re
         _check_image_column(config, root)
         episodes = iter_lerobot_dataset(root, expected_layout=layout.name, images=config.images,
                                         image_size=(config.image_height, config.image_width),
+                                        depth=config.images and config.depth,
                                         tolerance_s=config.frame_tolerance_s or None)
         return map(_joint_recording, episodes)
     read = functools.partial(read_episode, images=config.images,
@@ -465,6 +485,14 @@ def iter_recordings(config: DataConfig, root: str | os.PathLike) -> Iterator[_Re
 
 
 def _check_image_column(config: DataConfig, root: str | os.PathLike) -> None:
+    if config.images and config.depth and HEAD_DEPTH_KEY not in image_keys(root):
+        needs = ("data.feature_source='points3d' unprojects the head camera's depth"
+                 if config.feature_source == "points3d" else "data.depth reads it")
+        raise ConfigError(
+            f"config field 'data.depth': the dataset at {os.fspath(root)!r} "
+            f"({os.path.join(os.fspath(root), INFO_PATH)}) has no {HEAD_DEPTH_KEY!r} video "
+            f"column (its video features: {image_keys(root)}); {needs}, so record it: make "
+            "demos ARGS=\"--camera --depth\"")
     if config.images and HEAD_IMAGE_KEY not in image_keys(root):
         needs = ("data.feature_source='qwen3_vl' encodes the head camera's frames, so "
                  "record them (make demos ARGS=\"--camera\")"
@@ -480,7 +508,8 @@ def _check_image_column(config: DataConfig, root: str | os.PathLike) -> None:
 def _joint_recording(e: JointEpisode) -> _Recording:
     # Recorded joint data carries no tracking confidence: every frame counts.
     return _Recording(e.path, e.states, e.actions, np.ones(e.num_frames, np.float32),
-                      e.instruction, environment_state=e.environment_state, images=e.images)
+                      e.instruction, environment_state=e.environment_state, images=e.images,
+                      depth=e.depth)
 
 
 def _egodex_recording(e: Episode) -> _Recording:
@@ -496,6 +525,7 @@ def _read_episodes(config: DataConfig, root: str | os.PathLike, layout: ActionLa
         _check_image_column(config, root)
         episodes = read_lerobot_dataset(root, expected_layout=layout.name, images=config.images,
                                         image_size=(config.image_height, config.image_width),
+                                        depth=config.images and config.depth,
                                         tolerance_s=config.frame_tolerance_s or None)
         return [_joint_recording(e) for e in episodes], []
     files = find_episode_files(root)

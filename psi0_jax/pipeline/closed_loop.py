@@ -4,13 +4,14 @@
 Per 30 Hz control step, inside one compiled program:
 
 1. System-2, at every new chunk: the episode's context tokens from the chosen feature source
-   (`pipeline.context`: "text", "oracle" or "qwen3_vl"; default what the checkpoint was trained
-   on) through its jittable `encode(params, images, token_ids, scene)`. Instructions are
+   (`pipeline.context`: "text", "oracle", "qwen3_vl" or "points3d"; default what the checkpoint
+   was trained on) through its jittable `encode(params, images, token_ids, scene)`. Instructions are
    strings, which never enter JAX, so they are tokenized once on the host into a table
    [num_instructions, L] that the program indexes by `info["instruction_id"]`. "oracle" also
    reads the task's scene state (`task.scene_state(obs)`: target and object positions),
    normalised with the checkpoint's scene statistics; "qwen3_vl" reads the head camera's frame,
-   ray-cast (`envs.camera`) from the current physics state of every world. The context is
+   ray-cast (`envs.camera`) from the current physics state of every world, and "points3d" that
+   frame's z-depth as well, from the same cast. The context is
    computed on the steps where the executor requests a chunk (every executor requests chunk k
    at step k * replan_every), under a `cond` of its own, and carried in the scan: a blind source
    renders nothing, and no source runs between requests.
@@ -44,13 +45,14 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 from jaxtyping import Array, Float, Int, Key, UInt8
 
 from psi0_jax.data.layouts import G1_36
 from psi0_jax.data.normalize import normalize, unnormalize
 from psi0_jax.envs.base import State
-from psi0_jax.envs.camera import make_camera_renderer
+from psi0_jax.envs.camera import camera_id, make_camera_renderer
 from psi0_jax.envs.g1 import constants as c
 from psi0_jax.envs.tasks.common import LocoManipulationTask, LowerBodyPolicy
 from psi0_jax.pipeline.context import (
@@ -63,6 +65,7 @@ from psi0_jax.pipeline.executors import ChunkExecutor
 from psi0_jax.pipeline.latency import LatencyConfig, draw_delay_steps, max_delay_steps, num_chunks
 from psi0_jax.system1.inference import LoadedExpert
 from psi0_jax.system2.features import ContextBatch
+from psi0_jax.system2.points3d import CameraMount
 
 REQUIRED_LAYOUT = G1_36.name  # the task's action vector; System-1 must speak it
 LATENCY_KEY_SALT = 0x1A7E  # folded into an episode's key for its simulated inference delays
@@ -100,6 +103,26 @@ def check_system1_fits(system1: LoadedExpert, task: LocoManipulationTask) -> Non
             f"System-1 was trained with a {system1.scene.scene_dim}-dim scene state, the task "
             f"{type(task).__name__} gives {task.scene_dim} ({', '.join(task.scene_state_names)})"
             "; it was trained on another task's demonstrations")
+
+
+def check_camera_mount(system2: LoopSystem2, task: LocoManipulationTask) -> None:
+    """A source that places its points through a fixed camera mount (points3d) must see the
+    task's head camera where that mount says it is: training data and rollout then give the
+    same points for the same depth."""
+    mount = getattr(system2.source, "mount", None)
+    if mount is None or system2.camera is None:
+        return
+    body = task.mj_model.cam_bodyid[camera_id(task.mj_model, c.HEAD_CAMERA)]
+    body_name = mujoco.mj_id2name(task.mj_model, mujoco.mjtObj.mjOBJ_BODY, int(body))
+    if body_name != c.TORSO_BODY:
+        raise PipelineError(f"System-2 {system2.choice!r} places points through the head "
+                            f"camera's mount on {c.TORSO_BODY!r}; the task's camera rides on "
+                            f"{body_name!r}")
+    differs = mount.differs_from(CameraMount.from_model(task.mj_model, c.HEAD_CAMERA))
+    if differs:
+        raise PipelineError(f"System-2 {system2.choice!r} assumes the default head camera mount "
+                            f"(configs.camera.HeadCameraConfig); the task's head camera has "
+                            f"{differs}: build the task with the default head_camera")
 
 
 class Pipeline:
@@ -158,6 +181,7 @@ class Pipeline:
         # Built on the host once: the scene of geoms to cast against, the camera resolved.
         self._render = (None if system2.camera is None else
                         make_camera_renderer(task.mj_model, system2.camera, c.HEAD_CAMERA))
+        check_camera_mount(system2, task)
         self._normalization = system1.config.data.normalization
         self._jitted_rollout = jax.jit(self._rollout, static_argnames=("num_episodes",
                                                                         "num_steps"))
@@ -170,15 +194,22 @@ class Pipeline:
     def camera_frames(self, data: Any) -> UInt8[Array, "b h w 3"]:
         """The head camera's RGB frame of every world of `data` (a batch of `mjx.Data`), at the
         source's `image_hw`: rendered at the camera's size, resized here when they differ."""
+        return self.camera_views(data, depth=False)[0]
+
+    def camera_views(self, data: Any, depth: bool = True
+                     ) -> tuple[UInt8[Array, "b h w 3"], Float[Array, "b h w"] | None]:
+        """`camera_frames` and, with `depth`, the same cast's z-depth (metres, 0 = no hit),
+        resized to the source's size by nearest pixel, as the loader resizes recorded depth."""
         if self._render is None:
             raise PipelineError(f"System-2 {self.system2.choice!r} is blind; it has no camera")
-        frames = jax.vmap(lambda d: self._render(d)[0])(data)
+        frames, depths = jax.vmap(lambda d: self._render(d)[:2])(data)
         height, width = self.system2.source.image_hw
         if frames.shape[1:3] != (height, width):
             resized = jax.image.resize(frames.astype(jnp.float32),
                                        (frames.shape[0], height, width, 3), "linear")
             frames = jnp.clip(jnp.round(resized), 0, 255).astype(jnp.uint8)
-        return frames
+            depths = jax.image.resize(depths, (depths.shape[0], height, width), "nearest")
+        return frames, depths if depth else None
 
     def context(self, system2_params: Any, token_ids: Int[Array, "b l"], data: Any,
                 obs: dict[str, Array]) -> tuple[ContextBatch, UInt8[Array, "b h w 3"] | None]:
@@ -186,11 +217,15 @@ class Pipeline:
         camera frame (rendered only for a source that reads images) and, for the oracle, its
         normalised scene state; with the frames System-2 saw (None for a blind source)."""
         system2 = self.system2
-        frames = self.camera_frames(data) if system2.needs_images else None
+        frames, depth = (self.camera_views(data, system2.needs_depth) if system2.needs_images
+                         else (None, None))
         scene = None
         if system2.scene_stats is not None:
             scene = normalize(self.task.scene_state(obs), system2.scene_stats,
                               system2.normalization)
+        if depth is not None:
+            return system2.source.encode(system2_params, frames, token_ids, scene,
+                                         depth=depth), frames
         return system2.source.encode(system2_params, frames, token_ids, scene), frames
 
     # ------------------------------------------------------------------ System-1 observation

@@ -1,5 +1,6 @@
 """System-2 in the closed loop: which feature source gives System-1 its context tokens, and what
-the one jitted rollout needs from the host to run it (`--system2 text | oracle | qwen3_vl`).
+the one jitted rollout needs from the host to run it (`--system2 text | oracle | qwen3_vl |
+points3d`).
 
 Every choice goes through the jittable `system2.features.System2Features.encode(params, images,
 token_ids, scene)`, so the rollout has one code path for all of them:
@@ -11,7 +12,9 @@ token_ids, scene)`, so the rollout has one code path for all of them:
   scene statistics. What a System-1 trained with `data.scene_token` reads; it sees positions no
   camera measures, hence the name;
 - "qwen3_vl": the head camera's frame, ray-cast inside the program (`envs.camera`), and the
-  instruction through Qwen3-VL (`system2.qwen3_vl_features`).
+  instruction through Qwen3-VL (`system2.qwen3_vl_features`);
+- "points3d": the same frame and its z-depth, unprojected into 3D scene tokens, after the
+  instruction's hashed words (`system2.points3d`).
 
 Strings never enter JAX: every instruction the task can draw is tokenized once on the host into a
 table [I, L], padded to one of the source's buckets, and the program gathers each episode's row
@@ -22,7 +25,8 @@ A checkpoint records the context it was trained on (its `feature_source` asset a
 token, its `scene` asset): `trained_choice` reads it back, and is what the loop uses unless told
 otherwise. A System-1 trained on Qwen3-VL features (`data.feature_source qwen3_vl`) records the
 System-2 config and the fingerprint of its weights; "qwen3_vl" rebuilds that System-2, refuses a
-config that differs from it (naming the field) and weights whose fingerprint differs.
+config that differs from it (naming the field) and weights whose fingerprint differs; a System-1
+trained on points3d (`data.feature_source points3d`) is treated the same way by "points3d".
 """
 
 from __future__ import annotations
@@ -45,11 +49,14 @@ from psi0_jax.system2.features import (
     System2Features,
     TextTokenFeatures,
     params_fingerprint,
+    source_needs_depth,
 )
 from psi0_jax.system2.sources import make_system2
 from psi0_jax.system2.text_features import TextProjectionFeatures
 
-SYSTEM2_CHOICES = ("text", "oracle", "qwen3_vl")
+SYSTEM2_CHOICES = ("text", "oracle", "qwen3_vl", "points3d")
+# The choices that rebuild a System-2 from its config (the others reuse System-1's stand-in).
+CONFIGURED_CHOICES = ("qwen3_vl", "points3d")
 # Rows the camera casts together (`CameraConfig.rows_per_block`) when the loop sizes the camera
 # to the source: the largest divisor of the height up to this.
 MAX_ROWS_PER_BLOCK = 8
@@ -78,12 +85,18 @@ class LoopSystem2:
     def needs_images(self) -> bool:
         return self.camera is not None
 
+    @property
+    def needs_depth(self) -> bool:
+        """The source also reads the camera's z-depth (points3d)."""
+        return self.camera is not None and source_needs_depth(self.source)
+
 
 def trained_choice(system1: LoadedExpert) -> str:
-    """The System-2 a checkpoint was trained on: "qwen3_vl" when it recorded a System-2 config,
-    else the text stand-in, plus the scene token ("oracle") when `data.scene_token` was on."""
+    """The System-2 a checkpoint was trained on: the source of the System-2 config it recorded
+    ("qwen3_vl" or "points3d"), else the text stand-in, plus the scene token ("oracle") when
+    `data.scene_token` was on."""
     if system1.system2 is not None:
-        return "qwen3_vl"
+        return system1.system2.source
     return "oracle" if system1.scene is not None else "text"
 
 
@@ -94,7 +107,7 @@ UNCHECKED_SYSTEM2_FIELDS = ("model_dir", "num_tokens")
 
 
 def resolve_system2_config(system1: LoadedExpert, config: System2Config | None = None,
-                           model_dir: str = "") -> System2Config:
+                           model_dir: str = "", source: str = "qwen3_vl") -> System2Config:
     """The Qwen3-VL config the loop builds: the checkpoint's own, when it was trained on one
     (`config`, if given, must agree with it field by field, bar UNCHECKED_SYSTEM2_FIELDS, and
     may point model_dir elsewhere), else `config` or the default tiny preset. A `model_dir`
@@ -104,7 +117,7 @@ def resolve_system2_config(system1: LoadedExpert, config: System2Config | None =
     whether they are the ones System-1 was trained on."""
     recorded = system1.system2
     if recorded is None:
-        resolved = config or System2Config(source="qwen3_vl")
+        resolved = config or System2Config(source=source)
     elif config is None:
         resolved = recorded
     else:
@@ -170,8 +183,9 @@ def make_loop_system2(choice: str, system1: LoadedExpert, instructions: Sequence
                       config: System2Config | None = None, camera: CameraConfig | None = None,
                       model_dir: str = "") -> LoopSystem2:
     """Build `choice` for `system1` over the task's `instructions`. `config` configures
-    "qwen3_vl" (default: the checkpoint's recorded System-2, else `System2Config(source=
-    "qwen3_vl")`, the tiny preset with random weights) and `model_dir` points it at weights in
+    "qwen3_vl" or "points3d" (default: the checkpoint's recorded System-2, else
+    `System2Config(source=choice)`: for qwen3_vl the tiny preset with random weights) and
+    `model_dir` points Qwen3-VL at weights in
     another folder (`resolve_system2_config`); `camera` is the head camera's rendering
     (default: `CameraConfig()` at the source's `image_hw`). Every refusal comes before the
     source's weights are loaded."""
@@ -185,10 +199,10 @@ def make_loop_system2(choice: str, system1: LoadedExpert, instructions: Sequence
     if not instructions:
         raise System2Error("the task has no instructions to tokenize")
     scene_stats = None
-    if choice == "qwen3_vl":
-        config = resolve_system2_config(system1, config, model_dir)
-        if config.source != "qwen3_vl":
-            raise System2Error(f"--system2 qwen3_vl with system2.source={config.source!r}")
+    if choice in CONFIGURED_CHOICES:
+        config = resolve_system2_config(system1, config, model_dir, source=choice)
+        if config.source != choice:
+            raise System2Error(f"--system2 {choice} with system2.source={config.source!r}")
         source = make_system2(config, instructions)
     else:
         source = _text_source(system1, instructions)
@@ -202,7 +216,7 @@ def make_loop_system2(choice: str, system1: LoadedExpert, instructions: Sequence
             scene_stats = system1.scene_stats
     check_context_width(system1, source, choice)
     params = source.init_params()
-    if choice == "qwen3_vl":
+    if choice in CONFIGURED_CHOICES:
         check_system2_weights(system1, params, config)
     if source.needs_images:
         camera = camera or camera_for(source.image_hw)

@@ -18,7 +18,7 @@ from tqdm import tqdm
 
 from psi0_jax.configs.base import to_dict, to_json
 from psi0_jax.configs.registry import TRAIN_CONFIGS
-from psi0_jax.configs.system1 import TrainConfig
+from psi0_jax.configs.system1 import DEVICE_FEATURE_SOURCES, TrainConfig
 from psi0_jax.data.broken_files import SKIPPED_FILES_NAME
 from psi0_jax.data.loader import ChunkDataset, prefetch_to_device, resolve_data_root
 from psi0_jax.data.normalize import NormStats
@@ -59,7 +59,7 @@ class TrainResult:
 def feature_source_for(config: TrainConfig) -> FeatureSource | None:
     """The host feature source of the text stand-in; None for a System-2 that reads the frames
     on device (`vision_context`)."""
-    if config.data.feature_source == "qwen3_vl":
+    if config.data.feature_source in DEVICE_FEATURE_SOURCES:
         return None
     return make_feature_source(
         config.data.feature_source, config.data.num_context_tokens, config.model.context_dim,

@@ -1,5 +1,6 @@
 """System-1 trained on what System-2 sees: Qwen3-VL features of each window's camera frame and
-instruction (`data.feature_source qwen3_vl`, configured by `TrainConfig.system2`).
+instruction (`data.feature_source qwen3_vl`), or points3d's scene tokens of its depth and
+colour (`data.feature_source points3d`, with `data.depth`), configured by `TrainConfig.system2`.
 
 The loader hands over the frames (`data.images`) and each window's instruction as a row of its
 instruction table; the instructions are tokenized once on the host into a table [I, L] padded to
@@ -37,10 +38,10 @@ from psi0_jax.configs.base import to_dict
 from psi0_jax.configs.system1 import DataConfig
 from psi0_jax.configs.system2_source import System2Config
 from psi0_jax.data import feature_cache as store
-from psi0_jax.data.loader import IMAGES_KEY, INSTRUCTION_IDS_KEY
+from psi0_jax.data.loader import DEPTH_KEY, IMAGES_KEY, INSTRUCTION_IDS_KEY
 from psi0_jax.runs import sharding
 from psi0_jax.system2.feature_cache import system2_fingerprint
-from psi0_jax.system2.features import System2Features, params_fingerprint
+from psi0_jax.system2.features import System2Features, params_fingerprint, source_needs_depth
 from psi0_jax.system2.sources import make_system2
 
 Batch = dict[str, Any]
@@ -103,11 +104,20 @@ def open_feature_cache(data: DataConfig, root: str, frozen: FrozenSystem2,
 
 def encode_batch(source: System2Features, params: Any, token_table: Int[Array, "I L"],
                  batch: Batch) -> Batch:
-    """Pure: a loader batch with frames [B, H, W, 3] and instruction ids [B] -> the batch the
-    train step reads, context_tokens [B, N, D] and context_mask [B, N] in place of both."""
-    rest = {k: v for k, v in batch.items() if k not in (IMAGES_KEY, INSTRUCTION_IDS_KEY)}
+    """Pure: a loader batch with frames [B, H, W, 3] (and, for a source that reads depth,
+    depth [B, H, W]) and instruction ids [B] -> the batch the train step reads,
+    context_tokens [B, N, D] and context_mask [B, N] in place of them."""
+    rest = {k: v for k, v in batch.items()
+            if k not in (IMAGES_KEY, DEPTH_KEY, INSTRUCTION_IDS_KEY)}
     token_ids = token_table[batch[INSTRUCTION_IDS_KEY]]
-    tokens, mask = source.encode(params, batch[IMAGES_KEY], token_ids)
+    if source_needs_depth(source):
+        if DEPTH_KEY not in batch:
+            raise ValueError(f"System-2 {source.name!r} reads depth, but the batch has none: "
+                             "set data.depth=True")
+        tokens, mask = source.encode(params, batch[IMAGES_KEY], token_ids,
+                                     depth=batch[DEPTH_KEY])
+    else:
+        tokens, mask = source.encode(params, batch[IMAGES_KEY], token_ids)
     return {**rest, "context_tokens": tokens.astype(np.float32), "context_mask": mask}
 
 

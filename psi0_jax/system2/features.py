@@ -13,9 +13,14 @@ source is split in two:
 Implementations: `TextTokenFeatures` (the hashed-word stand-in, bit for bit the same tokens as
 `TextProjectionFeatures`), `SceneTokenFeatures` (the privileged oracle scene token: it reads the
 extra `scene` input, the simulator's positions, because by definition it sees what no camera
-input carries), `ConcatFeatures` (text then scene, what the loader builds), and
-`qwen3_vl_features.Qwen3VLFeatures` (the VLM). The host classes stay as they are for their
-callers; these adapt them.
+input carries), `ConcatFeatures` (text then scene, what the loader builds),
+`qwen3_vl_features.Qwen3VLFeatures` (the VLM) and `points3d.Points3DFeatures` (3D scene tokens
+from the camera's depth). The host classes stay as they are for their callers; these adapt them.
+
+Depth: a source that reads the camera's z-depth as well says so with `needs_depth = True` and
+takes it as the keyword `encode(..., depth=[B, H, W])` (metres, 0 = nothing hit). The attribute
+is optional (`source_needs_depth` reads it as False when absent) and callers pass `depth` only
+to a source that asks for it, so the sources without it keep their four-argument `encode`.
 """
 
 from __future__ import annotations
@@ -62,6 +67,11 @@ class System2Features(Protocol):
 
     def encode(self, params: Params, images: UInt8[Array, "B H W 3"], token_ids: Int[Array, "B L"],
                scene: Float[Array, "B S"] | None = None) -> ContextBatch: ...
+
+
+def source_needs_depth(source: Any) -> bool:
+    """Whether `source.encode` must be given the camera's depth (module doc)."""
+    return bool(getattr(source, "needs_depth", False))
 
 
 def pad_to_bucket(sequences: Sequence[Sequence[int]], buckets: Sequence[int], pad_id: int,

@@ -24,7 +24,7 @@ import glob
 import json
 import math
 import os
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
 import numpy as np
@@ -84,7 +84,9 @@ def read_lerobot_dataset(
     parquet file, with `#episode_index=<e>` for v3.0's shared files. `images` also decodes the
     head camera's video (`observation.images.head`) into `JointEpisode.images`, resized to
     `image_size` (height, width) if given; `depth` decodes its depth video
-    (`observation.images.head_depth`) into `JointEpisode.depth`, in metres at the stored size.
+    (`observation.images.head_depth`) into `JointEpisode.depth`, in metres, at `image_size`
+    too if given (nearest pixel: averaging depths across an object's edge would put points in
+    mid-air), else at the stored size.
     A dataset without the column asked for is refused. Each parquet row gets the video frame
     nearest its timestamp, which must lie within `tolerance_s` seconds (None: half the
     dataset's frame period). All of it is held at once: `iter_lerobot_dataset` gives the
@@ -118,7 +120,8 @@ def iter_lerobot_dataset(
     if images:
         cameras.append(_Camera(root, info, info_path, version, fps, tolerance_s, image_size))
     if depth:
-        cameras.append(_Camera(root, info, info_path, version, fps, tolerance_s, depth=True))
+        cameras.append(_Camera(root, info, info_path, version, fps, tolerance_s, image_size,
+                               depth=True))
     if version == "v2.1":
         episodes = _read_v21(root, info, info_path, layout, fps, scene_dim, cameras)
     else:
@@ -143,6 +146,21 @@ def image_keys(root: str | os.PathLike) -> list[str]:
         return []
     return [key for key, feature in features.items()
             if isinstance(feature, dict) and feature.get("dtype") == "video"]
+
+
+def _nearest_resized(convert: Callable[[Any], np.ndarray], size: tuple[int, int] | None
+                     ) -> Callable[[Any], np.ndarray]:
+    """`convert`, then a nearest-pixel resize of its [H, W] result to `size` (None: as is)."""
+    if size is None:
+        return convert
+
+    def resized(frame: Any) -> np.ndarray:
+        levels = convert(frame)
+        rows = ((np.arange(size[0]) + 0.5) * levels.shape[0] / size[0]).astype(np.int64)
+        cols = ((np.arange(size[1]) + 0.5) * levels.shape[1] / size[1]).astype(np.int64)
+        return levels[rows[:, None], cols[None, :]]
+
+    return resized
 
 
 class _Camera:
@@ -184,7 +202,8 @@ class _Camera:
         default = V21_VIDEO_PATH if version == "v2.1" else V3_VIDEO_PATH
         self.template = info.get("video_path") or default
         self.scale = recorded_depth_scale(info, info_path, self.key) if depth else None
-        self._convert = gray16_frames if depth else rgb_frames(self.image_size)
+        self._convert = (_nearest_resized(gray16_frames, self.image_size) if depth else
+                         rgb_frames(self.image_size))
         self._cursor: FrameCursor | None = None
 
     def path(self, **indices: int) -> str:
