@@ -3,7 +3,7 @@
     python -m psi0_jax.pipeline.evaluate --system1 runs/posttrain_debug [--system0 runs/rl/debug]
         [--task debug] [--episodes 64] [--seed 0] [--replan-every K] [--out-dir DIR]
         [--executor sync|async|rtc|rtc_guided|rtc_trained|ensemble] [--delay D] [--with-stance]
-        [--system2 text|oracle|qwen3_vl] [--system2-model-dir DIR]
+        [--system2 text|oracle|qwen3_vl|points3d] [--system2-model-dir DIR]
         [--delays MS,MS,... [--sweep-executors NAME,NAME,...]]
     make eval CKPT=runs/posttrain_debug ARGS="--episodes 16"
     make eval CKPT=runs/finetune_g1 ARGS="--task reach_moving --delays 0,33,66,100,160,200,300"
@@ -19,8 +19,9 @@ scripted stance on the same seeded episodes, in the same compiled program, into
 `<out-dir>_stance`: what System-0 adds to or takes from System-1's success, for one compile.
 
 `--system2` picks System-2 (`pipeline.context`): "text" (the instruction's words), "oracle" (the
-words and the privileged scene token) or "qwen3_vl" (the head camera, ray-cast inside the rollout
-at the source's image size, and the instruction through Qwen3-VL); default what the System-1
+words and the privileged scene token), "qwen3_vl" (the head camera, ray-cast inside the rollout
+at the source's image size, and the instruction through Qwen3-VL) or "points3d" (that camera's
+depth unprojected into 3D scene tokens, `system2.points3d`); default what the System-1
 checkpoint was trained on. For a System-1 trained on Qwen3-VL features, "qwen3_vl" is the System-2
 config the checkpoint recorded, and `--system2-model-dir` changes only where its weights are read
 from (a snapshot or `pretrain_vlm` export moved to another folder or machine): layer, image size,
@@ -475,7 +476,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--system2", default=None, choices=SYSTEM2_CHOICES,
                         help="System-2 context: text (the instruction's words), oracle (and the "
                              "privileged scene token), qwen3_vl (the ray-cast head camera and "
-                             "Qwen3-VL); default: the one System-1 was trained on")
+                             "Qwen3-VL), points3d (its depth as 3D scene tokens); default: the "
+                             "one System-1 was trained on")
     parser.add_argument("--system2-model-dir", default="",
                         help="where qwen3_vl reads its weights (Hugging Face snapshot or "
                              "pretrain_vlm export), replacing only the model_dir of the System-2 "

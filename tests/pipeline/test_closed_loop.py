@@ -703,6 +703,83 @@ def test_closed_loop_with_the_camera_and_the_vlm(vlm_pipeline):
         "the robot moved, so later chunk requests should see other frames"
 
 
+# ------------------------------------------------------------------------------ points3d
+POINTS3D_CONFIG = System2Config(source="points3d", image_height=16, image_width=16,
+                                num_tokens=4, num_points=8, num_candidates=64,
+                                feature_dim=get_train_config("posttrain_debug").model.context_dim)
+
+
+@pytest.fixture(scope="module")
+def points3d_pipeline(pipeline):
+    """The fixture's System-1 reading 3D scene tokens of the ray-cast head camera's depth
+    (the plumbing, not a policy: it was trained on text and scene-token features)."""
+    system2 = context.make_loop_system2("points3d", pipeline.system1,
+                                        pipeline.task.instructions, POINTS3D_CONFIG)
+    assert system2.needs_depth and (system2.camera.height, system2.camera.width) == (16, 16)
+    return Pipeline(pipeline.task, pipeline.system1,
+                    SynchronousExecutor(replan_every=REPLAN_EVERY), system2=system2)
+
+
+def test_points3d_context_unprojects_the_rendered_depth(points3d_pipeline):
+    """The per-chunk System-2 alone: RGB and depth from one cast of the head camera, the
+    depth unprojected in the torso frame. With the arms raised forward the hands come between
+    the camera and the floor, so some points come nearer the camera."""
+    system2 = points3d_pipeline.system2
+    worlds = _g1_worlds(points3d_pipeline.task, [0.0, -0.9])
+    token_ids = jnp.asarray(system2.token_ids)[jnp.asarray([0, 0])]
+
+    def run(params, ids, data):
+        frames, depth = points3d_pipeline.camera_views(data)
+        return frames, depth, system2.source.encode_points(params, frames, ids, depth=depth)
+
+    frames, depth, out = jax.device_get(jax.jit(run)(system2.params, token_ids, worlds))
+    assert frames.shape == (2, 16, 16, 3) and depth.shape == (2, 16, 16)
+    assert out.tokens.shape == (2, 12, POINTS3D_CONFIG.feature_dim)
+    assert out.mask[:, 4:].all() and np.isfinite(out.tokens).all()
+    # The points agree with the MuJoCo camera: back in the world they are where each world's
+    # camera pose puts the torso-frame points.
+    m = points3d_pipeline.task.mj_model
+    torso = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, c.TORSO_BODY)
+    for world in range(2):
+        xpos = np.asarray(worlds.xpos[world, torso])
+        xmat = np.asarray(worlds.xmat[world, torso]).reshape(3, 3)
+        world_points = out.positions[world, 4:] @ xmat.T + xpos
+        camera = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, c.HEAD_CAMERA)
+        cam_pos = np.asarray(worlds.cam_xpos[world, camera])
+        cam_mat = np.asarray(worlds.cam_xmat[world, camera]).reshape(3, 3)
+        z_depth = -(world_points - cam_pos) @ cam_mat[:, 2]
+        assert (z_depth > 0).all() and (z_depth <= POINTS3D_CONFIG.max_depth + 1e-4).all()
+    nearest = [np.linalg.norm(out.positions[w, 4:] - np.asarray(system2.source.mount.position),
+                              axis=1).min() for w in range(2)]
+    assert nearest[1] < nearest[0]
+
+
+def test_points3d_refuses_another_head_camera_mount(pipeline):
+    from psi0_jax.system2.points3d import CameraMount  # noqa: PLC0415
+
+    system2 = context.make_loop_system2("points3d", pipeline.system1,
+                                        pipeline.task.instructions, POINTS3D_CONFIG)
+    mount = system2.source.mount
+    system2.source.mount = CameraMount(mount.rotation, (0.0, 0.0, 0.5), mount.fovy)
+    with pytest.raises(PipelineError, match="head camera mount.*position"):
+        Pipeline(pipeline.task, pipeline.system1,
+                 SynchronousExecutor(replan_every=REPLAN_EVERY), system2=system2)
+
+
+@pytest.mark.slow
+def test_closed_loop_with_points3d(points3d_pipeline):
+    """The whole loop with points3d, one compiled program: at every new chunk the head camera's
+    RGB and depth are cast, unprojected, sampled and encoded, and System-1 samples from them."""
+    recs = jax.device_get(points3d_pipeline.rollout(jax.random.PRNGKey(1), NUM_EPISODES,
+                                                    NUM_STEPS))
+    _assert_finite_rollout(recs)
+    assert points3d_pipeline._jitted_rollout._cache_size() == 1
+    frames = recs["episode0_frames"]
+    assert frames.shape == (NUM_STEPS, 16, 16, 3)
+    for t in range(NUM_STEPS):
+        np.testing.assert_array_equal(frames[t], frames[t - t % REPLAN_EVERY])
+
+
 # ------------------------------------------------------------------------------ delay sweep
 def test_delay_tables_the_executor_cannot_play_are_refused_before_compiling(pipeline):
     with pytest.raises(ValueError, match=r"delay_steps has shape \(3, 2\)"):
