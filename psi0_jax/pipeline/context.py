@@ -139,6 +139,12 @@ def check_system2_weights(system1: LoadedExpert, params: Any, config: System2Con
         return
     found = params_fingerprint(params)
     if found != system1.system2_fingerprint:
+        if config.source == "points3d":
+            # Its weights are seeded, never loaded: another fingerprint means other code.
+            raise System2Error(
+                f"points3d System-2 built with system2.seed={config.seed} has fingerprint "
+                f"{found}, but System-1 was trained on one with fingerprint "
+                f"{system1.system2_fingerprint}: the point encoder changed since training")
         where = (f"system2.model_dir={config.model_dir!r}" if config.model_dir else
                  f"system2.preset={config.preset!r} with system2.seed={config.seed}")
         raise System2Error(

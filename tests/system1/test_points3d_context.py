@@ -114,6 +114,9 @@ def test_training_features_equal_the_closed_loops(run):
     other = dataclasses.replace(config.system2, num_points=6)
     with pytest.raises(context.System2Error, match=r"'system2\.num_points'.*trained on"):
         context.make_loop_system2("points3d", system1, INSTRUCTIONS, other)
+    with pytest.raises(context.System2Error, match="points3d System-2.*fingerprint"):
+        context.make_loop_system2("points3d", dataclasses.replace(
+            system1, system2_fingerprint="0" * 32), INSTRUCTIONS)
 
 
 def test_a_dataset_without_depth_is_refused(tmp_path):
