@@ -12,15 +12,10 @@ from __future__ import annotations
 import os
 
 from psi0_jax.runs.cli import configure_process
+from tests.xla_flags import suite_xla_flags
 
-# The suite's programs are tiny and run for milliseconds, but XLA's CPU backend spends most of a
-# compile (tens of seconds for an MJX step) in LLVM's optimisation passes; without them programs
-# compile in about half the time and run somewhat slower, a good trade for tests. Numerics are
-# unchanged in kind (no fast-math), and every comparison in the suite is between programs built
-# under the same flags. PSI0_JAX_TEST_XLA_OPT=1 restores the default.
-if os.environ.get("PSI0_JAX_TEST_XLA_OPT") != "1":
-    os.environ["XLA_FLAGS"] = " ".join(
-        [os.environ.get("XLA_FLAGS", ""), "--xla_backend_optimization_level=0"]).strip()
+# Fast-compile flags before JAX's first computation (tests/xla_flags.py says why).
+os.environ["XLA_FLAGS"] = suite_xla_flags(os.environ.get("XLA_FLAGS", "")).strip()
 configure_process()  # before any test's first JAX computation, as every entry point does
 
 import jax  # noqa: E402

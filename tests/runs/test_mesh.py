@@ -7,13 +7,13 @@ import sys
 
 import numpy as np
 
+from tests.xla_flags import suite_xla_flags
+
 
 def test_eight_device_mesh_matches_one_device():
-    # Optimisation level 0: three steps of a tiny model, and LLVM would take a third of the
-    # test's time; every mesh runs under the same flags, so the losses still compare.
+    # The suite's fast-compile flags (tests/xla_flags.py), with simulated devices.
     env = {**os.environ, "JAX_PLATFORMS": "cpu",
-           "XLA_FLAGS": "--xla_force_host_platform_device_count=8 "
-                        "--xla_backend_optimization_level=0"}
+           "XLA_FLAGS": suite_xla_flags("--xla_force_host_platform_device_count=8")}
     worker = os.path.join(os.path.dirname(__file__), "mesh_worker.py")
     out = subprocess.run([sys.executable, worker], env=env, capture_output=True, text=True,
                          timeout=600)

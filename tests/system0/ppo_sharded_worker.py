@@ -11,7 +11,7 @@ import json
 import os
 import sys
 
-# The programs are tiny: without LLVM optimisation they compile in half the time.
+# Started by tests/system0/test_ppo_sharded.py with the suite's flags; these when run alone.
 os.environ.setdefault(
     "XLA_FLAGS",
     "--xla_force_host_platform_device_count=8 --xla_backend_optimization_level=0")

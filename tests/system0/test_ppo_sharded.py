@@ -17,6 +17,7 @@ from psi0_jax.configs.base import ConfigError
 from psi0_jax.configs.ppo import PPOConfig
 from psi0_jax.system0 import ppo
 from psi0_jax.system0.toy_envs import PointMassReach
+from tests.xla_flags import suite_xla_flags
 
 # Float32 sums taken in another order (per device, then across devices) differ in the last
 # bits; over 4 updates that stays far below these.
@@ -26,10 +27,9 @@ RTOL, ATOL = 1e-4, 1e-6
 @pytest.fixture(scope="module")
 def sharded(tmp_path_factory):
     out_dir = str(tmp_path_factory.mktemp("ppo_sharded"))
-    # Optimisation level 0: the programs are tiny, and LLVM would take half the test's time.
+    # The suite's fast-compile flags (tests/xla_flags.py), with simulated devices.
     env = {**os.environ, "JAX_PLATFORMS": "cpu",
-           "XLA_FLAGS": "--xla_force_host_platform_device_count=8 "
-                        "--xla_backend_optimization_level=0"}
+           "XLA_FLAGS": suite_xla_flags("--xla_force_host_platform_device_count=8")}
     worker = os.path.join(os.path.dirname(__file__), "ppo_sharded_worker.py")
     out = subprocess.run([sys.executable, worker, out_dir], env=env, capture_output=True,
                          text=True, timeout=600)

@@ -21,6 +21,7 @@ from psi0_jax.runs.run_dir import RunDirExistsError
 from psi0_jax.system0 import checkpoint as rl_checkpoint
 from psi0_jax.system0 import ppo, sweep
 from psi0_jax.system0.environments import make_env
+from tests.xla_flags import suite_xla_flags
 
 LEARNING_RATES = ("1e-3", "3e-2")
 # The point mass at a size that compiles and runs in seconds; the same flags drive the CLI in
@@ -189,8 +190,7 @@ def test_members_split_over_four_devices_match_one_device(tiny_sweep, tmp_path):
     _, result = tiny_sweep
     run_dir = str(tmp_path / "four_devices")
     env = {**os.environ, "JAX_PLATFORMS": "cpu",
-           "XLA_FLAGS": "--xla_force_host_platform_device_count=4 "
-                        "--xla_backend_optimization_level=0"}
+           "XLA_FLAGS": suite_xla_flags("--xla_force_host_platform_device_count=4")}
     out = subprocess.run([sys.executable, "-m", "psi0_jax.system0.sweep", *TINY_ARGS,
                           "--run-dir", run_dir, "--devices", "4", "--no-save-best"],
                          env=env, capture_output=True, text=True, timeout=600)
