@@ -1,18 +1,19 @@
 """The XLA flags the suite compiles under, in this process and in the subprocesses it starts.
 
 The suite's programs are tiny and run for milliseconds, but XLA's CPU backend spends most of a
-compile in code generation: LLVM's optimisation passes (tens of seconds for an MJX step), and the
-fusion emitters, which lower each fusion through several MLIR stages before LLVM sees it. Without
-either, programs compile several times faster and run somewhat slower, a good trade for tests.
-Numerics are unchanged in kind (no fast-math), and every comparison in the suite is between
-programs built under the same flags. PSI0_JAX_TEST_XLA_OPT=1 restores XLA's defaults.
+compile in LLVM: its optimisation pipeline (tens of seconds for an MJX step) and, even at level
+0, its costlier analyses. Without them programs compile several times faster and run somewhat
+slower, a good trade for tests. Numerics are unchanged in kind (no fast-math), every comparison
+in the suite is between programs built under the same flags, and XLA's own fusion decisions are
+left alone, so programs that fuse alike still agree bit for bit (the legacy CPU emitters, which
+compile faster still, break that). PSI0_JAX_TEST_XLA_OPT=1 restores XLA's defaults.
 """
 
 from __future__ import annotations
 
 import os
 
-FAST_COMPILE_FLAGS = ("--xla_backend_optimization_level=0", "--xla_cpu_use_fusion_emitters=false")
+FAST_COMPILE_FLAGS = ("--xla_backend_optimization_level=0", "--xla_llvm_disable_expensive_passes=true")
 
 
 def suite_xla_flags(*extra: str) -> str:
