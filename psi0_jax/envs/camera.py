@@ -22,6 +22,12 @@ How it works, and why:
 - Intersections follow MuJoCo's `mj_rayGeom` conventions (the same as `mjx.ray`): a ray starting
   inside a closed geom hits its far side, a plane is seen from its front only, and a plane with a
   positive size is the finite rectangle it is drawn as.
+- Visual domain randomisation (`CameraConfig.randomization`) keeps a policy from fitting one
+  exact rendering. What varies per episode (geom colours, the light, the camera's mounting
+  error) is drawn once as `VisualParams` and carried by the rollout, so every frame of an
+  episode shares it; what varies per frame (shake, depth noise and dropout, pixel noise) comes
+  from a key folded per frame. Each part is switched on while tracing, so with randomisation
+  off the program, and every frame, is the plain renderer's.
 """
 
 from __future__ import annotations
@@ -34,9 +40,9 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 from flax import struct
-from jaxtyping import Array, Float, Int, UInt8
+from jaxtyping import Array, Float, Int, Key, UInt8
 
-from psi0_jax.configs.camera import CameraConfig
+from psi0_jax.configs.camera import CameraConfig, VisualRandomizationConfig
 
 # The primitive types the caster draws, by the names the scene's sets carry.
 PRIMITIVES: dict[str, int] = {
@@ -57,6 +63,7 @@ class GeomSet:
     geom_id: Int[Array, " n_geoms"]  # ids in the MuJoCo model (what segmentation reports)
     size: Float[Array, "n_geoms 3"]  # MuJoCo's geom_size
     rgb: Float[Array, "n_geoms 3"]  # base colour in [0, 1]
+    group: Int[Array, " n_geoms"]  # MuJoCo geom group (colour randomisation may pick groups)
 
 
 @struct.dataclass
@@ -92,8 +99,9 @@ def scene_from_model(mj_model: mujoco.MjModel, config: CameraConfig) -> Scene:
     """
     config.validate()
     matid = mj_model.geom_matid
-    rgba = np.where((matid >= 0)[:, None], mj_model.mat_rgba[np.maximum(matid, 0)],
-                    mj_model.geom_rgba)
+    # A model without materials has an empty table to gather from.
+    mat_rgba = mj_model.mat_rgba if mj_model.nmat else np.zeros((1, 4), mj_model.geom_rgba.dtype)
+    rgba = np.where((matid >= 0)[:, None], mat_rgba[np.maximum(matid, 0)], mj_model.geom_rgba)
     visible = ~np.isin(mj_model.geom_group, config.hidden_groups) & (rgba[:, 3] != 0)
     drawable = np.isin(mj_model.geom_type, list(PRIMITIVES.values()))
     undrawable = np.flatnonzero(visible & ~drawable)
@@ -110,7 +118,8 @@ def scene_from_model(mj_model: mujoco.MjModel, config: CameraConfig) -> Scene:
         if ids.size:
             sets[name] = GeomSet(geom_id=jnp.asarray(ids, dtype=jnp.int32),
                                  size=jnp.asarray(mj_model.geom_size[ids], dtype=jnp.float32),
-                                 rgb=jnp.asarray(rgba[ids, :3], dtype=jnp.float32))
+                                 rgb=jnp.asarray(rgba[ids, :3], dtype=jnp.float32),
+                                 group=jnp.asarray(mj_model.geom_group[ids], dtype=jnp.int32))
     light = np.asarray(config.light_dir, dtype=np.float64)
     return Scene(sets=sets, light_dir=jnp.asarray(light / np.linalg.norm(light), jnp.float32),
                  ambient=jnp.float32(config.ambient), diffuse=jnp.float32(config.diffuse),
@@ -137,18 +146,54 @@ def model_camera(mj_model: mujoco.MjModel, data: Any, name: str,
                   width=config.width, height=config.height)
 
 
+class CameraRenderer:
+    """One of the model's cameras, ready to draw: the scene is read and the camera resolved once,
+    at construction; calls are pure and jittable, and vmap over a batch of `mjx.Data` (with one
+    `VisualParams` and frame key per world when randomised).
+
+    Without randomisation (`config.randomization` at its defaults) `render(data)` is the plain
+    frame. With it, `draw(key)` gives an episode's `VisualParams`, drawn once at reset and
+    carried through the episode, and `render(data, visual, frame_key)` draws that episode's
+    version of the frame, with the per-frame noise from `frame_key`.
+    """
+
+    def __init__(self, mj_model: mujoco.MjModel, config: CameraConfig, name: str):
+        self.mj_model, self.config, self.name = mj_model, config, name
+        self.scene = scene_from_model(mj_model, config)
+        camera_id(mj_model, name)  # fail here, not inside a trace, on an unknown name
+
+    @property
+    def randomization(self) -> VisualRandomizationConfig:
+        return self.config.randomization
+
+    @property
+    def randomized(self) -> bool:
+        return self.randomization.enabled
+
+    def draw(self, key: Key[Array, ""]) -> VisualParams:
+        return draw_visual_params(key, self.randomization, self.scene)
+
+    def camera(self, data: Any) -> Camera:
+        return model_camera(self.mj_model, data, self.name, self.config)
+
+    def __call__(self, data: Any, visual: VisualParams | None = None,
+                 frame_key: Key[Array, ""] | None = None) -> tuple[Array, Array, Array]:
+        if not self.randomized:
+            return render(self.scene, data, self.camera(data))
+        if visual is None:
+            raise ValueError("camera.randomization is on: pass the episode's VisualParams "
+                             "(`draw(key)` at reset)")
+        if self.randomization.frame_noise and frame_key is None:
+            raise ValueError("camera.randomization draws noise per frame: pass a frame key")
+        return render_randomized(self.scene, data, self.camera(data), self.randomization,
+                                 visual, frame_key)
+
+
 def make_camera_renderer(mj_model: mujoco.MjModel, config: CameraConfig, name: str
-                         ) -> Callable[[Any], tuple[Array, Array, Array]]:
-    """`data -> (rgb, depth, seg)` for one of the model's cameras: the scene is read and the
-    camera resolved once, here; the function is pure and jittable, and vmaps over a batch of
-    `mjx.Data` as it is."""
-    scene = scene_from_model(mj_model, config)
-    camera_id(mj_model, name)  # fail here, not inside a trace, on an unknown name
-
-    def render_frame(data: Any) -> tuple[Array, Array, Array]:
-        return render(scene, data, model_camera(mj_model, data, name, config))
-
-    return render_frame
+                         ) -> CameraRenderer:
+    """`render(data) -> (rgb, depth, seg)` for one of the model's cameras (`CameraRenderer`;
+    with `config.randomization` on it also takes the episode's `VisualParams` and a frame key)."""
+    return CameraRenderer(mj_model, config, name)
 
 
 def pixel_directions(width: int, height: int, fovy: Float[Array, ""]) -> Float[Array, "h w 3"]:
@@ -388,3 +433,119 @@ def render(scene: Scene, data: Any, camera: Camera
     rgb, depth, seg = jax.lax.map(cast_block, dirs)
     return (rgb.reshape(height, width, 3), depth.reshape(height, width),
             seg.reshape(height, width))
+
+
+# ----------------------------------------------------------------------------------------------
+# Visual domain randomisation
+# ----------------------------------------------------------------------------------------------
+
+
+@struct.dataclass
+class VisualParams:
+    """One episode's draw of the per-episode randomisation (`draw_visual_params`); vmaps over
+    episodes. Every field is filled whatever is switched on (neutral values for what is off), so
+    its structure depends on the scene alone."""
+
+    geom_rgb: dict[str, Float[Array, "n_geoms 3"]]  # per scene set, the episode's colours
+    light_dir: Float[Array, "3"]  # unit, world frame
+    ambient: Float[Array, ""]
+    diffuse: Float[Array, ""]
+    camera_pos: Float[Array, "3"]  # offset of the optical centre, camera frame, metres
+    camera_rot: Float[Array, "3"]  # rotation vector in the camera frame, radians
+
+
+def _uniform(key: Key[Array, ""], shape: tuple[int, ...], bounds: tuple[float, float]) -> Array:
+    return jax.random.uniform(key, shape, jnp.float32, bounds[0], bounds[1])
+
+
+def _symmetric(key: Key[Array, ""], shape: tuple[int, ...], half: float) -> Array:
+    return _uniform(key, shape, (-half, half))
+
+
+def draw_visual_params(key: Key[Array, ""], config: VisualRandomizationConfig, scene: Scene
+                       ) -> VisualParams:
+    """An episode's colours, light and camera mounting error: pure and jittable."""
+    k_colors, k_light, k_axis, k_ambient, k_diffuse, k_pos, k_rot = jax.random.split(key, 7)
+    geom_rgb = {}
+    for name, geoms in scene.sets.items():
+        # Keyed by the geom type, not the set's position: pytrees reorder dicts by key.
+        k_scale, k_bright, k_shift = jax.random.split(
+            jax.random.fold_in(k_colors, PRIMITIVES[name]), 3)
+        count = geoms.rgb.shape[0]
+        rgb = (geoms.rgb * _uniform(k_scale, (count, 3), config.color_scale)
+               * _uniform(k_bright, (count, 1), config.brightness)
+               + _symmetric(k_shift, (count, 3), config.color_shift))
+        chosen = (jnp.ones((count,), bool) if not config.color_groups
+                  else jnp.isin(geoms.group, jnp.asarray(config.color_groups)))
+        geom_rgb[name] = jnp.where(chosen[:, None], jnp.clip(rgb, 0.0, 1.0), geoms.rgb)
+    # A uniform axis perpendicular to the light, and a uniform tilt about it.
+    light = scene.light_dir
+    axis = jax.random.normal(k_axis, (3,))
+    axis = axis - jnp.dot(axis, light) * light
+    axis = axis / jnp.maximum(jnp.linalg.norm(axis), _MINVAL)
+    tilt = _uniform(k_light, (), (0.0, config.light_angle))
+    light = jnp.cos(tilt) * light + jnp.sin(tilt) * axis
+    return VisualParams(
+        geom_rgb=geom_rgb, light_dir=light / jnp.linalg.norm(light),
+        ambient=scene.ambient * _uniform(k_ambient, (), config.ambient_scale),
+        diffuse=scene.diffuse * _uniform(k_diffuse, (), config.diffuse_scale),
+        camera_pos=_symmetric(k_pos, (3,), config.camera_pos),
+        camera_rot=_symmetric(k_rot, (3,), config.camera_rot))
+
+
+def rotation_from_vector(rotvec: Float[Array, "3"]) -> Float[Array, "3 3"]:
+    """Rodrigues' formula, with the series near zero so a null rotation has finite gradients."""
+    theta_sq = jnp.dot(rotvec, rotvec)
+    small = theta_sq < 1e-8
+    theta = jnp.sqrt(jnp.where(small, 1.0, theta_sq))
+    first = jnp.where(small, 1.0 - theta_sq / 6.0, jnp.sin(theta) / theta)
+    second = jnp.where(small, 0.5 - theta_sq / 24.0, (1.0 - jnp.cos(theta)) / theta ** 2)
+    x, y, z = rotvec
+    skew = jnp.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+    return (jnp.eye(3) + first * skew
+            + second * jnp.matmul(skew, skew, precision=jax.lax.Precision.HIGHEST))
+
+
+def perturb_camera(camera: Camera, pos_offset: Float[Array, "3"],
+                   rot_offset: Float[Array, "3"]) -> Camera:
+    """`camera` moved by an offset and turned by a rotation vector, both in its own frame."""
+    highest = jax.lax.Precision.HIGHEST
+    return camera.replace(
+        pos=camera.pos + jnp.matmul(camera.mat, pos_offset, precision=highest),
+        mat=jnp.matmul(camera.mat, rotation_from_vector(rot_offset), precision=highest))
+
+
+def render_randomized(scene: Scene, data: Any, camera: Camera, config: VisualRandomizationConfig,
+                      visual: VisualParams, frame_key: Key[Array, ""] | None
+                      ) -> tuple[UInt8[Array, "h w 3"], Float[Array, "h w"], Int[Array, "h w"]]:
+    """`render` of the episode's `visual` draw, with the per-frame noise of `frame_key`.
+
+    Which parts apply is decided from `config` while tracing, so what is off costs nothing and
+    leaves its part of the frame exactly as `render` draws it.
+    """
+    if config.colors:
+        scene = scene.replace(sets={name: geoms.replace(rgb=visual.geom_rgb[name])
+                                    for name, geoms in scene.sets.items()})
+    if config.lighting:
+        scene = scene.replace(light_dir=visual.light_dir, ambient=visual.ambient,
+                              diffuse=visual.diffuse)
+    k_pos, k_rot, k_depth, k_dropout, k_pixel = (
+        jax.random.split(frame_key, 5) if config.frame_noise else (None,) * 5)
+    if config.pose:
+        pos, rot = visual.camera_pos, visual.camera_rot
+        if config.camera_pos_jitter > 0:
+            pos = pos + config.camera_pos_jitter * jax.random.normal(k_pos, (3,))
+        if config.camera_rot_jitter > 0:
+            rot = rot + config.camera_rot_jitter * jax.random.normal(k_rot, (3,))
+        camera = perturb_camera(camera, pos, rot)
+    rgb, depth, seg = render(scene, data, camera)
+    if config.depth_noise > 0:
+        noisy = depth * (1.0 + config.depth_noise * jax.random.normal(k_depth, depth.shape))
+        depth = jnp.where(depth > 0, jnp.maximum(noisy, 0.0), 0.0)
+    if config.depth_dropout > 0:
+        depth = jnp.where(jax.random.uniform(k_dropout, depth.shape) < config.depth_dropout,
+                          0.0, depth)
+    if config.pixel_noise > 0:
+        noise = 255.0 * config.pixel_noise * jax.random.normal(k_pixel, rgb.shape)
+        rgb = jnp.clip(jnp.round(rgb.astype(jnp.float32) + noise), 0, 255).astype(jnp.uint8)
+    return rgb, depth, seg
