@@ -50,6 +50,12 @@ def reach_task():
 
 
 @pytest.fixture(scope="session")
+def reach_demo_key():
+    """The key `reach_demos` is recorded from, for a test that records its episodes again."""
+    return jax.random.PRNGKey(REACH_DEMO_KEY)
+
+
+@pytest.fixture(scope="session")
 def reach_demos(reach_task):
     """Scripted-expert demonstrations on the debug reach task (`record_demonstrations`), shared
     by the reach-task tests and the closed loop, which trains its System-1 on them."""

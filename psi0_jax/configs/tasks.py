@@ -248,9 +248,10 @@ class DemoRecordingConfig:
     # Also render z-depth and write it as observation.images.head_depth (16-bit millimetres,
     # lossless FFV1 video).
     camera_depth: bool = False
-    # How the camera draws: 128x96 by default. The writer streams each rollout's episodes to
-    # disk, so host memory holds one rollout's frames (camera_max_worlds episodes), whatever
-    # the number of episodes; the frame size scales that and the casting time.
+    # How the camera draws: 128x96 by default, its visual `randomization` off. The writer
+    # streams each rollout's episodes to disk, so host memory holds one rollout's frames
+    # (camera_max_worlds episodes), whatever the number of episodes; the frame size scales
+    # that and the casting time.
     camera_view: CameraConfig = CameraConfig(width=128, height=96)
     # Worlds per rollout while rendering: the frames a rollout stacks on the device and the
     # caster's working set both grow with the worlds rendered at once.
@@ -262,6 +263,9 @@ class DemoRecordingConfig:
         check(self.hold_after_success >= 0, f"{prefix}.hold_after_success", "must be >= 0")
         check(not self.camera_depth or self.camera, f"{prefix}.camera_depth",
               "renders with the camera: set recording.camera too")
+        check(not self.camera_view.randomization.enabled or self.camera,
+              f"{prefix}.camera_view.randomization",
+              "randomises the camera's frames: set recording.camera too")
         check(self.camera_max_worlds >= 1, f"{prefix}.camera_max_worlds", "must be >= 1")
         self.camera_view.validate(f"{prefix}.camera_view")
         # H.264 in yuv420p halves chroma both ways: the video needs an even frame size.

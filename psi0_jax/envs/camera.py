@@ -54,6 +54,9 @@ PRIMITIVES: dict[str, int] = {
     "box": int(mujoco.mjtGeom.mjGEOM_BOX),
 }
 _MINVAL = mujoco.mjMINVAL  # MuJoCo's guard against division by zero, kept for agreement
+# Folded into an episode's key for its visual randomisation, so a rollout's resets and policy
+# noise stay those of an unrandomised one.
+VISUAL_KEY_SALT = 0x715A
 
 
 @struct.dataclass

@@ -11,7 +11,10 @@ Per 30 Hz control step, inside one compiled program:
    reads the task's scene state (`task.scene_state(obs)`: target and object positions),
    normalised with the checkpoint's scene statistics; "qwen3_vl" reads the head camera's frame,
    ray-cast (`envs.camera`) from the current physics state of every world, and "points3d" that
-   frame's z-depth as well, from the same cast. The context is
+   frame's z-depth as well, from the same cast (with the camera's visual randomisation, both
+   from each episode's one draw of colours, light and mount, made at reset and carried in the
+   scan, plus the request's own sensor noise: shake and pixel noise, and for the depth its
+   noise and dropout). The context is
    computed on the steps where the executor requests a chunk (every executor requests chunk k
    at step k * replan_every), under a `cond` of its own, and carried in the scan: a blind source
    renders nothing, and no source runs between requests.
@@ -52,7 +55,12 @@ from jaxtyping import Array, Float, Int, Key, UInt8
 from psi0_jax.data.layouts import G1_36
 from psi0_jax.data.normalize import normalize, unnormalize
 from psi0_jax.envs.base import State
-from psi0_jax.envs.camera import camera_id, make_camera_renderer
+from psi0_jax.envs.camera import (
+    VISUAL_KEY_SALT,
+    VisualParams,
+    camera_id,
+    make_camera_renderer,
+)
 from psi0_jax.envs.g1 import constants as c
 from psi0_jax.envs.tasks.common import LocoManipulationTask, LowerBodyPolicy
 from psi0_jax.pipeline.context import (
@@ -191,18 +199,36 @@ class Pipeline:
         return float(self.task.dt)
 
     # ------------------------------------------------------------------ System-2 context
-    def camera_frames(self, data: Any) -> UInt8[Array, "b h w 3"]:
-        """The head camera's RGB frame of every world of `data` (a batch of `mjx.Data`), at the
-        source's `image_hw`: rendered at the camera's size, resized here when they differ."""
-        return self.camera_views(data, depth=False)[0]
+    @property
+    def visually_randomized(self) -> bool:
+        """Whether the camera System-2 reads draws visual randomisation (`camera.randomization`)."""
+        return self._render is not None and self._render.randomized
 
-    def camera_views(self, data: Any, depth: bool = True
-                     ) -> tuple[UInt8[Array, "b h w 3"], Float[Array, "b h w"] | None]:
-        """`camera_frames` and, with `depth`, the same cast's z-depth (metres, 0 = no hit),
-        resized to the source's size by nearest pixel, as the loader resizes recorded depth."""
+    def draw_visual_params(self, keys: Key[Array, " b"]) -> VisualParams:
+        """Each world's per-episode visual randomisation, one key per world (at reset)."""
         if self._render is None:
             raise PipelineError(f"System-2 {self.system2.choice!r} is blind; it has no camera")
-        frames, depths = jax.vmap(lambda d: self._render(d)[:2])(data)
+        return jax.vmap(self._render.draw)(keys)
+
+    def camera_frames(self, data: Any, visual: VisualParams | None = None,
+                      frame_keys: Key[Array, " b"] | None = None) -> UInt8[Array, "b h w 3"]:
+        """The head camera's RGB frame of every world of `data` (a batch of `mjx.Data`), at the
+        source's `image_hw`: rendered at the camera's size, resized here when they differ. With
+        visual randomisation, `visual` holds each world's episode draw (`draw_visual_params`)
+        and `frame_keys` each world's key for this frame's noise."""
+        return self.camera_views(data, depth=False, visual=visual, frame_keys=frame_keys)[0]
+
+    def camera_views(self, data: Any, depth: bool = True, visual: VisualParams | None = None,
+                     frame_keys: Key[Array, " b"] | None = None
+                     ) -> tuple[UInt8[Array, "b h w 3"], Float[Array, "b h w"] | None]:
+        """`camera_frames` and, with `depth`, the same cast's z-depth (metres, 0 = no hit),
+        resized to the source's size by nearest pixel, as the loader resizes recorded depth.
+        Randomised, both come from one cast of the episode's scene and mount, and the depth
+        carries the frame's depth noise and dropout: what a depth sensor would hand points3d."""
+        if self._render is None:
+            raise PipelineError(f"System-2 {self.system2.choice!r} is blind; it has no camera")
+        frames, depths = jax.vmap(lambda d, v, k: self._render(d, v, k)[:2])(data, visual,
+                                                                             frame_keys)
         height, width = self.system2.source.image_hw
         if frames.shape[1:3] != (height, width):
             resized = jax.image.resize(frames.astype(jnp.float32),
@@ -212,13 +238,16 @@ class Pipeline:
         return frames, depths if depth else None
 
     def context(self, system2_params: Any, token_ids: Int[Array, "b l"], data: Any,
-                obs: dict[str, Array]) -> tuple[ContextBatch, UInt8[Array, "b h w 3"] | None]:
+                obs: dict[str, Array], visual: VisualParams | None = None,
+                frame_keys: Key[Array, " b"] | None = None
+                ) -> tuple[ContextBatch, UInt8[Array, "b h w 3"] | None]:
         """System-2 on a batch of worlds: the context tokens of each episode's token ids, its
-        camera frame (rendered only for a source that reads images) and, for the oracle, its
-        normalised scene state; with the frames System-2 saw (None for a blind source)."""
+        camera frame (rendered only for a source that reads images; randomised by `visual` and
+        `frame_keys`, `camera_frames`) and, for the oracle, its normalised scene state; with
+        the frames System-2 saw (None for a blind source)."""
         system2 = self.system2
-        frames, depth = (self.camera_views(data, system2.needs_depth) if system2.needs_images
-                         else (None, None))
+        frames, depth = (self.camera_views(data, system2.needs_depth, visual, frame_keys)
+                         if system2.needs_images else (None, None))
         scene = None
         if system2.scene_stats is not None:
             scene = normalize(self.task.scene_state(obs), system2.scene_stats,
@@ -314,19 +343,30 @@ class Pipeline:
                                         self.system1.expert.model_config.action_dim, delays)
         step_task = jax.vmap(task.step)
         replan_every = self.executor.replan_every
+        visual_keys = visual = None
+        if self.visually_randomized:
+            # A key of its own per episode, shared by the blocks like the episodes; drawn once
+            # here and carried, so every chunk request of an episode sees the same scene.
+            visual_keys = jax.vmap(lambda k: jax.random.fold_in(k, VISUAL_KEY_SALT))(
+                episode_keys)
+            visual = self.draw_visual_params(visual_keys)
 
-        def system2(state: State) -> tuple[ContextBatch, UInt8[Array, "k h w 3"] | None]:
+        def system2(state: State, visual: VisualParams | None, t: Int[Array, ""]
+                    ) -> tuple[ContextBatch, UInt8[Array, "k h w 3"] | None]:
+            frame_keys = (None if visual_keys is None else
+                          jax.vmap(lambda k: jax.random.fold_in(k, t))(visual_keys))
             context, frames = self.context(system2_params, token_ids, state.pipeline_state,
-                                           state.obs)
+                                           state.obs, visual, frame_keys)
             # Each block's episode 0 alone, for the record of what System-2 saw.
             return context, None if frames is None else frames[::num_episodes]
 
         def control_step(carry, t):
-            state, exec_state, (context, frames) = carry
+            state, exec_state, (context, frames), visual = carry
             # System-2 on the later steps that request a chunk (step 0's ran before the scan),
             # under a real branch: t is shared by all worlds.
             context, frames = jax.lax.cond((t > 0) & (t % replan_every == 0),
-                                           lambda: system2(state), lambda: (context, frames))
+                                           lambda: system2(state, visual, t),
+                                           lambda: (context, frames))
 
             def sample_fn(prefix=None, prefix_weights=None, max_guidance_weight=None,
                           prefix_len=None):
@@ -355,11 +395,12 @@ class Pipeline:
             }
             # Each block's episode 0 alone (not all worlds'), for the rollout videos.
             per_block = {"qpos": after.pipeline_state.qpos[::num_episodes], "frames": frames}
-            return (after, exec_state, (context, frames)), (record, per_block)
+            return (after, exec_state, (context, frames), visual), (record, per_block)
 
         steps = jnp.arange(num_steps, dtype=jnp.int32)
+        first = system2(start, visual, jnp.int32(0))
         _, (trajectory, per_block) = jax.lax.scan(control_step,
-                                                  (start, exec_state, system2(start)), steps)
+                                                  (start, exec_state, first, visual), steps)
         # Episode-major, like the demo recorder: [B*E, T, ...].
         trajectory = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), trajectory)
         if per_block["frames"] is not None:  # [B, T, h, w, 3]

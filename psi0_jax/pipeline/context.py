@@ -16,6 +16,10 @@ token_ids, scene)`, so the rollout has one code path for all of them:
 - "points3d": the same frame and its z-depth, unprojected into 3D scene tokens, after the
   instruction's hashed words (`system2.points3d`).
 
+The camera's visual randomisation (`CameraConfig.randomization`, `--visual-randomization`)
+evaluates a camera-based policy on other colours, light and camera mounts than it was trained
+on; for "points3d" the depth also carries the sensor's per-frame noise and dropout.
+
 Strings never enter JAX: every instruction the task can draw is tokenized once on the host into a
 table [I, L], padded to one of the source's buckets, and the program gathers each episode's row
 by its instruction id. Only a source that reads images gets a camera, so the blind ones pay
@@ -39,7 +43,7 @@ from typing import Any
 import numpy as np
 from jaxtyping import Int
 
-from psi0_jax.configs.camera import CameraConfig
+from psi0_jax.configs.camera import CameraConfig, VisualRandomizationConfig
 from psi0_jax.configs.system2 import System2Config
 from psi0_jax.data.normalize import NormStats
 from psi0_jax.system1.inference import LoadedExpert
@@ -57,6 +61,7 @@ from psi0_jax.system2.text_features import TextProjectionFeatures
 SYSTEM2_CHOICES = ("text", "oracle", "qwen3_vl", "points3d")
 # The choices that rebuild a System-2 from its config (the others reuse System-1's stand-in).
 CONFIGURED_CHOICES = ("qwen3_vl", "points3d")
+IMAGE_CHOICES = ("qwen3_vl", "points3d")  # the choices that read the head camera
 # Rows the camera casts together (`CameraConfig.rows_per_block`) when the loop sizes the camera
 # to the source: the largest divisor of the height up to this.
 MAX_ROWS_PER_BLOCK = 8
@@ -187,20 +192,29 @@ def _text_source(system1: LoadedExpert, instructions: Sequence[str]) -> TextToke
 
 def make_loop_system2(choice: str, system1: LoadedExpert, instructions: Sequence[str],
                       config: System2Config | None = None, camera: CameraConfig | None = None,
-                      model_dir: str = "") -> LoopSystem2:
+                      model_dir: str = "",
+                      visual_randomization: VisualRandomizationConfig | None = None
+                      ) -> LoopSystem2:
     """Build `choice` for `system1` over the task's `instructions`. `config` configures
     "qwen3_vl" or "points3d" (default: the checkpoint's recorded System-2, else
     `System2Config(source=choice)`: for qwen3_vl the tiny preset with random weights) and
     `model_dir` points Qwen3-VL at weights in
     another folder (`resolve_system2_config`); `camera` is the head camera's rendering
-    (default: `CameraConfig()` at the source's `image_hw`). Every refusal comes before the
-    source's weights are loaded."""
+    (default: `CameraConfig()` at the source's `image_hw`), and `visual_randomization`, if
+    given, replaces its `randomization` (refused, when it randomises anything, for a source
+    that reads no images). Every refusal comes before the source's weights are loaded."""
     if choice not in SYSTEM2_CHOICES:
         raise System2Error(f"unknown System-2 {choice!r}; choose one of {SYSTEM2_CHOICES}")
     if model_dir and choice != "qwen3_vl":
         raise System2Error(
             f"--system2-model-dir {model_dir!r} gives Qwen3-VL weights, but System-2 is "
             f"{choice!r}, which reads none: pass --system2 qwen3_vl with it")
+    if visual_randomization is not None:
+        visual_randomization.validate("visual_randomization")
+        if visual_randomization.enabled and choice not in IMAGE_CHOICES:
+            raise System2Error(
+                f"visual randomisation changes the camera's frames, but System-2 {choice!r} "
+                f"reads no images: pass --system2 {' or '.join(IMAGE_CHOICES)} with it")
     instructions = tuple(instructions)
     if not instructions:
         raise System2Error("the task has no instructions to tokenize")
@@ -226,6 +240,8 @@ def make_loop_system2(choice: str, system1: LoadedExpert, instructions: Sequence
         check_system2_weights(system1, params, config)
     if source.needs_images:
         camera = camera or camera_for(source.image_hw)
+        if visual_randomization is not None:
+            camera = dataclasses.replace(camera, randomization=visual_randomization)
         camera.validate()
     else:
         camera = None

@@ -4,6 +4,7 @@
         [--task debug] [--episodes 64] [--seed 0] [--replan-every K] [--out-dir DIR]
         [--executor sync|async|rtc|rtc_guided|rtc_trained|ensemble] [--delay D] [--with-stance]
         [--system2 text|oracle|qwen3_vl|points3d] [--system2-model-dir DIR]
+        [--visual-randomization off|mild|strong]
         [--delays MS,MS,... [--sweep-executors NAME,NAME,...]]
     make eval CKPT=runs/posttrain_debug ARGS="--episodes 16"
     make eval CKPT=runs/finetune_g1 ARGS="--task reach_moving --delays 0,33,66,100,160,200,300"
@@ -28,7 +29,12 @@ from (a snapshot or `pretrain_vlm` export moved to another folder or machine): l
 text buckets, width and preset stay as recorded, and weights of another fingerprint are refused.
 For one trained on the text stand-in it is the tiny preset with random weights, or the weights
 in `--system2-model-dir`. A source whose token width is not System-1's context width is refused
-before anything is compiled.
+before anything is compiled. `--visual-randomization mild|strong` randomises the frames that
+camera reads (`configs.camera.VISUAL_RANDOMIZATIONS`): each episode its own geom colours, light
+and camera mounting error, drawn at reset, and each chunk request its own shake and pixel
+noise, and for points3d the depth it unprojects its own noise and dropout; the resets and
+sampling noise stay those of the unrandomised run, so the two compare episode for episode. It
+is refused for a blind System-2, and metrics.json records it.
 
 `num_episodes` seeded episodes run in parallel in one jitted program (`Pipeline.rollout`), each
 for the task's `episode_length` control steps. `out_dir` receives:
@@ -67,6 +73,11 @@ from typing import Any
 import jax
 import numpy as np
 
+from psi0_jax.configs.camera import (
+    VISUAL_RANDOMIZATIONS,
+    VisualRandomizationConfig,
+    visual_randomization_record,
+)
 from psi0_jax.configs.system2 import System2Config
 from psi0_jax.configs.tasks import get_task_config
 from psi0_jax.envs import render as rendering
@@ -74,7 +85,12 @@ from psi0_jax.envs.g1 import constants as c
 from psi0_jax.envs.tasks import make_system0_policy, make_task
 from psi0_jax.pipeline import delay_sweep
 from psi0_jax.pipeline.closed_loop import REQUIRED_LAYOUT, Pipeline
-from psi0_jax.pipeline.context import SYSTEM2_CHOICES, make_loop_system2, trained_choice
+from psi0_jax.pipeline.context import (
+    SYSTEM2_CHOICES,
+    LoopSystem2,
+    make_loop_system2,
+    trained_choice,
+)
 from psi0_jax.pipeline.executors import EXECUTORS, make_executor
 from psi0_jax.pipeline.latency import max_delay_steps, parse_latency
 from psi0_jax.pipeline.rollout_metrics import summarize_rollout, wilson_interval
@@ -103,6 +119,8 @@ class RunInfo:
     latency: str = ""  # the latency simulator's spec (pipeline.latency); "" = constant `delay`
     system2: str = "text"  # the context source (pipeline.context.SYSTEM2_CHOICES)
     system2_trained: str = "text"  # the one System-1 was trained on
+    # The head camera's visual randomisation: a VISUAL_RANDOMIZATIONS preset, or "custom".
+    visual_randomization: str = "off"
 
 
 # ------------------------------------------------------------------------------------ outputs
@@ -162,7 +180,9 @@ def format_summary(metrics: dict[str, Any], info: RunInfo, success_radius: float
            else f", delay {info.delay}" if info.executor != "sync" or info.delay else "")
         + f", {info.num_sample_steps} flow steps)",
         f"  System-2  {info.system2}" + ("" if info.system2 == info.system2_trained else
-                                          f" (System-1 was trained on {info.system2_trained})"),
+                                          f" (System-1 was trained on {info.system2_trained})")
+        + ("" if info.visual_randomization == "off" else
+           f", camera frames randomised ({info.visual_randomization})"),
         f"  System-0  {system0}",
         f"  success          {m['successes']}/{m['num_episodes']} = {m['success_rate']:.1%}  "
         f"(95% Wilson CI {lo:.1%} - {hi:.1%})",
@@ -213,7 +233,10 @@ def _write_outputs(pipeline: Pipeline, info: RunInfo, records: dict[str, Any], w
     """metrics.json, pipeline.png, summary.txt and (with `render`) rollout.mp4 of episode 0."""
     task_config = pipeline.task.config
     metrics = summarize_rollout(records, pipeline.control_dt)
+    camera = pipeline.system2.camera
     metrics.update(seed=int(seed), wall_seconds=wall, run=dataclasses.asdict(info),
+                   visual_randomization=(None if camera is None else
+                                         visual_randomization_record(camera.randomization)),
                    lower_bodies_in_program=pipeline.num_lower_bodies,
                    success_radius_m=float(task_config.success_radius),
                    success_hold_steps=int(task_config.success_hold_steps))
@@ -277,6 +300,12 @@ def check_trained_for_prefix(flow_config: Any, system1_path: str, max_delay: int
                       stacklevel=2)
 
 
+def _visual_randomization_name(system2: LoopSystem2) -> str:
+    if system2.camera is None:
+        return "off"
+    return visual_randomization_record(system2.camera.randomization)["preset"]
+
+
 def default_out_dir(system1_path: str, task_config_name: str) -> str:
     """<System-1 run dir>/eval_pipeline/<task>."""
     run_dir = os.path.normpath(system1_path)
@@ -291,7 +320,9 @@ def evaluate_pipeline(system1_path: str, system0_path: str | None, task_config_n
                       quiet: bool = False, render: bool = True, executor: str = "sync",
                       delay: int | None = None, latency: str = "", system2: str | None = None,
                       system2_config: System2Config | None = None,
-                      system2_model_dir: str = "") -> dict[str, Any]:
+                      system2_model_dir: str = "",
+                      visual_randomization: VisualRandomizationConfig | None = None
+                      ) -> dict[str, Any]:
     """Rebuild System-1 (and System-0, or the scripted stance when `system0_path` is None) from
     their checkpoints, run the task's episodes in parallel and write the outputs (module doc).
     `out_dir` defaults to <system1_path>/eval_pipeline/<task>; `replan_every` to half a chunk;
@@ -300,13 +331,15 @@ def evaluate_pipeline(system1_path: str, system0_path: str | None, task_config_n
     the replan period for the others. `system2` picks the context source
     (`pipeline.context.SYSTEM2_CHOICES`, None: the one System-1 was trained on), configured for
     "qwen3_vl" by `system2_config` (default: the checkpoint's own), whose weights
-    `system2_model_dir` reads from another folder (`context.resolve_system2_config`)."""
+    `system2_model_dir` reads from another folder (`context.resolve_system2_config`).
+    `visual_randomization` randomises the head camera's frames a camera-based System-2 reads
+    (`configs.camera.VisualRandomizationConfig`; None or its defaults: none)."""
     if out_dir is None:
         out_dir = default_out_dir(system1_path, task_config_name)
     return evaluate_lower_bodies(system1_path, [system0_path], [out_dir], task_config_name,
                                  num_episodes, seed, replan_every, num_steps, quiet, render,
                                  executor, delay, latency, system2, system2_config,
-                                 system2_model_dir)[0]
+                                 system2_model_dir, visual_randomization)[0]
 
 
 def evaluate_lower_bodies(system1_path: str, system0_paths: Sequence[str | None],
@@ -316,7 +349,9 @@ def evaluate_lower_bodies(system1_path: str, system0_paths: Sequence[str | None]
                           executor: str = "sync", delay: int | None = None,
                           latency: str = "", system2: str | None = None,
                           system2_config: System2Config | None = None,
-                          system2_model_dir: str = "") -> list[dict[str, Any]]:
+                          system2_model_dir: str = "",
+                          visual_randomization: VisualRandomizationConfig | None = None
+                          ) -> list[dict[str, Any]]:
     """`evaluate_pipeline` for several lower bodies at once (System-0 run directories, None for
     the scripted stance), each writing into its `out_dirs` entry: one compiled program runs the
     same seeded episodes under each (`Pipeline.rollout_each`)."""
@@ -345,7 +380,8 @@ def evaluate_lower_bodies(system1_path: str, system0_paths: Sequence[str | None]
     trained = trained_choice(system1)
     system2 = trained if system2 is None else system2
     loop_system2 = make_loop_system2(system2, system1, task.instructions, system2_config,
-                                     model_dir=system2_model_dir)
+                                     model_dir=system2_model_dir,
+                                     visual_randomization=visual_randomization)
     lower_bodies = [None if system0 is None else make_system0_policy(task, *system0)
                     for system0 in system0s]
     pipeline = Pipeline(task, system1, chunk_executor, lower_bodies, latency=latency_config,
@@ -356,7 +392,8 @@ def evaluate_lower_bodies(system1_path: str, system0_paths: Sequence[str | None]
         system0_step=None if system0 is None else int(system0[2]["checkpoint_step"]),
         replan_every=replan, chunk_len=system1.chunk_len,
         num_sample_steps=pipeline.num_sample_steps, executor=executor, delay=int(delay),
-        latency=latency, system2=system2, system2_trained=trained)
+        latency=latency, system2=system2, system2_trained=trained,
+        visual_randomization=_visual_randomization_name(loop_system2))
         for path, system0 in zip(system0_paths, system0s, strict=True)]
     return evaluate_each(pipeline, infos, num_episodes, seed, out_dirs, num_steps, quiet, render)
 
@@ -367,7 +404,9 @@ def delay_sweep_pipeline(system1_path: str, system0_path: str | None, delays_ms:
                          replan_every: int | None = None, num_steps: int | None = None,
                          quiet: bool = False, system2: str | None = None,
                          system2_config: System2Config | None = None,
-                         system2_model_dir: str = "") -> dict[str, Any]:
+                         system2_model_dir: str = "",
+                         visual_randomization: VisualRandomizationConfig | None = None
+                         ) -> dict[str, Any]:
     """The delay sweep (`pipeline.delay_sweep`) from checkpoints: every executor (`executors`,
     default all that apply; rtc_trained is skipped, with a note, for a checkpoint trained
     without flow.training_rtc) at every delay of `delays_ms`, on the same `num_episodes`
@@ -401,7 +440,8 @@ def delay_sweep_pipeline(system1_path: str, system0_path: str | None, delays_ms:
     trained = trained_choice(system1)
     system2 = trained if system2 is None else system2
     loop_system2 = make_loop_system2(system2, system1, task.instructions, system2_config,
-                                     model_dir=system2_model_dir)
+                                     model_dir=system2_model_dir,
+                                     visual_randomization=visual_randomization)
     lower_body = None if system0 is None else make_system0_policy(task, *system0)
     # One pipeline per executor on one task: each compiles its rollout once, for all delays.
     pipelines = {name: Pipeline(task, system1, chunk_executor, [lower_body],
@@ -421,6 +461,8 @@ def delay_sweep_pipeline(system1_path: str, system0_path: str | None, delays_ms:
                                   "checkpoint's chunk"),
         num_sample_steps=next(iter(pipelines.values())).num_sample_steps,
         system2=system2, system2_trained=trained, skipped=skipped,
+        visual_randomization=(None if loop_system2.camera is None else
+                              visual_randomization_record(loop_system2.camera.randomization)),
         wall_seconds=time.perf_counter() - start,
         metrics={"success_ci95": "Wilson score interval, 95%",
                  "time_to_success_mean_s": "mean over successful episodes, s from the first "
@@ -484,6 +526,14 @@ def main(argv: list[str] | None = None) -> None:
                              "config the checkpoint recorded (layer, image size, buckets, width, "
                              "preset stay; the weights must match its fingerprint); default: "
                              "the recorded one, else the tiny preset with random weights")
+    parser.add_argument("--visual-randomization", default="off",
+                        choices=VISUAL_RANDOMIZATIONS.names(), metavar="NAME",
+                        help="randomise the head camera's frames a camera-based System-2 reads "
+                             "(per episode geom colours, light and camera mounting error, per "
+                             "frame camera shake, pixel noise and, for points3d, depth noise "
+                             "and dropout), to test that the policy does "
+                             "not depend on one exact rendering; NAME is one of "
+                             f"{', '.join(VISUAL_RANDOMIZATIONS.names())} (default: off)")
     parser.add_argument("--no-render", action="store_true", help="skip rollout.mp4")
     parser.add_argument(delay_sweep.DELAYS_FLAG, default=None, metavar="MS,MS,...",
                         help="delay sweep instead of one evaluation: every executor (or "
@@ -511,6 +561,7 @@ def main(argv: list[str] | None = None) -> None:
                          else delay_sweep.parse_executors(args.sweep_executors))
         except delay_sweep.DelaySweepError as error:
             parser.error(str(error))
+    visual_randomization = VISUAL_RANDOMIZATIONS.get(args.visual_randomization)
     use_compilation_cache()
     out_dir = args.out_dir or default_out_dir(args.system1, args.task)
     if args.delays is not None:
@@ -518,7 +569,8 @@ def main(argv: list[str] | None = None) -> None:
             delay_sweep_pipeline(args.system1, args.system0, delays_ms, args.task, executors,
                                  args.episodes, args.seed, out_dir, args.replan_every,
                                  args.steps, system2=args.system2,
-                                 system2_model_dir=args.system2_model_dir)
+                                 system2_model_dir=args.system2_model_dir,
+                                 visual_randomization=visual_randomization)
         except (CheckpointError, ValueError, KeyError) as error:
             raise SystemExit(f"error: {error}") from None
         return
@@ -530,7 +582,8 @@ def main(argv: list[str] | None = None) -> None:
                               args.seed, args.replan_every, args.steps,
                               render=not args.no_render, executor=args.executor,
                               delay=args.delay, latency=args.latency, system2=args.system2,
-                              system2_model_dir=args.system2_model_dir)
+                              system2_model_dir=args.system2_model_dir,
+                              visual_randomization=visual_randomization)
     except (CheckpointError, ValueError, KeyError) as error:
         raise SystemExit(f"error: {error}") from None
 

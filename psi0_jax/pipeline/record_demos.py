@@ -5,6 +5,7 @@
     make demos TASK=push ARGS="--system0 runs/g1_locomotion"   # walking by a trained System-0
     make demos TASK=reach ARGS="--camera"   # and the head camera as observation.images.head
     make demos TASK=reach ARGS="--camera --depth"   # and its depth as ...head_depth
+    make demos TASK=reach ARGS="--camera --visual-randomization mild"   # randomised frames
 
 One jitted, vmapped rollout of the task's scripted whole-body expert (`psi0_jax.envs.tasks.reach_expert`)
 records every episode at the task's 30 Hz in the g1_36 layout, with proprioception, the scene
@@ -19,12 +20,17 @@ most `recording.camera_max_worlds` worlds, and the frames become LeRobot's video
 `observation.images.head` (MP4 per LeRobot's layout, with image statistics). `--depth` (with
 `--camera`; `recording.camera_depth`) also writes the camera's z-depth as
 `observation.images.head_depth`: millimetres in 16-bit gray, FFV1-coded so that it is lossless,
-statistics in metres. Episodes go to the writer as each rollout finishes, so host memory holds
+statistics in metres. `--visual-randomization NAME` (with `--camera`;
+`recording.camera_view.randomization`, presets in `configs.camera.VISUAL_RANDOMIZATIONS`)
+randomises those frames: each episode its own geom colours, light and camera mounting error,
+each frame its own camera shake, depth noise and dropout and pixel noise; the physics is the
+same as without it. Episodes go to the writer as each rollout finishes, so host memory holds
 one rollout's frames however many episodes are recorded.
 The result is a LeRobot dataset (`meta/info.json`, parquet episodes, stats) that post-training
 and fine-tuning read with `--data.source lerobot --data.path DIR`, and `recording.json` beside
-it says what was recorded: the task, seed, lower-body controller, episodes tried and kept, and
-the expert's success rate.
+it says what was recorded: the task, seed, lower-body controller, camera (size, depth, and the
+visual randomisation: its preset name, or "custom", and every field), episodes tried and kept,
+and the expert's success rate.
 """
 
 from __future__ import annotations
@@ -41,7 +47,11 @@ from typing import Any
 import jax
 import numpy as np
 
-from psi0_jax.configs.camera import CameraConfig
+from psi0_jax.configs.camera import (
+    VISUAL_RANDOMIZATIONS,
+    CameraConfig,
+    visual_randomization_record,
+)
 from psi0_jax.configs.tasks import TASK_CONFIGS, PushDemoConfig, ReachDemoConfig
 from psi0_jax.data.episodes import JointEpisode
 from psi0_jax.data.lerobot import SUPPORTED_VERSIONS, write_lerobot_dataset
@@ -135,7 +145,9 @@ def record_dataset(config: ReachDemoConfig | PushDemoConfig, out: str, seed: int
                               "lower_body": system0 or "scripted stance",
                               "camera": None if camera is None else {
                                   "width": camera.width, "height": camera.height,
-                                  "depth": recording.camera_depth},
+                                  "depth": recording.camera_depth,
+                                  "visual_randomization": visual_randomization_record(
+                                      camera.randomization)},
                               **dataclasses.asdict(result)}
     with open(os.path.join(root, RECORD_FILE), "w") as f:
         json.dump(record, f, indent=2)
@@ -167,6 +179,13 @@ def main(argv: list[str] | None = None) -> RecordingResult:
     parser.add_argument("--camera-size", default=None, metavar="WxH",
                         help="camera resolution with --camera (default: recording.camera_view, "
                              "128x96)")
+    parser.add_argument("--visual-randomization", default=None,
+                        choices=VISUAL_RANDOMIZATIONS.names(), metavar="NAME",
+                        help="with --camera, randomise the frames: per episode geom colours, "
+                             "light and camera mounting error, per frame camera shake, depth "
+                             "noise and dropout and pixel noise; NAME is one of "
+                             f"{', '.join(VISUAL_RANDOMIZATIONS.names())} (default: the "
+                             "recording config's, off)")
     parser.add_argument("--overwrite", action="store_true")
     args = parser.parse_args(argv)
     config = TASK_CONFIGS.get(args.task)
@@ -183,6 +202,13 @@ def main(argv: list[str] | None = None) -> RecordingResult:
             parser.error("--camera-size needs --camera")
         changes["camera_view"] = _camera_view(parser, config.recording.camera_view,
                                               args.camera_size)
+    if args.visual_randomization is not None:
+        if not args.camera:
+            parser.error("--visual-randomization needs --camera (it randomises the camera's "
+                         "frames)")
+        view = changes.get("camera_view", config.recording.camera_view)
+        changes["camera_view"] = dataclasses.replace(
+            view, randomization=VISUAL_RANDOMIZATIONS.get(args.visual_randomization))
     config = dataclasses.replace(config, recording=dataclasses.replace(config.recording, **changes))
     out = args.out or os.path.join("runs", "demo_data", config.name)
     use_compilation_cache()

@@ -23,6 +23,8 @@ import numpy as np
 import pytest
 from mujoco import mjx
 
+from psi0_jax.configs.base import ConfigError
+from psi0_jax.configs.camera import VISUAL_RANDOMIZATIONS, VisualRandomizationConfig
 from psi0_jax.configs.registry import get_train_config
 from psi0_jax.configs.system2 import System2Config
 from psi0_jax.configs.tasks import get_task_config
@@ -778,6 +780,75 @@ def test_closed_loop_with_points3d(points3d_pipeline):
     assert frames.shape == (NUM_STEPS, 16, 16, 3)
     for t in range(NUM_STEPS):
         np.testing.assert_array_equal(frames[t], frames[t - t % REPLAN_EVERY])
+
+
+# ------------------------------------------------------------------------------ visual DR
+# Per-episode draws only (no per-frame noise), so a frame shows the episode's draw alone.
+EPISODE_LOOK = VisualRandomizationConfig(color_scale=(0.7, 1.3), brightness=(0.7, 1.3),
+                                         light_angle=0.5, camera_pos=0.02, camera_rot=0.03)
+
+
+@pytest.fixture(scope="module")
+def randomized_vlm_pipeline(pipeline):
+    system2 = context.make_loop_system2("qwen3_vl", pipeline.system1, pipeline.task.instructions,
+                                        VLM_CONFIG, visual_randomization=EPISODE_LOOK)
+    return Pipeline(pipeline.task, pipeline.system1,
+                    SynchronousExecutor(replan_every=REPLAN_EVERY), system2=system2)
+
+
+def _mode_colour(frame):
+    colours, counts = np.unique(np.asarray(frame).reshape(-1, 3), axis=0, return_counts=True)
+    return tuple(colours[np.argmax(counts)])
+
+
+def test_visual_randomization_gives_each_episode_its_own_view(randomized_vlm_pipeline):
+    """One state in two worlds: each world's episode draw shows it its own way, and the same
+    draw shows it the same way again."""
+    loop = randomized_vlm_pipeline
+    assert loop.visually_randomized and loop.system2.camera.randomization == EPISODE_LOOK
+    assert (loop.system2.camera.height, loop.system2.camera.width) == (32, 32)
+    worlds = _g1_worlds(loop.task, [-0.9, -0.9])
+    visual = loop.draw_visual_params(jax.random.split(jax.random.PRNGKey(0), 2))
+    frames = jax.jit(loop.camera_frames)
+    first = np.asarray(frames(worlds, visual))
+    assert first.shape == (2, 32, 32, 3) and first.dtype == np.uint8
+    assert _mode_colour(first[0]) != _mode_colour(first[1])
+    np.testing.assert_array_equal(np.asarray(frames(worlds, visual)), first)
+
+
+def test_visual_randomization_is_refused_for_a_blind_system2(pipeline, system1_run, tmp_path):
+    mild = VISUAL_RANDOMIZATIONS.get("mild")
+    with pytest.raises(context.System2Error, match="'text' reads no images.*qwen3_vl"):
+        context.make_loop_system2("text", pipeline.system1, INSTRUCTIONS,
+                                  visual_randomization=mild)
+    with pytest.raises(ConfigError, match=r"'visual_randomization.depth_dropout'.*\[0, 1.0\)"):
+        context.make_loop_system2("qwen3_vl", pipeline.system1, INSTRUCTIONS, VLM_CONFIG,
+                                  visual_randomization=VisualRandomizationConfig(
+                                      depth_dropout=1.5))
+    out = tmp_path / "out"  # the checkpoint was trained on 'oracle', which is blind
+    with pytest.raises(SystemExit, match="reads no images"):
+        eval_pipeline.main(["--system1", system1_run, "--visual-randomization", "mild",
+                            "--no-render", "--out-dir", str(out)])
+    with pytest.raises(SystemExit):  # argparse: not a preset
+        eval_pipeline.main(["--system1", system1_run, "--visual-randomization", "wild"])
+    assert not out.exists()
+
+
+@pytest.mark.slow
+def test_closed_loop_with_a_randomized_camera(randomized_vlm_pipeline, vlm_pipeline):
+    """The same seeded episodes as the plain camera's loop: the same reset seen another way, and
+    one draw per episode held for every chunk request (the floor, a flat, directionally lit
+    plane and the commonest colour in view, keeps one colour)."""
+    recs = jax.device_get(randomized_vlm_pipeline.rollout(jax.random.PRNGKey(1), NUM_EPISODES,
+                                                          NUM_STEPS))
+    _assert_finite_rollout(recs)
+    frames = recs["episode0_frames"]
+    assert frames.shape == (NUM_STEPS, 32, 32, 3)
+    requests = list(range(0, NUM_STEPS, REPLAN_EVERY))
+    assert len({_mode_colour(frames[t]) for t in requests}) == 1
+    plain = jax.device_get(vlm_pipeline.rollout(jax.random.PRNGKey(1), NUM_EPISODES, NUM_STEPS))
+    np.testing.assert_array_equal(recs["states"][:, 0], plain["states"][:, 0])
+    assert _mode_colour(frames[0]) != _mode_colour(plain["episode0_frames"][0])
 
 
 # ------------------------------------------------------------------------------ delay sweep

@@ -9,6 +9,7 @@ import os
 import numpy as np
 import pytest
 
+from psi0_jax.configs.camera import VISUAL_RANDOMIZATIONS, CameraConfig, VisualRandomizationConfig
 from psi0_jax.configs.tasks import get_task_config
 from psi0_jax.data.lerobot import read_lerobot_dataset
 from psi0_jax.pipeline import record_demos
@@ -105,6 +106,34 @@ def test_camera_flags_need_each_other_and_an_even_size():
         record_demos.main(["--task", "debug", "--camera-size", "64x48"])  # needs --camera
     with pytest.raises(SystemExit):
         record_demos.main(["--task", "debug", "--depth"])  # needs --camera too
+    randomized = dataclasses.replace(recording.camera_view,
+                                     randomization=VISUAL_RANDOMIZATIONS.get("mild"))
+    with pytest.raises(ValueError, match="recording.camera_view.randomization"):
+        dataclasses.replace(recording, camera_view=randomized).validate()
+    with pytest.raises(ValueError, match=r"camera_view.randomization.pixel_noise.*\[0, 0.2\]"):
+        bad = dataclasses.replace(recording.camera_view, randomization=VisualRandomizationConfig(
+            pixel_noise=0.5))
+        dataclasses.replace(recording, camera=True, camera_view=bad).validate()
+    with pytest.raises(SystemExit):
+        record_demos.main(["--task", "debug", "--visual-randomization", "mild"])  # --camera
+    with pytest.raises(SystemExit):  # argparse: not a preset
+        record_demos.main(["--task", "debug", "--camera", "--visual-randomization", "wild"])
+
+
+def test_visual_randomization_flag_reaches_the_camera_config(monkeypatch, tmp_path):
+    """`--visual-randomization NAME` sets the preset on the camera view, after --camera-size."""
+    seen = {}
+
+    def record_dataset(config, out, *args):
+        seen["view"] = config.recording.camera_view
+        raise RuntimeError("stop before the rollout")
+
+    monkeypatch.setattr(record_demos, "record_dataset", record_dataset)
+    with pytest.raises(SystemExit, match="stop before the rollout"):
+        record_demos.main(["--task", "debug", "--out", str(tmp_path / "out"), "--camera",
+                           "--camera-size", "64x48", "--visual-randomization", "strong"])
+    assert (seen["view"].width, seen["view"].height) == (64, 48)
+    assert seen["view"].randomization == VISUAL_RANDOMIZATIONS.get("strong")
 
 
 @pytest.mark.slow
@@ -133,7 +162,48 @@ def test_camera_records_the_head_view_as_a_video_column(tmp_path):
         change = np.abs(episode.images[-1].astype(np.int32) - episode.images[0]).mean()
         assert change > 0.5, change
     record = json.load(open(os.path.join(result.root, record_demos.RECORD_FILE)))
-    assert record["camera"] == {"width": 32, "height": 24, "depth": True}
+    assert {k: v for k, v in record["camera"].items() if k != "visual_randomization"} == {
+        "width": 32, "height": 24, "depth": True}
+    assert record["camera"]["visual_randomization"]["preset"] == "off"
+    assert not record["camera"]["visual_randomization"]["enabled"]
     info = json.load(open(os.path.join(result.root, "meta", "info.json")))
     assert info["features"]["observation.images.head"]["shape"] == [24, 32, 3]
     assert info["features"]["observation.images.head_depth"]["shape"] == [24, 32, 1]
+
+
+def _mode_colour(frame: np.ndarray) -> tuple[int, ...]:
+    colours, counts = np.unique(frame.reshape(-1, 3), axis=0, return_counts=True)
+    return tuple(colours[np.argmax(counts)])
+
+
+@pytest.mark.slow
+def test_visual_randomization_varies_frames_by_episode_not_physics(reach_task, reach_demos,
+                                                                   reach_demo_key):
+    """The shared debug recording's episodes (same key, sizes), now with a randomised camera:
+    the physics is the same; each episode keeps one draw for all its frames (the floor, the
+    commonest colour of a flat, directionally lit plane, is one colour per episode) while the
+    episodes differ; and the same key records the same frames again."""
+    from psi0_jax.envs.tasks.reach_expert import record_demonstrations
+
+    recording = get_task_config("debug").recording
+    view = CameraConfig(width=32, height=24, rows_per_block=8,
+                        randomization=VisualRandomizationConfig(
+                            color_scale=(0.7, 1.3), brightness=(0.7, 1.3), light_angle=0.5,
+                            ambient_scale=(0.7, 1.3), camera_pos=0.02, camera_rot=0.03))
+    key = reach_demo_key
+    demos = record_demonstrations(reach_task, recording.num_episodes, recording.episode_steps,
+                                  key, camera=view)
+    for name in ("hand", "instruction_id", "target_world"):
+        np.testing.assert_array_equal(demos[name], reach_demos[name])
+    np.testing.assert_allclose(demos["states"], reach_demos["states"], atol=1e-4)
+    images = demos["images"]
+    assert images.shape == (recording.num_episodes, recording.episode_steps, 24, 32, 3)
+    floors = []
+    for episode in images:
+        modes = {_mode_colour(frame) for frame in episode}
+        assert len(modes) == 1, modes
+        floors.append(modes.pop())
+    assert len(set(floors)) == len(floors), floors
+    again = record_demonstrations(reach_task, recording.num_episodes, recording.episode_steps,
+                                  key, camera=view)
+    np.testing.assert_array_equal(again["images"], images)

@@ -25,7 +25,8 @@ Each frame t records the proprioception `states[t]` the expert saw and the actio
 it sent (the LeRobot convention: both rows share a timestamp), at the task's 30 Hz; with a
 camera, also the head camera's frame of the same physics state, ray-cast inside the program
 (`envs.camera`, as the closed loop renders it), so frame t is what the robot saw when it chose
-action t.
+action t. With the camera's visual randomisation on, each episode keeps one draw of colours,
+light and camera mount for all its frames, and each frame adds its own sensor noise.
 `demonstrations_to_episodes` turns the arrays into `JointEpisode`s on the host: by default each
 successful episode is cut `hold_after_success` frames after its success step (the predicate's
 last touching frame), so a policy learns to reach and then hold, not to idle for the rest of a
@@ -48,7 +49,7 @@ from psi0_jax.configs.tasks import DemoRecordingConfig, ReachExpertConfig
 from psi0_jax.data.episodes import JointEpisode
 from psi0_jax.data.layouts import G1_36
 from psi0_jax.envs.base import State
-from psi0_jax.envs.camera import make_camera_renderer
+from psi0_jax.envs.camera import VISUAL_KEY_SALT, VisualParams, make_camera_renderer
 from psi0_jax.envs.g1 import constants as c
 from psi0_jax.envs.tasks.arm_ik import ArmIK, ExpertPolicy, curl_pose, g1_36_action
 from psi0_jax.envs.tasks.common import LocoManipulationTask
@@ -95,12 +96,16 @@ def make_demo_rollout(task: LocoManipulationTask, expert: ExpertPolicy, num_epis
                       depth: bool = False) -> Callable[[Key[Array, ""]], dict[str, Array]]:
     """One jitted program: reset `num_episodes` worlds and roll the expert `episode_steps`
     control steps in all of them (`lax.scan` over time of frames vmapped over episodes). With
-    `camera`, every frame also renders the head camera (and its depth with `depth`)."""
+    `camera`, every frame also renders the head camera (and its depth with `depth`); with
+    `camera.randomization` on, each episode draws its visual parameters once at reset, from a
+    key of its own, and every frame its noise from that key folded with the frame index."""
     # Built on the host once: the geoms to cast against and the camera, resolved by name.
     render = None if camera is None else make_camera_renderer(task.mj_model, camera,
                                                               c.HEAD_CAMERA)
+    randomized = render is not None and render.randomized
 
-    def frame(state: State) -> tuple[State, dict[str, Array]]:
+    def frame(state: State, visual: VisualParams | None, frame_key: Key[Array, ""] | None
+              ) -> tuple[State, dict[str, Array]]:
         action = expert(state)
         after = task.step(state, action)
         record = {"states": state.obs["state"], "actions": action,
@@ -109,7 +114,7 @@ def make_demo_rollout(task: LocoManipulationTask, expert: ExpertPolicy, num_epis
                   "distance": after.metrics["distance"],
                   "nonfinite": after.metrics["nonfinite_resets"] > 0}
         if render is not None:
-            rgb, z_depth, _ = render(state.pipeline_state)
+            rgb, z_depth, _ = render(state.pipeline_state, visual, frame_key)
             record["images"] = rgb
             if depth:
                 record["depth"] = z_depth
@@ -144,9 +149,22 @@ def make_demo_rollout(task: LocoManipulationTask, expert: ExpertPolicy, num_epis
         # A scan of batched frames rather than a vmap of per-episode scans: the same program,
         # but vmapping a scan makes JAX re-batch the traced MJX step until its carry's batch
         # axes settle, which takes longer than tracing the step itself.
-        start = jax.vmap(task.reset)(jax.random.split(key, num_episodes))
-        final, trajectory = jax.lax.scan(lambda state, _: jax.vmap(frame)(state), start, None,
-                                         length=episode_steps)
+        episode_keys = jax.random.split(key, num_episodes)
+        start = jax.vmap(task.reset)(episode_keys)
+        visual_keys = visual = None
+        if randomized:
+            visual_keys = jax.vmap(lambda k: jax.random.fold_in(k, VISUAL_KEY_SALT))(episode_keys)
+            visual = jax.vmap(render.draw)(visual_keys)
+
+        def step(carry, t):
+            state, visual = carry
+            frame_keys = (None if visual_keys is None else
+                          jax.vmap(lambda k: jax.random.fold_in(k, t))(visual_keys))
+            after, record = jax.vmap(frame)(state, visual, frame_keys)
+            return (after, visual), record
+
+        (final, _), trajectory = jax.lax.scan(step, (start, visual),
+                                              jnp.arange(episode_steps, dtype=jnp.int32))
         trajectory = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), trajectory)  # [E, T, ...]
         return jax.vmap(summary)(start, final, trajectory)
 
@@ -201,7 +219,9 @@ def record_demonstrations(task: LocoManipulationTask, num_episodes: int, episode
     - fps, layout;
     - with `camera`: images [E, T, H, W, 3] uint8, the head camera's RGB frame of each frame's
       state (what the expert saw), and with `depth` also depth [E, T, H, W] (z-depth in
-      metres, 0 where nothing is hit).
+      metres, 0 where nothing is hit). `camera.randomization` (`VisualRandomizationConfig`)
+      randomises those frames per episode and per frame; the physics, and so every other
+      array, is the same as without it.
     """
     if num_episodes < 1 or episode_steps < 1:
         raise ValueError(f"num_episodes ({num_episodes}) and episode_steps ({episode_steps}) "
