@@ -416,6 +416,8 @@ def test_evaluate_writes_metrics_plot_and_summary(pipeline, records, tmp_path, c
                                      out_dir=str(tmp_path), num_steps=NUM_STEPS)
     assert pipeline._jitted_rollout._cache_size() == 1
     saved = json.loads((tmp_path / "metrics.json").read_text())
+    # A blind System-2 renders nothing, so nothing is randomised.
+    assert saved["visual_randomization"] is None and saved["run"]["visual_randomization"] == "off"
     for key in ("success_rate", "success_ci95", "time_to_success_s", "fall_rate",
                 "action_jerk", "command_tracking_error", "final_distance_m"):
         assert key in saved, key
