@@ -30,6 +30,7 @@ from psi0_jax.configs.system2 import System2Config
 from psi0_jax.configs.tasks import get_task_config
 from psi0_jax.data.layouts import G1_36, G1_UPPER_BODY
 from psi0_jax.data.lerobot import write_lerobot_dataset
+from psi0_jax.envs.camera import make_camera_renderer
 from psi0_jax.envs.g1 import constants as c
 from psi0_jax.envs.g1.model import default_qpos
 from psi0_jax.envs.tasks.reach import INSTRUCTIONS
@@ -816,6 +817,51 @@ def test_visual_randomization_gives_each_episode_its_own_view(randomized_vlm_pip
     assert first.shape == (2, 32, 32, 3) and first.dtype == np.uint8
     assert _mode_colour(first[0]) != _mode_colour(first[1])
     np.testing.assert_array_equal(np.asarray(frames(worlds, visual)), first)
+
+
+def test_points3d_unprojects_the_randomized_depth(points3d_pipeline):
+    """With randomisation on, the depth points3d unprojects is each episode's (its draw's mount
+    error, the frame's depth noise and dropout), so two episodes of one state see it apart; off,
+    it is the plain render's."""
+    base = points3d_pipeline
+
+    def loop(name):
+        system2 = context.make_loop_system2("points3d", base.system1, base.task.instructions,
+                                            POINTS3D_CONFIG,
+                                            visual_randomization=VISUAL_RANDOMIZATIONS.get(name))
+        return Pipeline(base.task, base.system1, SynchronousExecutor(replan_every=REPLAN_EVERY),
+                        system2=system2)
+
+    randomized, off = loop("strong"), loop("off")
+    assert randomized.visually_randomized and not off.visually_randomized
+    assert randomized.system2.needs_depth and off.system2.camera == base.system2.camera
+    render = make_camera_renderer(base.task.mj_model, base.system2.camera, c.HEAD_CAMERA)
+    source = randomized.system2.source
+    worlds = _g1_worlds(base.task, [-0.9, -0.9])
+    token_ids = jnp.asarray(randomized.system2.token_ids)[jnp.asarray([0, 0])]
+    episode_keys = jax.random.split(jax.random.PRNGKey(0), 2)
+    frame_keys = jax.vmap(lambda k: jax.random.fold_in(k, 0))(episode_keys)
+
+    @jax.jit
+    def run(params, ids, data):
+        visual = randomized.draw_visual_params(episode_keys)
+        frames, depth = randomized.camera_views(data, True, visual, frame_keys)
+        seen, _ = randomized.context(params, ids, data, {}, visual, frame_keys)
+        plain = jax.vmap(lambda d: render(d)[1])(data)
+        return (depth, plain, off.camera_views(data)[1], seen.tokens,
+                source.encode(params, frames, ids, depth=depth).tokens,
+                source.encode(params, frames, ids, depth=plain).tokens)
+
+    depth, plain, depth_off, seen, own, with_plain = jax.device_get(
+        run(randomized.system2.params, token_ids, worlds))
+    assert depth.shape == plain.shape == (2, 16, 16) and (depth >= 0).all()
+    np.testing.assert_array_equal(plain[0], plain[1])
+    assert not np.array_equal(depth[0], depth[1])
+    assert not np.array_equal(depth[0], plain[0]) and not np.array_equal(depth[1], plain[1])
+    np.testing.assert_array_equal(depth_off, plain)
+    # The context is made from the randomised depth, not a plain cast beside the noisy frames.
+    np.testing.assert_allclose(seen, own, rtol=1e-6, atol=1e-6)
+    assert np.abs(seen - with_plain).max() > 1e-3
 
 
 def test_visual_randomization_is_refused_for_a_blind_system2(pipeline, system1_run, tmp_path):
