@@ -62,6 +62,11 @@ class G1RobotConfig:
     hand_collider_radius: float = 0.01  # m, finger capsules
     palm_collider_radius: float = 0.025  # m, palm capsule
     visual_meshes: bool = True  # keep mesh geoms for rendering when the mesh files exist
+    # Weld the 14 Dex3-1 finger joints at their standing angles and drop their actuators (the
+    # finger bodies keep their masses, inertias and colliders): nq, nv and nu fall by 14, for
+    # faster System-0 training. The locomotion env still observes 28 upper-body joints (the
+    # fingers read their commanded targets), so the policy runs on the full model unchanged.
+    lock_fingers: bool = False
     default_hip_pitch: float = -0.2  # standing pose: slightly crouched, so knees can extend
     default_knee: float = 0.42  # standing-pose knee flexion
     default_ankle_pitch: float = -0.23  # standing-pose ankle pitch (keeps the sole flat)

@@ -57,6 +57,9 @@ class EvalConfig:
     episode_length: int = 0  # env steps per episode; 0 = the training time limit
     at_end: bool = True  # evaluate (and render) once training finishes
     render: bool = True  # write rollout.mp4 of one episode into the run directory
+    # A run trained with welded fingers (g1.robot.lock_fingers) is judged where it will run:
+    # on the full model, whose fingers move under their own PD control. False: on the locked one.
+    full_model: bool = True
     video_steps: int = 250  # env steps in the video (at 50 Hz, 5 s for the G1)
     video_width: int = 320  # pixels
     video_height: int = 240  # pixels
@@ -106,6 +109,11 @@ class RLConfig:
     def env_episode_length(self) -> int:
         """The time limit of training episodes, in env steps."""
         return self.ppo.episode_length
+
+    @property
+    def fingers_locked(self) -> bool:
+        """Whether the G1 trains with welded finger joints."""
+        return self.env_name == "g1_locomotion" and self.g1.robot.lock_fingers
 
     def validate(self) -> None:
         check_choice(self.env_name, ENV_NAMES, "env_name")
@@ -204,6 +212,18 @@ def _g1_locomotion() -> RLConfig:
         log_every=10,
         checkpoint_every=100,
     )
+
+
+@RL_CONFIGS.register("g1_locomotion_locked")
+def _g1_locomotion_locked() -> RLConfig:
+    """`g1_locomotion` trained on the model with welded finger joints (`g1.robot.lock_fingers`,
+    the same as `--config g1_locomotion --g1.robot.lock-fingers` but with its own run
+    directory): 14 fewer joints and actuators to simulate, the same observation layout, and
+    evaluated on the full 43-actuator model (`evaluation.full_model`)."""
+    base = _g1_locomotion()
+    robot = dataclasses.replace(base.g1.robot, lock_fingers=True)
+    return dataclasses.replace(base, name="g1_locomotion_locked",
+                               g1=dataclasses.replace(base.g1, robot=robot))
 
 
 def get_rl_config(name: str) -> RLConfig:

@@ -102,6 +102,9 @@ class G1TaskConfig:
 
     def validate(self, prefix: str = "task") -> None:
         self.robot.validate(f"{prefix}.robot")
+        check(not self.robot.lock_fingers, f"{prefix}.robot.lock_fingers",
+              "the tasks drive the fingers, so they need the full model (welded fingers are a "
+              "System-0 training option)")
         check(_rate_is_integer(self.control_hz), f"{prefix}.robot.ctrl_dt",
               f"1/ctrl_dt must be a whole number of Hz, got {self.control_hz:.4f}")
         check(self.system0_hz > 0, f"{prefix}.system0_hz", "must be positive")

@@ -39,7 +39,7 @@ from psi0_jax.configs.base import from_dict, to_dict
 from psi0_jax.configs.rl import RLConfig
 from psi0_jax.envs.g1 import constants as c
 from psi0_jax.envs.g1.interface import ACTOR_FRAME, COMMANDS
-from psi0_jax.envs.g1.model import default_qpos
+from psi0_jax.envs.g1.model import default_qpos, upper_body_pose
 from psi0_jax.envs.g1.randomize import CONFIG_FIELDS
 from psi0_jax.envs.wrappers import WORLD_MODEL, carries_world_models
 from psi0_jax.runs.checkpoints import Checkpointer, CheckpointError, checkpoint_dir_of
@@ -86,7 +86,9 @@ def _g1_assets(env: Any) -> dict[str, Any]:
     assets = {
         "controlled_joints": list(c.LOWER_BODY_JOINTS),
         "default_joint_pos": [float(x) for x in qpos0[addr.lower_qpos]],
-        "default_upper_body_pos": [float(x) for x in qpos0[addr.upper_qpos]],  # g1_36 order
+        # g1_36 order, welded fingers included: a policy trained with robot.lock_fingers reads
+        # the same 28 entries, so it runs on the full model.
+        "default_upper_body_pos": [float(x) for x in upper_body_pose(env.mj_model, qpos0)[0]],
         # target = reference_pose(command) + action_scales * clip(action, +-action_clip).
         "action_scales": [float(x) for x in actions.scales],
         "action_clip": float(actions.clip),
@@ -149,6 +151,13 @@ def check_resume_compatible(saved: Mapping[str, Any], wanted: Mapping[str, Any],
               f"{wanted_ppo.get(name)!r}"
               for name in _STRUCTURAL_PPO_FIELDS
               if _as_tuple(saved_ppo.get(name)) != _as_tuple(wanted_ppo.get(name))]
+    if wanted.get("env_name") == "g1_locomotion":
+        # Welded fingers change the shape of every world's physics state.
+        locks = [assets["config"]["g1"]["robot"].get("lock_fingers", False)
+                 for assets in (saved, wanted)]
+        if locks[0] != locks[1]:
+            diffs.append(f"g1.robot.lock_fingers: checkpoint has {locks[0]!r}, this run has "
+                         f"{locks[1]!r}")
     # The KL-adaptive schedule keeps its step size in the optimiser state; the others do not.
     adaptive = [cfg.get("lr_schedule") == "adaptive_kl" for cfg in (saved_ppo, wanted_ppo)]
     if adaptive[0] != adaptive[1]:

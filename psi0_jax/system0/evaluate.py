@@ -2,7 +2,11 @@
 
 `python -m psi0_jax.system0.evaluate --run-dir runs/rl/debug` (`make eval-rl CONFIG=debug`) loads the
 newest checkpoint of a run from its directory alone, rebuilds the env from the saved config,
-evaluates the deterministic policy and renders one rollout into the run directory.
+evaluates the deterministic policy and renders one rollout into the run directory. A run trained
+with welded fingers (`g1.robot.lock_fingers`) is evaluated on the full 43-actuator model, where
+it will run (its observation layout is the same); `--no-full-model` (or the run's
+`evaluation.full_model = False`) keeps the locked training model. `eval.json` says which model
+under `model` ("full" or "fingers_locked").
 
 `evaluate(env, policy_fn, num_episodes, seed)` runs `num_episodes` worlds in one jitted
 `lax.scan` (vmapped over worlds; no auto-reset: each world plays exactly one episode, which ends
@@ -343,12 +347,25 @@ def undisturbed(config: RLConfig) -> RLConfig:
     return dataclasses.replace(config, g1=dataclasses.replace(config.g1, randomization=quiet))
 
 
+def evaluation_model(config: RLConfig, full_model: bool | None = None) -> RLConfig:
+    """The config of the env a run is evaluated on: its own, except that a run trained with
+    welded fingers goes to the full model unless `full_model` (None: the run's
+    `evaluation.full_model`) is False."""
+    full = config.evaluation.full_model if full_model is None else full_model
+    if not (config.fingers_locked and full):
+        return config
+    robot = dataclasses.replace(config.g1.robot, lock_fingers=False)
+    return dataclasses.replace(config, g1=dataclasses.replace(config.g1, robot=robot))
+
+
 def evaluate_run(run_dir: str, env: Env | None = None, step: int | None = None,
                  num_episodes: int | None = None, seed: int | None = None,
-                 render: bool | None = None, nominal: bool = False) -> tuple[str, str | None]:
+                 render: bool | None = None, nominal: bool = False,
+                 full_model: bool | None = None) -> tuple[str, str | None]:
     """Evaluate a run's checkpoint (newest by default) and render one rollout; unset arguments
     come from the run's saved `evaluation` config. `nominal` switches the training disturbances
-    off (see `undisturbed`) and writes `eval_nominal.json` instead of `eval.json`.
+    off (see `undisturbed`) and writes `eval_nominal.json` instead of `eval.json`; `full_model`
+    picks the model of a run trained with welded fingers (see `evaluation_model`).
     Returns (eval json path, video path|None)."""
     policy_fn, assets = load_policy(run_dir, step)
     config = config_from_assets(assets, run_dir)
@@ -357,8 +374,12 @@ def evaluate_run(run_dir: str, env: Env | None = None, step: int | None = None,
         if env is not None:
             raise ValueError("pass either env or nominal=True: a given env keeps its disturbances")
         config = undisturbed(config)
+    evaluated = evaluation_model(config, full_model)
+    if env is not None and evaluated != config:
+        raise ValueError("pass either env or the full model: the run trained with welded "
+                         "fingers, and a given env is not rebuilt")
     if env is None:
-        env = make_env(config)
+        env = make_env(evaluated)
     num_episodes = settings.num_episodes if num_episodes is None else num_episodes
     seed = settings.seed if seed is None else seed
     render = settings.render if render is None else render
@@ -375,6 +396,8 @@ def evaluate_run(run_dir: str, env: Env | None = None, step: int | None = None,
     results["checkpoint_update"] = assets["checkpoint_step"]
     results["env_name"] = assets["env_name"]
     results["disturbances"] = "none" if nominal else "training"
+    if evaluated.env_name == "g1_locomotion":
+        results["model"] = "fingers_locked" if evaluated.fingers_locked else "full"
     name = "eval_nominal" if nominal else "eval"
     eval_path = write_eval(os.path.join(run_dir, f"{name}.json"), results)
     print(f"[psi0_jax.system0] update {assets['checkpoint_step']}: return "
@@ -417,6 +440,9 @@ class EvalArgs:
     seed: int | None = None  # None = the run's evaluation.seed
     render: bool | None = None  # None = the run's evaluation.render
     nominal: bool = False  # no pushes, observation noise or action latency; writes eval_nominal.json
+    # A run trained with welded fingers: True evaluates it on the full 43-actuator model, False
+    # on its locked training model; None = the run's evaluation.full_model (True by default).
+    full_model: bool | None = None
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -428,7 +454,7 @@ def main(argv: list[str] | None = None) -> None:
     use_compilation_cache()
     try:
         evaluate_run(run_dir, step=args.step, num_episodes=args.num_episodes, seed=args.seed,
-                     render=args.render, nominal=args.nominal)
+                     render=args.render, nominal=args.nominal, full_model=args.full_model)
     except (CheckpointError, RenderError, ValueError) as error:
         raise SystemExit(f"error: {error}") from None
 

@@ -13,6 +13,13 @@ Interface (DESIGN.md section 2):
   has no odometry to compare an absolute heading with;
 - the 28 upper-body joints track a per-episode sum of sinusoids: a disturbance standing in for
   whatever System-1 does with the arms;
+- with `robot.lock_fingers` the model welds the 14 finger joints (faster training). The actor
+  frame keeps its 28 upper-body entries: each finger reads its commanded target as its position
+  and the target's rate of change as its velocity (at rest in an episode's first frame, as the
+  full model starts), which is what the light, stiffly tracking fingers of the full model read
+  to within their lag. A zero velocity would be simpler, but a normaliser fitted to it would
+  divide the full model's real finger velocities (~1 rad/s) by the noise's spread alone. So a
+  policy trained on the locked model runs on the full one unchanged;
 - observations: {"state": the last `obs_history` actor frames (oldest first, flattened),
   "privileged_state": the clean current frame plus what only a simulator knows}.
 
@@ -48,7 +55,7 @@ from psi0_jax.envs.g1.interface import (
     wrap_angle,
     yaw_of,
 )
-from psi0_jax.envs.g1.model import build_g1_model, default_qpos
+from psi0_jax.envs.g1.model import build_g1_model, default_qpos, upper_body_pose
 from psi0_jax.envs.wrappers import CURRICULUM_PROGRESS
 from psi0_jax.system0 import rewards as rw
 
@@ -86,12 +93,11 @@ class G1LocomotionEnv(MjxEnv):
         qpos0 = default_qpos(m, config.robot)
         self._qpos0 = qpos0
         self._addr = c.g1_addresses(m)
-        hinge_dofs = c.joint_indices(m, c.ALL_ACTUATED_JOINTS, "qvel")
-        self._hinge_dofs = hinge_dofs
         self._default_lower = qpos0[self._addr.lower_qpos]
-        self._default_upper = qpos0[self._addr.upper_qpos]
+        # All 28 upper-body joints, welded fingers included (their targets are still observed).
+        default_upper, upper_range = upper_body_pose(m, qpos0)
+        self._default_upper = default_upper
         lower_range = m.jnt_range[c.joint_ids(m, c.LOWER_BODY_JOINTS)]
-        upper_range = m.jnt_range[c.joint_ids(m, c.UPPER_BODY_JOINTS_G1_36)]
         self._lower_range = lower_range.astype(np.float32)
         self._upper_range = upper_range.astype(np.float32)
         self._pelvis = int(c.body_ids(m, [c.PELVIS_BODY])[0])
@@ -125,7 +131,7 @@ class G1LocomotionEnv(MjxEnv):
         noise[frame.slice("upper_body_pos")] = r.joint_pos_noise
         noise[frame.slice("upper_body_vel")] = r.joint_vel_noise
         self._obs_noise = noise * r.obs_noise_level
-        self._upper_qvel = c.joint_indices(m, c.UPPER_BODY_JOINTS_G1_36, "qvel")
+        self._upper_qvel = self._addr.upper_qvel
         if not config.per_joint_action_scales:
             scales = np.full(self.action_size, config.action_scale)
         else:
@@ -233,10 +239,28 @@ class G1LocomotionEnv(MjxEnv):
 
     def _upper_body_target(self, params: dict[str, Array], time: Float[Array, ""],
                            strength: Float[Array, ""] | float = 1.0) -> Float[Array, "28"]:
-        wave = strength * params["amplitude"] * jnp.sin(
-            2 * math.pi * params["frequency"] * time + params["phase"])
-        target = self._default_upper + jnp.sum(wave, axis=-1)
-        return jnp.clip(target, self._upper_range[:, 0], self._upper_range[:, 1])
+        return self._upper_body_motion(params, time, strength)[0]
+
+    def _upper_body_motion(self, params: dict[str, Array], time: Float[Array, ""],
+                           strength: Float[Array, ""] | float = 1.0
+                           ) -> tuple[Float[Array, "28"], Float[Array, "28"]]:
+        """The 28 upper-body targets at `time` and their rate of change (rad/s; 0 while a
+        joint's target is clipped at its range)."""
+        angle = 2 * math.pi * params["frequency"] * time + params["phase"]
+        amplitude = strength * params["amplitude"]
+        raw = self._default_upper + jnp.sum(amplitude * jnp.sin(angle), axis=-1)
+        rate = jnp.sum(amplitude * 2 * math.pi * params["frequency"] * jnp.cos(angle), axis=-1)
+        low, high = self._upper_range[:, 0], self._upper_range[:, 1]
+        inside = (raw > low) & (raw < high)
+        return jnp.clip(raw, low, high), jnp.where(inside, rate, 0.0)
+
+    def _upper_body_at_rest(self, params: dict[str, Array], progress: Float[Array, ""] | float
+                            ) -> tuple[Float[Array, "28"], Float[Array, "28"]]:
+        """An episode's first upper-body targets, at rest: what `_new_episode` puts the joints
+        at, as the locked fingers report it."""
+        target = self._upper_body_target(params, jnp.zeros(()),
+                                         self.disturbance_scale(jnp.asarray(progress)))
+        return target, jnp.zeros_like(target)
 
     def _sample_push_countdown(self, rng: Key[Array, ""]) -> Array:
         low, high = self.config.randomization.push_interval
@@ -246,7 +270,12 @@ class G1LocomotionEnv(MjxEnv):
     def _ctrl(self, lower_target: Float[Array, "15"], upper_target: Float[Array, "28"]
               ) -> Float[Array, " nu"]:
         ctrl = jnp.zeros(self.mj_model.nu)
-        return ctrl.at[self._addr.lower_act].set(lower_target).at[self._addr.upper_act].set(upper_target)
+        return ctrl.at[self._addr.lower_act].set(lower_target).at[self._addr.upper_act].set(
+            self._present_upper(upper_target))
+
+    def _present_upper(self, upper: Float[Array, "28"]) -> Float[Array, " n_upper"]:
+        """The entries of a 28-joint upper-body vector for the joints this model has."""
+        return upper[self._addr.upper_present] if self._addr.fingers_locked else upper
 
     # ---------------------------------------------------------------- episodes
     def _new_episode(self, rng: Key[Array, ""], progress: Float[Array, ""] | float = 1.0
@@ -274,7 +303,8 @@ class G1LocomotionEnv(MjxEnv):
         upper_params = self._sample_upper_body(k_upper)
         upper = self._upper_body_target(upper_params, jnp.zeros(()),
                                         self.disturbance_scale(jnp.asarray(progress)))
-        qpos = qpos.at[self._addr.lower_qpos].set(lower).at[self._addr.upper_qpos].set(upper)
+        qpos = qpos.at[self._addr.lower_qpos].set(lower).at[self._addr.upper_qpos].set(
+            self._present_upper(upper))
         ref = self.actions.reference
         if ref is not None:  # lower the squatted pelvis onto its feet
             height = jnp.clip(command[COMMANDS.slice("base_height")][0],
@@ -310,7 +340,8 @@ class G1LocomotionEnv(MjxEnv):
         info["rng"] = rng
         # Full strength unless a trainer says otherwise (`wrappers.set_curriculum_progress`).
         info[CURRICULUM_PROGRESS] = jnp.ones(())
-        frame, privileged = self._observe(data, info, k_noise)
+        commanded = self._upper_body_at_rest(info["upper_body"], 1.0)
+        frame, privileged = self._observe(data, info, k_noise, commanded)
         obs = {"state": jnp.tile(frame, self.config.obs_history), "privileged_state": privileged}
         metrics = {f"reward/{name}": jnp.zeros(()) for name in rw.REWARD_NAMES}
         metrics["nonfinite_resets"] = jnp.zeros(())
@@ -339,8 +370,8 @@ class G1LocomotionEnv(MjxEnv):
         time = info["step"].astype(jnp.float32) * self.dt
         progress = info[CURRICULUM_PROGRESS]
         strength = self.disturbance_scale(progress)
-        ctrl = self._ctrl(lower_target,
-                          self._upper_body_target(info["upper_body"], time, strength))
+        commanded = self._upper_body_motion(info["upper_body"], time, strength)
+        ctrl = self._ctrl(lower_target, commanded[0])
 
         data = state.pipeline_state
         push_now = self.push_due(info)
@@ -432,11 +463,13 @@ class G1LocomotionEnv(MjxEnv):
         fresh_data, fresh_info = self._new_episode(k_reset, progress)
         fresh_info["rng"] = rng
         data = tree_where(healthy, data, fresh_data)
+        commanded = tree_where(healthy, commanded,
+                               self._upper_body_at_rest(fresh_info["upper_body"], progress))
         # Only the env's own keys: wrappers' bookkeeping (episode metrics, ...) carries on.
         for key, fresh_value in fresh_info.items():
             info[key] = tree_where(healthy, info[key], fresh_value)
 
-        frame, privileged = self._observe(data, info, k_noise)
+        frame, privileged = self._observe(data, info, k_noise, commanded)
         history = jnp.where(healthy, stack_frame(state.obs["state"], frame),
                             jnp.tile(frame, cfg.obs_history))
         obs = {"state": history, "privileged_state": privileged}
@@ -475,14 +508,16 @@ class G1LocomotionEnv(MjxEnv):
         return jnp.stack([one(s, b) for s, b in
                           zip(self._foot_sites, self._foot_site_bodies, strict=True)])
 
-    def _observe(self, data: mjx.Data, info: dict, rng: Key[Array, ""]
+    def _observe(self, data: mjx.Data, info: dict, rng: Key[Array, ""],
+                 commanded_upper: tuple[Float[Array, "28"], Float[Array, "28"]]
                  ) -> tuple[Float[Array, " frame"], Float[Array, " critic"]]:
-        """(noisy actor frame, privileged critic vector), both free of NaN."""
+        """(noisy actor frame, privileged critic vector), both free of NaN. `commanded_upper`:
+        the upper-body (targets, rates) in force, which welded fingers report as their state."""
         pelvis_rot = data.xmat[self._pelvis]
         qvel = data.qvel
         frame = actor_frame(data, self._addr, self._pelvis, self._default_lower,
                             self._default_upper, info["command"], info["last_action"],
-                            self.gait_phase(info))
+                            self.gait_phase(info), commanded_upper)
         noise = jax.random.uniform(rng, frame.shape, minval=-1.0, maxval=1.0) * self._obs_noise
         contact, force = self._foot_contacts(data)
         sys = self.sys

@@ -8,7 +8,8 @@ implementation of contacts and constraints, stepped one world at a time with no 
 physics. The policy observes exactly what its env gave it (`interface.actor_frame`, noise-free,
 stacked as deep as its checkpoint says, on its own gait clock) and its actions mean the same
 targets (`interface.LowerBodyActions`), one tick late if it trained with action latency; the
-arms hold the default pose.
+arms hold the default pose. The model is the full 43-actuator G1 even for a policy trained with
+welded fingers (`robot.lock_fingers`).
 
 The episode follows a fixed schedule of commands (`SCHEDULE`: stand, walk forward, walk sideways,
 turn, walk back, stand) and `sim2sim.json` in the output folder records, per segment, the mean
@@ -77,7 +78,9 @@ class MuJoCoRunner:
     def __init__(self, policy: Any, params: Any, assets: dict[str, Any],
                  config: RLConfig | None = None):
         config = config_from_assets(assets, "policy assets") if config is None else config
-        robot = dataclasses.replace(config.g1.robot, visual_meshes=False)
+        # The full model always, also for a policy trained with welded fingers: it observes
+        # the same frame and plays against the fingers' own dynamics here.
+        robot = dataclasses.replace(config.g1.robot, visual_meshes=False, lock_fingers=False)
         self.env = G1LocomotionEnv(dataclasses.replace(config.g1, robot=robot))
         self.model = self.env.mj_model
         self.data = mujoco.MjData(self.model)

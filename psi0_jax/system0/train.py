@@ -13,7 +13,8 @@ donated); this module is the thin host loop around it:
   updates, orbax checkpoints every `checkpoint_every` (see `psi0_jax.system0.checkpoint`), and a
   reward curve (return and episode length vs env steps and vs wall-clock seconds) at the end;
 - then evaluates the saved policy, loaded back from the checkpoint directory alone, and renders
-  one rollout (`psi0_jax.system0.evaluate`).
+  one rollout (`psi0_jax.system0.evaluate`), on the full model for a run trained with welded
+  fingers (`g1.robot.lock_fingers`).
 
 With `--ppo.num-devices N` the worlds are split over N local devices (`psi0_jax.system0.ppo`); the
 checkpoints hold whole arrays, so a run resumes on any device count its config allows.
@@ -45,7 +46,7 @@ from psi0_jax.runs.run_dir import NonFiniteError, RunDirExistsError, prepare_run
 from psi0_jax.system0 import checkpoint as rl_checkpoint
 from psi0_jax.system0 import ppo
 from psi0_jax.system0.environments import make_env, make_randomization
-from psi0_jax.system0.evaluate import evaluate_run
+from psi0_jax.system0.evaluate import evaluate_run, evaluation_model
 
 # Metrics whose window value is a per-episode average, weighted by how many episodes finished.
 _EPISODE_KEYS = ("episode/return", "episode/length", "episode/truncated_fraction")
@@ -292,7 +293,9 @@ def train(config: RLConfig, env: Env | None = None) -> RLRunResult:
 
     eval_path = video_path = None
     if config.evaluation.at_end:
-        eval_path, video_path = evaluate_run(run_dir, env=env)
+        # The training env, unless the evaluation runs on another model (welded fingers).
+        same_model = evaluation_model(config) == config
+        eval_path, video_path = evaluate_run(run_dir, env=env if same_model else None)
     return RLRunResult(run_dir, ckpt.directory, writer.path, plot_path, done, last_return,
                        eval_path, video_path)
 

@@ -92,6 +92,10 @@ FOOT_CORNERS = ("heel_inner", "heel_outer", "toe_inner", "toe_outer")
 
 PALM_COLLIDER_PART = "palm"  # `hand_collider_name`'s name for the palm capsule
 HAND_PARTS = _HAND  # the Dex3-1 joint parts; each drives one finger link
+# A model built with `robot.lock_fingers` welds the finger joints and records, per welded joint,
+# (angle it is welded at, range low, range high) in a numeric field of this prefix, so the
+# model alone says what the joint was (see `locked_joints`).
+LOCKED_JOINT_PREFIX = "locked_joint:"
 
 
 def hand_collider_name(side: str, part: str) -> str:
@@ -114,6 +118,23 @@ def foot_collider_names(side: str, kind: str) -> tuple[str, ...]:
 def foot_contact_sensor_names(side: str, kind: str) -> tuple[str, ...]:
     """Contact sensors (found, force) between each foot collider and the floor."""
     return tuple(f"{geom}_floor_contact" for geom in foot_collider_names(side, kind))
+
+
+def locked_joint_numeric(joint: str) -> str:
+    """Name of the numeric field in which the model builder records a welded joint."""
+    return f"{LOCKED_JOINT_PREFIX}{joint}"
+
+
+def locked_joints(mj_model: mujoco.MjModel) -> dict[str, np.ndarray]:
+    """The upper-body joints the model builder welded in place (g1_36 order), each with its
+    (welded angle, range low, range high) in rad; empty for the full model."""
+    found = {}
+    for name in UPPER_BODY_JOINTS_G1_36:
+        idx = mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_NUMERIC, locked_joint_numeric(name))
+        if idx >= 0:
+            adr, size = mj_model.numeric_adr[idx], mj_model.numeric_size[idx]
+            found[name] = np.asarray(mj_model.numeric_data[adr:adr + size], np.float64)
+    return found
 
 
 def _ids(mj_model: mujoco.MjModel, obj: mujoco.mjtObj, names: Sequence[str]) -> np.ndarray:
@@ -179,19 +200,37 @@ class G1Addresses:
     lower_qpos: np.ndarray  # [15] legs + waist, in LOWER_BODY_JOINTS order
     lower_qvel: np.ndarray  # [15]
     lower_act: np.ndarray  # [15] actuators driving them
-    upper_qpos: np.ndarray  # [28] hands then arms, in g1_36 order
-    upper_qvel: np.ndarray  # [28]
-    upper_act: np.ndarray  # [28]
+    # The upper-body joints the model has, in g1_36 order (hands then arms): all 28, or the 14
+    # arm joints where the builder welded the fingers (`robot.lock_fingers`).
+    upper_qpos: np.ndarray  # [n_upper]
+    upper_qvel: np.ndarray  # [n_upper]
+    upper_act: np.ndarray  # [n_upper]
+    upper_present: np.ndarray  # [n_upper] where those joints sit among the 28 (g1_36 order)
+    upper_locked: np.ndarray  # [28 - n_upper] where the welded ones sit among the 28
+
+    @property
+    def fingers_locked(self) -> bool:
+        return self.upper_locked.size > 0
 
 
 def g1_addresses(mj_model: mujoco.MjModel) -> G1Addresses:
+    """The addresses of a full or finger-locked G1; any other missing joint is a KeyError."""
+    locked = locked_joints(mj_model)
+    if not set(locked) <= set(HAND_JOINTS):
+        raise KeyError(f"only the finger joints may be welded; the model welds "
+                       f"{sorted(set(locked) - set(HAND_JOINTS))}")
+    upper = [name for name in UPPER_BODY_JOINTS_G1_36 if name not in locked]
     return G1Addresses(
         root_qpos=int(joint_indices(mj_model, [ROOT_JOINT], "qpos")[0]),
         root_qvel=int(joint_indices(mj_model, [ROOT_JOINT], "qvel")[0]),
         lower_qpos=joint_indices(mj_model, LOWER_BODY_JOINTS, "qpos"),
         lower_qvel=joint_indices(mj_model, LOWER_BODY_JOINTS, "qvel"),
         lower_act=joint_indices(mj_model, LOWER_BODY_JOINTS, "actuator"),
-        upper_qpos=joint_indices(mj_model, UPPER_BODY_JOINTS_G1_36, "qpos"),
-        upper_qvel=joint_indices(mj_model, UPPER_BODY_JOINTS_G1_36, "qvel"),
-        upper_act=joint_indices(mj_model, UPPER_BODY_JOINTS_G1_36, "actuator"),
+        upper_qpos=joint_indices(mj_model, upper, "qpos"),
+        upper_qvel=joint_indices(mj_model, upper, "qvel"),
+        upper_act=joint_indices(mj_model, upper, "actuator"),
+        upper_present=np.asarray([i for i, name in enumerate(UPPER_BODY_JOINTS_G1_36)
+                                  if name not in locked], np.int32),
+        upper_locked=np.asarray([i for i, name in enumerate(UPPER_BODY_JOINTS_G1_36)
+                                 if name in locked], np.int32),
     )

@@ -89,14 +89,35 @@ def command_observation(command: Float[Array, "8"], pelvis_yaw: Float[Array, ""]
     return command.at[target].set(wrap_angle(command[target] - pelvis_yaw))
 
 
+def upper_body_state(data: mjx.Data, addr: c.G1Addresses,
+                     commanded_upper: tuple[Float[Array, "28"], Float[Array, "28"]] | None = None
+                     ) -> tuple[Float[Array, "28"], Float[Array, "28"]]:
+    """(positions, velocities) of the 28 upper-body joints in g1_36 order. On a model that
+    welded the fingers (`robot.lock_fingers`) those come from `commanded_upper` (targets and
+    their rates of change in force), as if the fingers tracked their targets perfectly."""
+    position, velocity = data.qpos[addr.upper_qpos], data.qvel[addr.upper_qvel]
+    if not addr.fingers_locked:
+        return position, velocity
+    if commanded_upper is None:
+        raise ValueError("the model welds the finger joints: pass the commanded upper-body "
+                         "targets and rates the actor reads in their place")
+    target, rate = (jnp.asarray(x) for x in commanded_upper)
+    return (target.at[addr.upper_present].set(position),
+            rate.at[addr.upper_present].set(velocity))
+
+
 def actor_frame(data: mjx.Data, addr: c.G1Addresses, pelvis_body: int,
                 default_lower: Float[Array, "15"], default_upper: Float[Array, "28"],
                 command: Float[Array, "8"], last_action: Float[Array, "15"],
-                gait_phase: Float[Array, "2"]) -> Float[Array, " frame"]:
+                gait_phase: Float[Array, "2"],
+                commanded_upper: tuple[Float[Array, "28"], Float[Array, "28"]] | None = None
+                ) -> Float[Array, " frame"]:
     """One clean (noise-free) actor frame in `ACTOR_FRAME` order, free of NaN; `gait_phase` is
-    each foot's clock phase (`gait.gait_phase`), which the caller keeps on its own clock."""
+    each foot's clock phase (`gait.gait_phase`), which the caller keeps on its own clock;
+    `commanded_upper` is needed on a finger-locked model only (see `upper_body_state`)."""
     pelvis_rot = data.xmat[pelvis_body]
     qvel = data.qvel
+    upper_pos, upper_vel = upper_body_state(data, addr, commanded_upper)
     blocks = {
         "gravity": -pelvis_rot[2],
         "angular_velocity": qvel[addr.root_qvel + 3:addr.root_qvel + 6],
@@ -104,8 +125,8 @@ def actor_frame(data: mjx.Data, addr: c.G1Addresses, pelvis_body: int,
         "joint_vel": qvel[addr.lower_qvel],
         "last_action": last_action,
         "commands": command_observation(command, yaw_of(pelvis_rot)),
-        "upper_body_pos": data.qpos[addr.upper_qpos] - default_upper,
-        "upper_body_vel": qvel[addr.upper_qvel],
+        "upper_body_pos": upper_pos - default_upper,
+        "upper_body_vel": upper_vel,
         "gait_phase": gait.phase_features(gait_phase),
     }
     return jnp.nan_to_num(jnp.concatenate([blocks[name] for name in ACTOR_FRAME.field_names]))

@@ -11,6 +11,11 @@ What changes against the XML, and why:
 - the IMU sensors go (accelerometers force an extra inverse-dynamics pass each substep) and
   contact sensors report each foot collider's floor force instead;
 - the timestep is ctrl_dt / n_substeps and the solver runs few iterations;
+- with `robot.lock_fingers` the 14 finger joints and their actuators go: each finger link is
+  welded to its parent at the stand keyframe's angle (baked into the link's frame), keeping its
+  mass, inertia and colliders, and the model records each welded joint's angle and range in a
+  numeric field (`constants.locked_joints`), which the locomotion env reads to keep its
+  observation layout;
 - a head camera (`constants.HEAD_CAMERA`) rides on the torso link, looking forward-down, for the
   ray caster in `envs.camera` (the XML has no camera).
 """
@@ -164,6 +169,72 @@ def _add_hand_colliders(spec: mujoco.MjSpec, config: G1RobotConfig) -> None:
                 c.hand_collider_name(side, c.PALM_COLLIDER_PART))
 
 
+def _qpos_addresses(spec: mujoco.MjSpec) -> dict[str, int]:
+    """Each joint's first qpos address, as the compiler will lay them out (joints in spec
+    order; tests compare against a compiled model)."""
+    width = {mujoco.mjtJoint.mjJNT_FREE: 7, mujoco.mjtJoint.mjJNT_BALL: 4}
+    addresses, adr = {}, 0
+    for joint in spec.joints:
+        addresses[joint.name] = adr
+        adr += width.get(joint.type, 1)
+    return addresses
+
+
+def _hinge_quat(axis: np.ndarray, angle: float) -> np.ndarray:
+    quat = np.zeros(4)
+    mujoco.mju_axisAngle2Quat(quat, axis / np.linalg.norm(axis), angle)
+    return quat
+
+
+def _lock_joints(spec: mujoco.MjSpec, names: Sequence[str]) -> None:
+    """Weld each named hinge's body to its parent where the stand keyframe puts it, and delete
+    the joint, its actuator and their entries in every keyframe."""
+    if spec.compiler.degree:
+        raise ValueError("joint locking expects the XML's angles in radians")
+    stand = spec.key(c.STAND_KEYFRAME)
+    if stand is None:
+        raise KeyError(f"the XML has no keyframe {c.STAND_KEYFRAME!r} to lock joints at")
+    qpos_adr = _qpos_addresses(spec)
+    stand_qpos = np.asarray(stand.qpos, np.float64)
+    locked = set(names)
+    actuator_index = [i for i, a in enumerate(spec.actuators) if a.target in locked]
+    doomed_actuators = [spec.actuators[i] for i in actuator_index]
+    for name in names:
+        joint = spec.joint(name)
+        if joint is None or joint.type != mujoco.mjtJoint.mjJNT_HINGE:
+            raise KeyError(f"cannot lock {name!r}: the XML has no hinge joint of that name")
+        body = joint.parent
+        if body.alt.type != mujoco.mjtOrientation.mjORIENTATION_QUAT or len(body.joints) != 1:
+            raise ValueError(f"cannot lock {name!r}: its body {body.name!r} must have one "
+                             "joint and a quaternion orientation")
+        angle = float(stand_qpos[qpos_adr[name]])
+        # The hinge turns the body frame by (angle - ref) about its axis through its anchor:
+        # x_parent = pos + R(quat) (anchor + R_hinge (x - anchor)).
+        hinge = _hinge_quat(np.asarray(joint.axis, np.float64), angle - float(joint.ref))
+        hinge_rot, body_rot = np.zeros(9), np.zeros(9)
+        mujoco.mju_quat2Mat(hinge_rot, hinge)
+        mujoco.mju_quat2Mat(body_rot, np.asarray(body.quat, np.float64))
+        anchor = np.asarray(joint.pos, np.float64)
+        body.pos = (np.asarray(body.pos, np.float64)
+                    + body_rot.reshape(3, 3) @ (anchor - hinge_rot.reshape(3, 3) @ anchor))
+        quat = np.zeros(4)
+        mujoco.mju_mulQuat(quat, np.asarray(body.quat, np.float64), hinge)
+        body.quat = quat
+        spec.add_numeric(name=c.locked_joint_numeric(name),
+                         data=[angle, float(joint.range[0]), float(joint.range[1])])
+        spec.delete(joint)
+    for actuator in doomed_actuators:
+        spec.delete(actuator)
+    dropped_qpos = [qpos_adr[name] for name in names]
+    for key in spec.keys:
+        if len(key.qpos):
+            key.qpos = np.delete(np.asarray(key.qpos), dropped_qpos)
+        if len(key.qvel):
+            raise ValueError(f"keyframe {key.name!r} sets qvel; joint locking does not edit it")
+        if len(key.ctrl):
+            key.ctrl = np.delete(np.asarray(key.ctrl), actuator_index)
+
+
 def _set_actuators(spec: mujoco.MjSpec, config: G1RobotConfig) -> None:
     group_of = {joint: group for group, joints in c.GAIN_GROUPS.items() for joint in joints}
     driven = set()
@@ -180,6 +251,8 @@ def _set_actuators(spec: mujoco.MjSpec, config: G1RobotConfig) -> None:
         actuator.biasprm[2] = -gains.kd
         driven.add(joint)
     missing = set(c.ALL_ACTUATED_JOINTS) - driven
+    if config.lock_fingers:
+        missing -= set(c.HAND_JOINTS)
     if missing:
         raise KeyError(f"XML lacks actuators for joints {sorted(missing)}")
 
@@ -240,6 +313,8 @@ def build_g1_spec(config: G1RobotConfig,
                       friction=[config.foot_friction, config.foot_friction, 0.005, 0.0001, 0.0001])
     if config.hand_colliders:
         _add_hand_colliders(spec, config)
+    if config.lock_fingers:  # after the colliders, which the unlocked links' frames place
+        _lock_joints(spec, c.HAND_JOINTS)
 
     _add_head_camera(spec, head_camera or HeadCameraConfig())
     _set_actuators(spec, config)
@@ -304,6 +379,23 @@ def default_qpos(mj_model: mujoco.MjModel, config: G1RobotConfig) -> np.ndarray:
     lowest = min(_geom_lowest_z(mj_model, data, g) for g in c.geom_ids(mj_model, foot_geoms))
     qpos[root + 2] -= lowest
     return qpos
+
+
+def upper_body_pose(mj_model: mujoco.MjModel, qpos0: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """(default positions [28], ranges [28, 2]) of the upper-body joints in g1_36 order, from
+    `qpos0` and the joint ranges, or for joints the builder welded from what it recorded."""
+    addr = c.g1_addresses(mj_model)
+    default = np.zeros(len(c.UPPER_BODY_JOINTS_G1_36))
+    ranges = np.zeros((len(c.UPPER_BODY_JOINTS_G1_36), 2))
+    default[addr.upper_present] = qpos0[addr.upper_qpos]
+    present = [c.UPPER_BODY_JOINTS_G1_36[i] for i in addr.upper_present]
+    ranges[addr.upper_present] = mj_model.jnt_range[c.joint_ids(mj_model, present)]
+    locked = c.locked_joints(mj_model)
+    for i in addr.upper_locked:
+        record = locked[c.UPPER_BODY_JOINTS_G1_36[i]]
+        default[i], ranges[i] = record[0], record[1:3]
+    return default, ranges
 
 
 def _geom_lowest_z(mj_model: mujoco.MjModel, data: mujoco.MjData, geom: int) -> float:
