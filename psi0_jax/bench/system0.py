@@ -22,6 +22,10 @@ What is measured (every jitted program is compiled by its first call, timed apar
   world and Playground's 53 + 53 KB, which scale to ~6 GB and ~3.5 GB at 32,768 worlds, so no
   size is split into chunks; rows carry the process's `device_peak_bytes` where the backend
   reports it (GPU), to check that estimate.
+- fingers locked: ours again with the 14 Dex3-1 finger joints welded (`robot.lock_fingers`: 14
+  fewer joints and actuators, the same bodies, observation and action layout), in both parts as
+  `psi0_jax@fingers_locked`; the summary's `*_speedup_fingers_locked` is its rate over the full
+  model's at the same worlds in the same run (`--lock-fingers off` skips it).
 - ppo (for the same envs): env steps/s of whole PPO updates (rollout, GAE, epochs x minibatches
   of SGD): ours through `make_update_step`, Playground's env through brax's `ppo.train` (the
   trainer Playground ships recipes for), with the same worlds, unroll length, minibatches,
@@ -124,13 +128,15 @@ def _model_facts(mj_model: mujoco.MjModel, mjx_model: mjx.Model, substeps: int,
 
 def make_our_env(config_name: str = "g1_locomotion", n_substeps: int | None = None,
                  ctrl_dt: float | None = None, iterations: int | None = None,
-                 ls_iterations: int | None = None) -> EnvUnderTest:
-    """Our task from a registered env config, optionally at other control/physics timesteps and
-    another solver budget (Newton iterations, line-search iterations per iteration)."""
+                 ls_iterations: int | None = None, lock_fingers: bool | None = None
+                 ) -> EnvUnderTest:
+    """Our task from a registered env config, optionally at other control/physics timesteps,
+    another solver budget (Newton iterations, line-search iterations per iteration) or with
+    the finger joints welded (`robot.lock_fingers`)."""
     config = get_env_config(config_name)
     base = config.robot
     overrides = {"n_substeps": n_substeps, "ctrl_dt": ctrl_dt, "iterations": iterations,
-                 "ls_iterations": ls_iterations}
+                 "ls_iterations": ls_iterations, "lock_fingers": lock_fingers}
     robot = dataclasses.replace(base, **{k: v for k, v in overrides.items() if v is not None})
     config = dataclasses.replace(config, robot=robot)
     env = G1LocomotionEnv(config)
@@ -140,6 +146,8 @@ def make_our_env(config_name: str = "g1_locomotion", n_substeps: int | None = No
         tags.append(f"{robot.n_substeps}sub")
     if (robot.iterations, robot.ls_iterations) != (base.iterations, base.ls_iterations):
         tags.append(f"solver{robot.iterations}x{robot.ls_iterations}")
+    if robot.lock_fingers != base.lock_fingers:
+        tags.append("fingers_locked" if robot.lock_fingers else "fingers_free")
     impl = f"{OURS}@{'+'.join(tags)}" if tags else OURS
     facts = _model_facts(env.mj_model, env.sys, robot.n_substeps, env.dt)
     facts.update(env=f"G1LocomotionEnv({config_name})", meshes="n/a")
@@ -438,11 +446,16 @@ def speedup(rows: list[dict], bench: str, ours: str, theirs: str = PLAYGROUND
 
 
 def summarize(rows: list[dict], equal_impl: str | None,
-              equal_solver_impl: str | None = None) -> dict[str, Any]:
+              equal_solver_impl: str | None = None,
+              locked_impl: str | None = None) -> dict[str, Any]:
     """Speedups of ours over Playground: as configured, at their substeps (`equal_impl`) and at
-    their substeps and solver budget (`equal_solver_impl`), where those rows were run."""
+    their substeps and solver budget (`equal_solver_impl`), where those rows were run; and of
+    ours with welded fingers (`locked_impl`) over ours with the full model."""
     summary = {"env_speedup_vs_playground": speedup(rows, "env_step", OURS),
                "ppo_speedup_vs_playground": speedup(rows, "ppo", OURS)}
+    if locked_impl is not None:
+        summary["env_speedup_fingers_locked"] = speedup(rows, "env_step", locked_impl, OURS)
+        summary["ppo_speedup_fingers_locked"] = speedup(rows, "ppo", locked_impl, OURS)
     for suffix, impl in (("equal_substeps", equal_impl), ("equal_solver", equal_solver_impl)):
         if impl is not None:
             summary[f"env_speedup_vs_playground_{suffix}"] = speedup(rows, "env_step", impl)
@@ -479,6 +492,9 @@ def main(argv: list[str] | None = None) -> list[dict]:
                         help="on: also run ours at Playground's timesteps and solver budget "
                              "(Newton and line-search iterations), to split the per-substep "
                              "cost into model size and solver work")
+    parser.add_argument("--lock-fingers", choices=("on", "off"), default="on",
+                        help="on: also run ours with the finger joints welded "
+                             "(robot.lock_fingers), reported against the full model")
     parser.add_argument("--parts", default="env,ppo", help="which of env,ppo to run")
     parser.add_argument("--ppo-worlds", type=_ints, default=[8192] if on_gpu else [8])
     parser.add_argument("--ppo-unroll", type=int, default=20)
@@ -502,10 +518,13 @@ def main(argv: list[str] | None = None) -> list[dict]:
     print(f"[bench] System-0 on {device_name()}; playground: "
           f"{'yes' if use_playground else 'no (not installed or --playground off)'}", flush=True)
     targets = [make_our_env(args.env_config)]
-    equal_impl = equal_solver_impl = None
+    equal_impl = equal_solver_impl = locked_impl = None
+    if args.lock_fingers == "on" and not targets[0].env.config.robot.lock_fingers:
+        targets.append(make_our_env(args.env_config, lock_fingers=True))
+        locked_impl = targets[-1].impl
     if use_playground:
-        # Ours, theirs, then ours at their timesteps: a run cut short by a time limit keeps the
-        # main pair (rows are written as they come).
+        # Ours (full, then locked fingers), theirs, then ours at their timesteps: a run cut
+        # short by a time limit keeps the main pairs (rows are written as they come).
         theirs = make_playground_env()
         ours = targets[0]
         targets.append(theirs)
@@ -536,7 +555,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
               f"{row['env_steps_per_s']:.4g} env steps/s "
               f"(first call {row['first_call_s']:.1f} s)", flush=True)
         # Written after every row, so a run cut short still leaves what it measured.
-        write_results(args.name, rows, args.out, summary=summarize(rows, equal_impl, equal_solver_impl))
+        write_results(args.name, rows, args.out,
+                      summary=summarize(rows, equal_impl, equal_solver_impl, locked_impl))
 
     if "env" in parts:
         for num_worlds in args.worlds:
@@ -553,7 +573,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
                 bench = bench_playground_ppo if t.impl == PLAYGROUND else bench_our_ppo
                 record(bench(t, shape, args.ppo_repeats))
 
-    summary = summarize(rows, equal_impl, equal_solver_impl)
+    summary = summarize(rows, equal_impl, equal_solver_impl, locked_impl)
     for bench, columns in (("env_step", ENV_COLUMNS), ("ppo", PPO_COLUMNS)):
         table = [r for r in rows if r["bench"] == bench]
         if table:

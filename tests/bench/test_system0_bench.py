@@ -83,6 +83,29 @@ def test_summary_reports_the_equal_solver_ratio_apart():
     assert summary["ppo_speedup_vs_playground_equal_solver"] is None  # no PPO rows
 
 
+def test_our_env_with_locked_fingers_is_named_and_smaller():
+    base = system0.make_our_env("debug")
+    locked = system0.make_our_env("debug", lock_fingers=True)
+    assert locked.impl == f"{system0.OURS}@fingers_locked"
+    for key in ("nq", "nv", "nu"):
+        assert base.facts[key] - locked.facts[key] == 14, key
+    assert locked.action_size == base.action_size
+    assert system0.make_our_env("debug", lock_fingers=False).impl == system0.OURS
+
+
+def test_summary_reports_locked_fingers_against_the_full_model():
+    locked = f"{system0.OURS}@fingers_locked"
+    rows = [{"bench": "env_step", "impl": impl, "num_worlds": n, "substeps": 2,
+             "env_steps_per_s": rate * n}
+            for n in (8, 32) for impl, rate in ((system0.OURS, 2.0), (locked, 3.0))]
+    summary = system0.summarize(rows, None, locked_impl=locked)
+    ratio = summary["env_speedup_fingers_locked"]
+    assert (ratio["ours"], ratio["theirs"]) == (locked, system0.OURS)
+    assert ratio["by_num_worlds"] == {"8": 1.5, "32": 1.5}
+    assert summary["ppo_speedup_fingers_locked"] is None
+    assert "env_speedup_fingers_locked" not in system0.summarize(rows, None)
+
+
 # ----------------------------------------------------------------------------------------------
 # PPO end to end
 # ----------------------------------------------------------------------------------------------
@@ -172,6 +195,7 @@ def test_ppo_part_on_the_g1_writes_finite_rows_and_speedup(tmp_path):
     """`--parts ppo` end to end at tiny scale: our G1 (debug config), and Playground's
     G1JoystickFlatTerrain under brax's `ppo.train` where Playground is installed."""
     argv = ["--parts", "ppo", "--env-config", "debug", "--equal-substeps", "off",
+            "--lock-fingers", "off",
             "--ppo-worlds", "4", "--ppo-unroll", "4", "--ppo-minibatches", "2",
             "--ppo-epochs", "1", "--ppo-updates-per-call", "1", "--ppo-repeats", "1",
             "--ppo-hidden", "16", "--out", str(tmp_path), "--name", "s0"]
