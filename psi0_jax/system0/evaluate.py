@@ -4,8 +4,9 @@
 newest checkpoint of a run from its directory alone, rebuilds the env from the saved config,
 evaluates the deterministic policy and renders one rollout into the run directory. A run trained
 with welded fingers (`g1.robot.lock_fingers`) is evaluated on the full 43-actuator model, where
-it will run (its observation layout is the same); `--no-full-model` (or the run's
-`evaluation.full_model = False`) keeps the locked training model. `eval.json` says which model
+it will run (its observation layout is the same); `--full-model False` (or the run's
+`evaluation.full_model = False`, `--evaluation.no-full-model` when training) keeps the locked
+training model. `eval.json` says which model
 under `model` ("full" or "fingers_locked").
 
 `evaluate(env, policy_fn, num_episodes, seed)` runs `num_episodes` worlds in one jitted
