@@ -509,10 +509,11 @@ class G1LocomotionEnv(MjxEnv):
                           zip(self._foot_sites, self._foot_site_bodies, strict=True)])
 
     def _observe(self, data: mjx.Data, info: dict, rng: Key[Array, ""],
-                 commanded_upper: tuple[Float[Array, "28"], Float[Array, "28"]]
+                 commanded_upper: tuple[Float[Array, "28"], Float[Array, "28"]] | None = None
                  ) -> tuple[Float[Array, " frame"], Float[Array, " critic"]]:
         """(noisy actor frame, privileged critic vector), both free of NaN. `commanded_upper`:
-        the upper-body (targets, rates) in force, which welded fingers report as their state."""
+        the upper-body (targets, rates) in force, which welded fingers report as their state
+        (needed with `robot.lock_fingers` only)."""
         pelvis_rot = data.xmat[self._pelvis]
         qvel = data.qvel
         frame = actor_frame(data, self._addr, self._pelvis, self._default_lower,
