@@ -39,6 +39,8 @@ NORMALIZATIONS = ("zscore", "quantile")
 FEATURE_SOURCES = ("text_projection", "qwen3_vl", "points3d")
 # The feature sources that read the loader's frames on device (system1.vision_context).
 DEVICE_FEATURE_SOURCES = ("qwen3_vl", "points3d")
+# The feature sources whose tokens carry 3D positions (what MMDiTConfig.rope_3d rotates by).
+POSITIONED_FEATURE_SOURCES = ("points3d",)
 # DataConfig.feature_cache: whether System-1 reads System-2's features from `make features`'s
 # cache beside the dataset instead of running the VLM every batch.
 FEATURE_CACHE_MODES = ("off", "auto", "require")
@@ -95,6 +97,30 @@ class MMDiTConfig:
     # relevant (XR0 prepends a learned sink token to its DiT's sequence; here its key and value
     # are learned directly, independent of flow time).
     attention_sink: bool = False
+    # 3D relative rotary attention between the action tokens and the scene (3D Flow Actor's
+    # recipe; needs data.feature_source points3d, whose tokens carry 3D positions). Of each
+    # head's dims, `rope_3d_dims` are rotated by 3D positions instead of the chunk index: half
+    # by the left hand's position, half by the right's, on action tokens (both hands computed
+    # from the proprio frame's arm joints), and by each context token's own position in both
+    # halves (instruction words and the proprio token sit at the torso origin). An action
+    # token's score against a scene token then depends on the hand-to-point offsets alone, so
+    # the expert reads where a point lies relative to each hand, not in the camera's frame.
+    rope_3d: bool = False
+    # Head dims given to the 3D positions, a multiple of 12 (2 hands x 3 axes x one (cos, sin)
+    # pair per frequency); the rest of the head keeps the chunk-index RoPE, at least one pair,
+    # since without it the action tokens could not tell their order.
+    rope_3d_dims: int = 12
+    # Wavelengths of the 3D frequencies, metres, geometric from the longest to the shortest:
+    # the longest exceeds any hand-to-point offset the depth camera gives (points3d drops depth
+    # past 3 m), so no two offsets in the workspace alias; the shortest resolves a grasp's
+    # centimetres.
+    rope_3d_max_wavelength: float = 8.0
+    rope_3d_min_wavelength: float = 0.05
+
+    @property
+    def rope_3d_frequencies(self) -> int:
+        """Frequencies per hand and axis of the 3D rotation (`rope_3d_dims` / 12)."""
+        return self.rope_3d_dims // 12
 
     def validate(self, prefix: str = "model") -> None:
         for name in ("width", "depth", "num_heads", "context_dim", "proprio_dim", "action_dim",
@@ -120,6 +146,20 @@ class MMDiTConfig:
               f"must be >= 0 (earlier action tokens each token sees), got {self.lambda_window}")
         check(self.rope_noisy_offset >= 0, f"{prefix}.rope_noisy_offset",
               f"must be >= 0 (RoPE steps), got {self.rope_noisy_offset}")
+        check(self.rope_3d_dims > 0 and self.rope_3d_dims % 12 == 0, f"{prefix}.rope_3d_dims",
+              f"must be a positive multiple of 12 (2 hands x 3 axes x a (cos, sin) pair per "
+              f"frequency), got {self.rope_3d_dims}")
+        check(0 < self.rope_3d_min_wavelength < math.inf, f"{prefix}.rope_3d_min_wavelength",
+              f"must be a positive, finite length in metres, got {self.rope_3d_min_wavelength!r}")
+        check(self.rope_3d_min_wavelength <= self.rope_3d_max_wavelength < math.inf,
+              f"{prefix}.rope_3d_max_wavelength",
+              f"must be finite and >= rope_3d_min_wavelength={self.rope_3d_min_wavelength!r} "
+              f"metres, got {self.rope_3d_max_wavelength!r}")
+        head_dim = self.width // self.num_heads
+        check(not self.rope_3d or self.rope_3d_dims <= head_dim - 2, f"{prefix}.rope_3d_dims",
+              f"{self.rope_3d_dims} of the head's {head_dim} dims leaves no (cos, sin) pair for "
+              "the chunk-index RoPE the action tokens need to tell their order; lower it or "
+              "widen the heads")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -437,6 +477,8 @@ class TrainConfig:
         check(self.optim.warmup_steps <= self.num_steps, "optim.warmup_steps",
               f"{self.optim.warmup_steps} exceeds num_steps={self.num_steps}")
         check(not (self.overwrite and self.resume), "resume", "resume and overwrite exclude each other")
+        if self.model.rope_3d:
+            self.check_rope_3d()
         if self.data.feature_source in DEVICE_FEATURE_SOURCES:
             self.check_system2()
         if self.init_from:
@@ -445,6 +487,18 @@ class TrainConfig:
             run_dir = os.path.abspath(self.resolved_run_dir)
             check(source != run_dir and not source.startswith(run_dir + os.sep), "init_from",
                   f"{self.init_from!r} lies inside this run's own directory {run_dir!r}")
+
+    def check_rope_3d(self) -> None:
+        """`model.rope_3d` rotates by 3D positions: the context's must come from the feature
+        source (only points3d gives them) and the hands' from the proprio's arm joints (g1_36)."""
+        check(self.data.feature_source in POSITIONED_FEATURE_SOURCES, "model.rope_3d",
+              f"rotates attention by the context tokens' 3D positions, but "
+              f"data.feature_source={self.data.feature_source!r} gives none (only "
+              f"{' or '.join(POSITIONED_FEATURE_SOURCES)} does); set data.feature_source="
+              f"'points3d' or model.rope_3d=False")
+        check(self.data.action_layout == "g1_36", "model.rope_3d",
+              f"places the hands by forward kinematics of the g1_36 proprio's arm joints, but "
+              f"data.action_layout={self.data.action_layout!r}; set model.rope_3d=False")
 
     def check_system2(self) -> None:
         """With a System-2 on device (data.feature_source 'qwen3_vl' or 'points3d'): System-2

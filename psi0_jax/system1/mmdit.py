@@ -122,6 +122,53 @@ def rope_positions(prefix_tokens: Bool[Array, "b h"], noisy_offset: int) -> Int[
     return index + jnp.where(prefix_tokens, 0, noisy_offset).astype(jnp.int32)
 
 
+def rope_3d_wavelengths(config: MMDiTConfig) -> np.ndarray:
+    """The 3D rotation's wavelengths in metres, [frequencies], geometric from the longest to
+    the shortest (`MMDiTConfig.rope_3d_max_wavelength` .. `rope_3d_min_wavelength`)."""
+    count = config.rope_3d_frequencies
+    ratio = config.rope_3d_min_wavelength / config.rope_3d_max_wavelength
+    steps = np.arange(count, dtype=np.float64) / max(count - 1, 1)
+    return (config.rope_3d_max_wavelength * ratio ** steps).astype(np.float32)
+
+
+def rope_3d_angles(positions: Float[Array, "b t 2 3"], wavelengths: np.ndarray
+                   ) -> Float[Array, "b t p"]:
+    """The angles of the 3D pairs of each token, from its position in the left-hand group and
+    in the right-hand group: 2 pi x / wavelength for every group, axis and wavelength, in that
+    order (p = 2 * 3 * frequencies), float32."""
+    angles = (2.0 * np.pi) * positions.astype(jnp.float32)[..., None] / wavelengths
+    return angles.reshape(*positions.shape[:2], -1)
+
+
+def rope_3d_tables(
+    config: MMDiTConfig,
+    index_positions: Int[Array, "b h"],
+    context_positions: Float[Array, "b n 3"],
+    hand_positions: Float[Array, "b 2 3"],
+) -> tuple[tuple[Array, Array], tuple[Array, Array]]:
+    """((cos, sin) of the action tokens [b, h, d2], (cos, sin) of the context tokens
+    [b, n, d2]) with `rope_3d` (module doc): the head's first pairs turn by the chunk index
+    on action tokens (as without `rope_3d`, at the frequencies of a head of the remaining
+    dims) and not at all on the context; the last 3D pairs turn by the hands' positions on
+    action tokens and by each context token's own position, in both groups, on the context."""
+    head_dim = config.width // config.num_heads
+    wavelengths = rope_3d_wavelengths(config)
+    index_cos, index_sin = rope_at(index_positions, head_dim - config.rope_3d_dims,
+                                   config.rope_theta)
+    batch, chunk_len = index_positions.shape
+    hands = jnp.broadcast_to(hand_positions[:, None], (batch, chunk_len, 2, 3))
+    action_angles = rope_3d_angles(hands, wavelengths)
+    num_context = context_positions.shape[1]
+    both_groups = jnp.broadcast_to(context_positions[:, :, None], (batch, num_context, 2, 3))
+    context_angles = rope_3d_angles(both_groups, wavelengths)
+    unturned = jnp.zeros((batch, num_context, index_cos.shape[-1]), jnp.float32)
+    action = (jnp.concatenate([index_cos, jnp.cos(action_angles)], -1),
+              jnp.concatenate([index_sin, jnp.sin(action_angles)], -1))
+    context = (jnp.concatenate([jnp.cos(unturned), jnp.cos(context_angles)], -1),
+               jnp.concatenate([unturned, jnp.sin(context_angles)], -1))
+    return action, context
+
+
 def attention_mask(
     mode: str, lambda_window: int, key_mask: Bool[Array, "b n"], prefix_tokens: Bool[Array, "b h"]
 ) -> Bool[Array, "b t s"]:
@@ -384,11 +431,14 @@ class JointBlock(nn.Module):
         rope_sin: Float[Array, "h d2"],
         modulation: tuple[Array, Array] | None = None,
         modulation_only: bool = False,
+        context_rope: tuple[Array, Array] | None = None,
     ):
         """The block's update of both streams; with `modulation_only`, just the (context,
         action) adaLN vectors for `cond` (what `modulation` takes back in a later call).
         `cond` is one vector per example or, with per-token time, (context [b, d], action
-        [b, h, d]); the action entry of `modulation` is likewise [b, m] or [b, h, m]."""
+        [b, h, d]); the action entry of `modulation` is likewise [b, m] or [b, h, m].
+        `context_rope` (cos, sin) [b, n, d2] rotates the context's queries and keys (with
+        `rope_3d`); None leaves them unrotated."""
         context_layers = StreamLayers(self.config, pre_only=self.context_pre_only, name="context")
         action_layers = StreamLayers(self.config, name="action")
         context_cond, action_cond = _stream_conditions(cond)
@@ -397,7 +447,7 @@ class JointBlock(nn.Module):
                 action_cond)
         context_mod_in, action_mod_in = (None, None) if modulation is None else modulation
         context_q, context_k, context_v, context_mod = context_layers.attention_inputs(
-            context, context_cond, rope=None, modulation=context_mod_in)
+            context, context_cond, rope=context_rope, modulation=context_mod_in)
         action_q, action_k, action_v, action_mod = action_layers.attention_inputs(
             action, action_cond, rope=(rope_cos, rope_sin), modulation=action_mod_in)
 
@@ -475,6 +525,7 @@ class PairedJointBlock(nn.Module):
         rope_sin: Float[Array, "h d2"] | None,
         modulation: tuple[Array, Array] | None = None,
         modulation_only: bool = False,
+        context_rope: tuple[Array, Array] | None = None,
     ):
         if modulation is None:
             if isinstance(cond, tuple):
@@ -506,15 +557,20 @@ class PairedJointBlock(nn.Module):
                                                         context_mod.shape[-1])),
                 pad(action_mod)])
         tokens = jnp.stack([pad(context), pad(action)])
-        # The context stream is unrotated: cos 1, sin 0 is the identity rotation. The action
-        # angles are shared [h, d2] or per example [b, h, d2].
+        # Without `context_rope` the context stream is unrotated: cos 1, sin 0 is the identity
+        # rotation. The action angles are shared [h, d2] or per example [b, h, d2]; with
+        # `context_rope` both are per example.
         token_axis = rope_cos.ndim - 2
         lead = rope_cos.shape[:token_axis]
         rope_pad = ((0, 0),) * token_axis + ((0, length - chunk_len), (0, 0))
-        cos = jnp.stack([jnp.ones((*lead, length, rope_cos.shape[-1]), rope_cos.dtype),
-                         jnp.pad(rope_cos, rope_pad)])
-        sin = jnp.stack([jnp.zeros((*lead, length, rope_sin.shape[-1]), rope_sin.dtype),
-                         jnp.pad(rope_sin, rope_pad)])
+        if context_rope is None:
+            context_cos = jnp.ones((*lead, length, rope_cos.shape[-1]), rope_cos.dtype)
+            context_sin = jnp.zeros((*lead, length, rope_sin.shape[-1]), rope_sin.dtype)
+        else:
+            context_pad = ((0, 0), (0, length - num_context), (0, 0))
+            context_cos, context_sin = (jnp.pad(x, context_pad) for x in context_rope)
+        cos = jnp.stack([context_cos, jnp.pad(rope_cos, rope_pad)])
+        sin = jnp.stack([context_sin, jnp.pad(rope_sin, rope_pad)])
         query, key, value, chunks = self._streams(
             "attention_inputs", tokens, None, (cos, sin), stacked_modulation,
             in_axes=(0, None, 0, 0))
@@ -552,13 +608,14 @@ class ScannedJointBlock(nn.Module):
         rope_cos: Float[Array, "h d2"] | None,
         rope_sin: Float[Array, "h d2"] | None,
         modulation: tuple[Array, Array] | None,
+        context_rope: tuple[Array, Array] | None = None,
     ):
         block = JointBlock(self.config, name="block")
         if self.modulation_only:
             return carry, block(None, None, None, cond, None, None, modulation_only=True)
         context, action = carry
         return block(context, action, key_mask, cond, rope_cos, rope_sin,
-                     modulation=modulation), None
+                     modulation=modulation, context_rope=context_rope), None
 
 
 # The params entry of the scanned blocks (with `scan_layers`): params[SCANNED_BLOCKS][
@@ -578,7 +635,8 @@ def _scanned_blocks(config: MMDiTConfig, *, remat: bool = False,
         # The scan already keeps XLA from merging the recomputation into the forward pass, so
         # the remat's own CSE barrier would only cost speed (flax's advice for remat in scan).
         body = nn.remat(body, prevent_cse=False)
-    # key_mask, cond and the RoPE tables are the same for every layer; the stacked modulations
+    # key_mask, cond and the RoPE tables (the context's too) are the same for every layer; the
+    # stacked modulations
     # (when given) carry the layer on axis 1, behind the batch axis, as the table holds them
     # (per-token action entries [b, layer, h, m]), and the modulation-only outputs are stacked
     # the same way.
@@ -586,7 +644,7 @@ def _scanned_blocks(config: MMDiTConfig, *, remat: bool = False,
         body,
         variable_axes={"params": 0},
         split_rngs={"params": True},
-        in_axes=(nn.broadcast, nn.broadcast, nn.broadcast, nn.broadcast, 1),
+        in_axes=(nn.broadcast, nn.broadcast, nn.broadcast, nn.broadcast, 1, nn.broadcast),
         out_axes=1,
         length=config.depth - 1,
     )
@@ -632,6 +690,9 @@ class MMDiT(nn.Module):
         modulations_only: bool = False,
         paired_streams: bool = False,
         action_positions: Int[Array, "b h"] | None = None,
+        context_positions: Float[Array, "b n 3"] | None = None,
+        hand_positions: Float[Array, "b 2 3"] | None = None,
+        proprio_position: Float[Array, "b 3"] | None = None,
     ):
         """The velocity [b, h, a] (float32).
 
@@ -660,6 +721,12 @@ class MMDiT(nn.Module):
         token still to be denoised; per-example time has no prefix). `action_positions`
         replaces the action tokens' RoPE positions (default: `rope_positions` of the
         prefix and `rope_noisy_offset`).
+
+        With `rope_3d` (module doc), `context_positions` (each context token's 3D position,
+        0 for a token without one) and `hand_positions` (left, right) are required, in the
+        frame the points are in (points3d: the torso link's); `proprio_position` places the
+        proprio token (default 0, that frame's origin, the torso). Without `rope_3d` all three
+        are refused.
         """
         cfg = self.config
         last = cfg.depth - 1
@@ -684,7 +751,7 @@ class MMDiT(nn.Module):
             cond = FlowTimeEmbedding(cfg, name="flow_time_embed")(flow_time)
             if cfg.scan_layers:
                 _, stacked = _scanned_blocks(cfg, modulation_only=True)(
-                    None, None, cond, None, None, None)
+                    None, None, cond, None, None, None, None)
                 table: dict[str, Any] = {SCANNED_BLOCKS: stacked}
                 unrolled = (last,)
             else:
@@ -697,6 +764,8 @@ class MMDiT(nn.Module):
                                                                  modulation_only=True)
             return table
         _check_input_shapes(cfg, context_tokens, context_mask, proprio, noisy_actions, flow_time)
+        _check_position_inputs(cfg, context_tokens.shape, context_positions, hand_positions,
+                               proprio_position)
         _attention_implementation(cfg)  # fail before any work if cuDNN cannot run here
         batch, chunk_len = noisy_actions.shape[:2]
 
@@ -719,7 +788,20 @@ class MMDiT(nn.Module):
         if cfg.action_attention != "full":
             key_mask = attention_mask(cfg.action_attention, cfg.lambda_window,
                                       key_mask[:, :-chunk_len], prefix_tokens)
-        if action_positions is None and cfg.rope_noisy_offset == 0:
+        context_rope = None
+        if cfg.rope_3d:
+            if action_positions is None:
+                action_positions = rope_positions(prefix_tokens, cfg.rope_noisy_offset)
+            _check_action_positions(action_positions, batch, chunk_len)
+            if proprio_position is None:
+                proprio_position = jnp.zeros((batch, 3), jnp.float32)
+            # The proprio token follows the context tokens in the stream.
+            stream_positions = jnp.concatenate(
+                [context_positions.astype(jnp.float32),
+                 proprio_position.astype(jnp.float32)[:, None]], axis=1)
+            (rope_cos, rope_sin), context_rope = rope_3d_tables(
+                cfg, action_positions, stream_positions, hand_positions)
+        elif action_positions is None and cfg.rope_noisy_offset == 0:
             rope_cos, rope_sin = rope_tables(cfg.max_action_len, cfg.width // cfg.num_heads,
                                              cfg.rope_theta)
             rope_cos = jnp.asarray(rope_cos[:chunk_len])
@@ -727,10 +809,7 @@ class MMDiT(nn.Module):
         else:
             if action_positions is None:
                 action_positions = rope_positions(prefix_tokens, cfg.rope_noisy_offset)
-            if tuple(action_positions.shape) != (batch, chunk_len):
-                raise ValueError(f"MMDiT input 'action_positions': expected shape "
-                                 f"[batch={batch}, chunk_len={chunk_len}], got "
-                                 f"{tuple(action_positions.shape)}")
+            _check_action_positions(action_positions, batch, chunk_len)
             rope_cos, rope_sin = rope_at(action_positions, cfg.width // cfg.num_heads,
                                          cfg.rope_theta)
 
@@ -741,15 +820,19 @@ class MMDiT(nn.Module):
         if cfg.scan_layers:
             stacked = None if modulations is None else modulations[SCANNED_BLOCKS]
             (context, action), _ = _scanned_blocks(cfg, remat=remat)(
-                (context, action), key_mask, cond, rope_cos, rope_sin, stacked)
+                (context, action), key_mask, cond, rope_cos, rope_sin, stacked, context_rope)
             first_unrolled = last
+        # Only a rope_3d model passes the context's rotation: the call is otherwise as it was.
+        context_kwargs = {} if context_rope is None else {"context_rope": context_rope}
         for index in range(first_unrolled, cfg.depth):
             block = full_block(index, block_cls)
             if modulations is None:
-                context, action = block(context, action, key_mask, cond, rope_cos, rope_sin)
+                context, action = block(context, action, key_mask, cond, rope_cos, rope_sin,
+                                        **context_kwargs)
             else:
                 context, action = block(context, action, key_mask, cond, rope_cos, rope_sin,
-                                        modulation=modulations[f"block_{index}"])
+                                        modulation=modulations[f"block_{index}"],
+                                        **context_kwargs)
 
         final_modulation = None if modulations is None else modulations["final"]
         velocity = FinalLayer(cfg, name="final_layer")(action, cond, final_modulation)
@@ -782,6 +865,39 @@ def _check_input_shapes(config: MMDiTConfig, context_tokens: Array, context_mask
     if tuple(flow_time.shape) not in ((batch,), (batch, chunk_len)):
         fail("flow_time", f"[batch={batch}] or, per action token, [batch={batch}, "
              f"chunk_len={chunk_len}]", flow_time.shape)
+
+
+def _check_action_positions(action_positions: Array, batch: int, chunk_len: int) -> None:
+    if tuple(action_positions.shape) != (batch, chunk_len):
+        raise ValueError(f"MMDiT input 'action_positions': expected shape "
+                         f"[batch={batch}, chunk_len={chunk_len}], got "
+                         f"{tuple(action_positions.shape)}")
+
+
+def _check_position_inputs(config: MMDiTConfig, context_shape: tuple[int, ...],
+                           context_positions: Array | None, hand_positions: Array | None,
+                           proprio_position: Array | None) -> None:
+    """The 3D inputs are all required (shape-checked) with `rope_3d` and refused without."""
+    batch, num_context = context_shape[:2]
+    expected = {"context_positions": (batch, num_context, 3), "hand_positions": (batch, 2, 3),
+                "proprio_position": (batch, 3)}
+    given = {"context_positions": context_positions, "hand_positions": hand_positions,
+             "proprio_position": proprio_position}
+    for name, value in given.items():
+        if not config.rope_3d:
+            if value is not None:
+                raise ValueError(f"MMDiT input {name!r}: given, but model.rope_3d is off, so "
+                                 "nothing would read it; leave it out or train with "
+                                 "model.rope_3d=True")
+            continue
+        if value is None:
+            if name == "proprio_position":
+                continue  # default: the frame's origin
+            raise ValueError(f"MMDiT input {name!r}: required with model.rope_3d, expected "
+                             f"shape {list(expected[name])}")
+        if tuple(value.shape) != expected[name]:
+            raise ValueError(f"MMDiT input {name!r}: expected shape {list(expected[name])} "
+                             f"with model.rope_3d, got {list(value.shape)}")
 
 
 def token_modulations(free: dict[str, Any], clean: dict[str, Any],
@@ -831,6 +947,11 @@ def init_params(config: MMDiTConfig, key: jax.Array, chunk_len: int,
     config.validate()
     model = MMDiT(config)
 
+    # The 3D positions (rope_3d) shape no parameter; the example inputs only need them.
+    positions = {} if not config.rope_3d else {
+        "context_positions": jnp.zeros((1, num_context_tokens, 3), jnp.float32),
+        "hand_positions": jnp.zeros((1, 2, 3), jnp.float32)}
+
     def init(init_key: jax.Array) -> dict[str, Any]:
         variables = model.init(
             init_key,
@@ -839,6 +960,7 @@ def init_params(config: MMDiTConfig, key: jax.Array, chunk_len: int,
             proprio=jnp.zeros((1, config.proprio_dim), jnp.float32),
             noisy_actions=jnp.zeros((1, chunk_len, config.action_dim), jnp.float32),
             flow_time=jnp.zeros((1,), jnp.float32),
+            **positions,
         )
         return variables["params"]
 
