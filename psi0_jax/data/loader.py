@@ -63,7 +63,7 @@ from psi0_jax.data.broken_files import (
 from psi0_jax.data.egodex import Episode, find_episode_files, read_episode
 from psi0_jax.data.episodes import JointEpisode
 from psi0_jax.data.feature_cache import FeatureCache, FrameContext, summarize_dataset
-from psi0_jax.data.layouts import MAX_ACTION_DIM, ActionLayout, get_layout
+from psi0_jax.data.layouts import G1_36, MAX_ACTION_DIM, ActionLayout, get_layout
 from psi0_jax.data.lerobot import (
     HEAD_DEPTH_KEY,
     HEAD_IMAGE_KEY,
@@ -75,6 +75,7 @@ from psi0_jax.data.lerobot import (
 from psi0_jax.data.normalize import NormStats, StreamingStats, normalize
 from psi0_jax.data.synthetic_egodex import write_synthetic_dataset
 from psi0_jax.data.synthetic_g1 import write_synthetic_g1_dataset
+from psi0_jax.envs.g1.hand_kinematics import default_hand_kinematics, hand_positions_of_g1_36
 from psi0_jax.system2.scene_features import SceneProjection
 from psi0_jax.system2.text_features import FeatureSource
 
@@ -86,6 +87,14 @@ DEPTH_KEY = "depth"  # and with data.depth: float32 [B, H, W], metres (0: nothin
 # int32 [B], a row of `ChunkDataset.instruction_table`, which the trainer's System-2 step turns
 # into context tokens together with the window's frame (system1.vision_context).
 INSTRUCTION_IDS_KEY = "instruction_ids"
+# With `hand_positions` (System-1's model.rope_3d): both hands' positions in the torso link's
+# frame at each window's proprio frame, float32 [B, 2, 3] (left, right), from the frame's raw
+# arm joint angles (`envs.g1.hand_kinematics`).
+HAND_POSITIONS_KEY = "hand_positions"
+# What System-2 points3d adds on device with them: each context token's 3D position, [B, N, 3].
+CONTEXT_POSITIONS_KEY = "context_positions"
+# Rows of raw states per forward-kinematics call on the host.
+HAND_KINEMATICS_ROWS = 65_536
 SYNTHETIC_MARKER = "synthetic_dataset.json"
 
 Batch = dict[str, np.ndarray]
@@ -130,6 +139,8 @@ class ChunkDataset:
         # Cached System-2 tokens per row of `frames` (data.feature_cache): batches then carry
         # their frame's context, and neither frames nor instructions go to System-2.
         frame_context: FrameContext | None = None,
+        # Both hands' positions per row of `frames` (for model.rope_3d), or None.
+        hand_frames: Float[np.ndarray, "F 2 3"] | None = None,
     ):
         if len(window_starts) == 0:
             raise ValueError("ChunkDataset needs at least one window")
@@ -151,6 +162,10 @@ class ChunkDataset:
                              f"{None if image_frames is None else image_frames.shape} "
                              "frame for frame and pixel for pixel")
         self.depth_frames = depth_frames
+        if hand_frames is not None and hand_frames.shape != (frames.shape[0], 2, 3):
+            raise ValueError(f"hand_frames {hand_frames.shape} must be [F, 2, 3], row-aligned "
+                             f"with frames {frames.shape}")
+        self.hand_frames = hand_frames
         if frame_weights is None:
             frame_weights = np.ones(frames.shape[0], np.float32)
         if frame_weights.shape != (frames.shape[0],):
@@ -213,6 +228,7 @@ class ChunkDataset:
         scene_seed: int = 0,
         skipped_files_path: str | None = None,
         feature_cache: FeatureCache | None = None,
+        hand_positions: bool = False,
     ) -> ChunkDataset:
         """Read every episode under `root`, cut windows, and (unless given) compute NormStats.
 
@@ -225,9 +241,15 @@ class ChunkDataset:
         episodes' environment states, and `scene_seed` seeds their frozen projection.
         Broken files are skipped or raise as `config.on_error` says; the skipped ones are in
         `dataset.skipped_files` and, given `skipped_files_path`, written there as JSON.
+        With `hand_positions` (a System-1 with model.rope_3d; g1_36 data only) every frame's
+        hand positions are computed once here, from its raw arm joints, and batches carry
+        each window's proprio frame's under HAND_POSITIONS_KEY.
         """
         config.validate()
         layout = get_layout(config.action_layout)
+        if hand_positions and layout.name != G1_36.name:
+            raise ConfigError(f"config field 'model.rope_3d': hand positions come from g1_36 "
+                              f"arm joints, but data.action_layout={layout.name!r}")
         if feature_source is None and not config.images:
             raise ConfigError("config field 'data.images': System-2 features computed from the "
                               "frames need data.images=True")
@@ -343,6 +365,7 @@ class ChunkDataset:
                           if config.depth and not cached else None),
             frame_weights=np.concatenate([e.frame_weights for e in episodes]),
             frame_context=frame_context,
+            hand_frames=g1_36_hand_positions(raw_states) if hand_positions else None,
         )
         dataset.skipped_files = tuple(skipped)
         return dataset
@@ -382,7 +405,8 @@ class ChunkDataset:
         action_weight f32 [B, H], the loss weight of each action's frame (1 unless its
         tracking confidence is missing; always sent, so one train step serves every dataset);
         with images, also images uint8 [B, H, W, 3], the camera frame of each proprio state,
-        and with depth, depth float32 [B, H, W], its z-depth in metres.
+        and with depth, depth float32 [B, H, W], its z-depth in metres; with hand frames,
+        hand_positions float32 [B, 2, 3] (HAND_POSITIONS_KEY).
         Without host context tokens (System-2 on device) context_tokens and context_mask are
         left out and instruction_ids int32 [B] given instead.
         """
@@ -424,6 +448,8 @@ class ChunkDataset:
             batch[IMAGES_KEY] = self.image_frames[starts]
         if self.depth_frames is not None:
             batch[DEPTH_KEY] = self.depth_frames[starts]
+        if self.hand_frames is not None:
+            batch[HAND_POSITIONS_KEY] = self.hand_frames[starts]
         return batch
 
     def batches(self, batch_size: int, seed: int, start_step: int = 0) -> Iterator[Batch]:
@@ -432,6 +458,17 @@ class ChunkDataset:
         while True:
             yield self.batch_at(step, batch_size, seed)
             step += 1
+
+
+def g1_36_hand_positions(raw_states: Float[np.ndarray, "F 36"]) -> Float[np.ndarray, "F 2 3"]:
+    """Both hands' positions in the torso link's frame for raw g1_36 states, float32: the
+    same function of the arm joints the closed loop applies to the robot's state."""
+    kinematics = default_hand_kinematics()
+    forward = jax.jit(functools.partial(hand_positions_of_g1_36, kinematics))
+    parts = [np.asarray(forward(np.asarray(raw_states[begin:begin + HAND_KINEMATICS_ROWS],
+                                           np.float32)))
+             for begin in range(0, raw_states.shape[0], HAND_KINEMATICS_ROWS)]
+    return np.concatenate(parts).astype(np.float32)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

@@ -20,6 +20,10 @@ Per 30 Hz control step, inside one compiled program:
    renders nothing, and no source runs between requests.
 2. System-1: the task's g1_36 proprioception, normalised with the checkpoint's state statistics
    and zero-padded to the model's proprio width, with the carried context, is the observation.
+   A System-1 trained with `model.rope_3d` also reads the context tokens' 3D positions (points3d
+   gives them with its tokens, `encode_points`) and both hands' positions, computed from the
+   state's raw arm joints by the same forward kinematics the loader applied to the training
+   frames (`envs.g1.hand_kinematics`, with the task model's chain).
    The chunk executor decides whether to sample a new chunk (`ActionExpert.sample`) and which
    row to send; the row is un-normalised with the action statistics to physical g1_36.
 3. The task step: the 28 upper-body targets go to the PD actuators; the 8 commands go to the
@@ -53,6 +57,7 @@ import numpy as np
 from jaxtyping import Array, Float, Int, Key, UInt8
 
 from psi0_jax.data.layouts import G1_36
+from psi0_jax.data.loader import CONTEXT_POSITIONS_KEY, HAND_POSITIONS_KEY
 from psi0_jax.data.normalize import normalize, unnormalize
 from psi0_jax.envs.base import State
 from psi0_jax.envs.camera import (
@@ -62,6 +67,7 @@ from psi0_jax.envs.camera import (
     make_camera_renderer,
 )
 from psi0_jax.envs.g1 import constants as c
+from psi0_jax.envs.g1.hand_kinematics import HandKinematics, hand_positions_of_g1_36
 from psi0_jax.envs.tasks.common import LocoManipulationTask, LowerBodyPolicy
 from psi0_jax.pipeline.context import (
     LoopSystem2,
@@ -73,7 +79,7 @@ from psi0_jax.pipeline.executors import ChunkExecutor
 from psi0_jax.pipeline.latency import LatencyConfig, draw_delay_steps, max_delay_steps, num_chunks
 from psi0_jax.system1.inference import LoadedExpert
 from psi0_jax.system2.features import ContextBatch
-from psi0_jax.system2.points3d import CameraMount
+from psi0_jax.system2.points3d import CameraMount, Points3DBatch
 
 REQUIRED_LAYOUT = G1_36.name  # the task's action vector; System-1 must speak it
 LATENCY_KEY_SALT = 0x1A7E  # folded into an episode's key for its simulated inference delays
@@ -111,6 +117,23 @@ def check_system1_fits(system1: LoadedExpert, task: LocoManipulationTask) -> Non
             f"System-1 was trained with a {system1.scene.scene_dim}-dim scene state, the task "
             f"{type(task).__name__} gives {task.scene_dim} ({', '.join(task.scene_state_names)})"
             "; it was trained on another task's demonstrations")
+
+
+def check_positions_source(system1: LoadedExpert, system2: LoopSystem2) -> None:
+    """A System-1 trained with `model.rope_3d` needs a System-2 that places its tokens in 3D."""
+    if system1.expert.model_config.rope_3d and not hasattr(system2.source, "encode_points"):
+        raise PipelineError(
+            f"System-1 was trained with model.rope_3d, which rotates attention by the 3D "
+            f"positions of the context tokens, but System-2 {system2.choice!r} gives none: "
+            f"run it with --system2 points3d (what data.feature_source points3d trained on)")
+
+
+def rope_3d_inputs(kinematics: HandKinematics, states: Float[Array, "b 36"],
+                   context: Points3DBatch) -> dict[str, Array]:
+    """What a rope_3d System-1 reads beyond tokens and proprio: the context's positions and
+    both hands' from the raw g1_36 states (torso link frame, as in training)."""
+    return {CONTEXT_POSITIONS_KEY: context.positions.astype(jnp.float32),
+            HAND_POSITIONS_KEY: hand_positions_of_g1_36(kinematics, states)}
 
 
 def check_camera_mount(system2: LoopSystem2, task: LocoManipulationTask) -> None:
@@ -151,6 +174,7 @@ class Pipeline:
         if system2 is None:
             system2 = make_loop_system2(trained_choice(system1), system1, task.instructions)
         check_context_width(system1, system2.source, system2.choice)
+        check_positions_source(system1, system2)
         if system2.token_ids.shape[0] != len(task.instructions):
             raise PipelineError(f"System-2 tokenized {system2.token_ids.shape[0]} instructions, "
                                 f"the task draws from {len(task.instructions)}")
@@ -191,6 +215,9 @@ class Pipeline:
                         make_camera_renderer(task.mj_model, system2.camera, c.HEAD_CAMERA))
         check_camera_mount(system2, task)
         self._normalization = system1.config.data.normalization
+        self._rope_3d = system1.expert.model_config.rope_3d
+        self._hand_kinematics = (HandKinematics.from_model(task.mj_model) if self._rope_3d
+                                 else None)
         self._jitted_rollout = jax.jit(self._rollout, static_argnames=("num_episodes",
                                                                         "num_steps"))
 
@@ -252,20 +279,29 @@ class Pipeline:
         if system2.scene_stats is not None:
             scene = normalize(self.task.scene_state(obs), system2.scene_stats,
                               system2.normalization)
+        if self._rope_3d:
+            # The tokens with their 3D positions (check_positions_source made sure it has them).
+            return system2.source.encode_points(system2_params, frames, token_ids, scene,
+                                                depth=depth), frames
         if depth is not None:
             return system2.source.encode(system2_params, frames, token_ids, scene,
                                          depth=depth), frames
         return system2.source.encode(system2_params, frames, token_ids, scene), frames
 
     # ------------------------------------------------------------------ System-1 observation
-    def observation(self, obs: dict[str, Array], context: ContextBatch) -> dict[str, Array]:
+    def observation(self, obs: dict[str, Array], context: ContextBatch | Points3DBatch
+                    ) -> dict[str, Array]:
         """What `ActionExpert.sample` reads, built inside the program from a batch of task
-        observations and System-2's context (as `LoadedExpert.observe` does on the host)."""
+        observations and System-2's context (as `LoadedExpert.observe` does on the host); for
+        a rope_3d System-1, with the 3D positions (`rope_3d_inputs`)."""
         proprio_dim = self.system1.expert.model_config.proprio_dim
         state = normalize(obs["state"], self.system1.state_stats, self._normalization)
         proprio = jnp.pad(state, ((0, 0), (0, proprio_dim - G1_36.dim)))
-        return {"context_tokens": context.tokens.astype(jnp.float32),
-                "context_mask": context.mask, "proprio": proprio}
+        observation = {"context_tokens": context.tokens.astype(jnp.float32),
+                       "context_mask": context.mask, "proprio": proprio}
+        if self._rope_3d:
+            observation.update(rope_3d_inputs(self._hand_kinematics, obs["state"], context))
+        return observation
 
     def _sample_chunks(self, params: Any, observation: dict[str, Array],
                        keys: Key[Array, " b"], prefix: Float[Array, "b h a"] | None = None,

@@ -14,6 +14,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
 from psi0_jax.configs.system1 import FlowConfig, MMDiTConfig
+from psi0_jax.data.loader import CONTEXT_POSITIONS_KEY, HAND_POSITIONS_KEY
 from psi0_jax.system1 import flow
 from psi0_jax.system1.mmdit import (
     MMDiT,
@@ -26,6 +27,10 @@ from psi0_jax.system1.mmdit import (
 Params = Any
 # What System-1 sees: System-2 feature tokens plus proprioception (normalised, padded).
 Observation = dict[str, Array]  # context_tokens [b n c], context_mask [b n], proprio [b p]
+# With `model.rope_3d` an observation also holds the 3D positions its attention rotates by:
+# each context token's [b, n, 3] (points3d's; 0 on its words) and both hands' [b, 2, 3]
+# (left, right; `envs.g1.hand_kinematics` of the raw arm joints), in the torso link's frame,
+# under CONTEXT_POSITIONS_KEY and HAND_POSITIONS_KEY, as training batches carry them.
 
 # Batch key of the per-action-token loss weight [b, h] (psi0_jax.data.loader sends it).
 ACTION_WEIGHT_KEY = "action_weight"
@@ -58,7 +63,16 @@ class ActionExpert:
             flow_time,
             modulations=modulations,
             paired_streams=self.paired_streams,
+            **self._positions(observation),
         )
+
+    def _positions(self, observation: Observation) -> dict[str, Array | None]:
+        """The 3D positions a rope_3d network reads (the network names any that is missing);
+        nothing for another, which would refuse them."""
+        if not self.model_config.rope_3d:
+            return {}
+        return {"context_positions": observation.get(CONTEXT_POSITIONS_KEY),
+                "hand_positions": observation.get(HAND_POSITIONS_KEY)}
 
     def velocity_fn(self, params: Params, observation: Observation) -> flow.VelocityFn:
         def velocity(noisy_actions: Float[Array, "b h a"], flow_time: flow.FlowTime):

@@ -22,6 +22,23 @@ identity). The System-2 features already carry their own positional information 
 the action output is invariant to the order of context tokens, and every action query sees the
 whole context at relative offset equal to its own index in the chunk.
 
+3D relative positions (`rope_3d`, 3D Flow Actor's recipe; off by default, which leaves the
+network and its outputs as they were): of each head's dim pairs, the first keep the chunk-index
+rotation above (at the frequencies of a head of that many dims) and the last `rope_3d_dims / 2`
+turn by 3D positions, split into a left-hand group and a right-hand group of x, y, z at
+sinusoidal frequencies (wavelengths `rope_3d_max_wavelength` .. `rope_3d_min_wavelength`
+metres). An action token's queries and keys turn by the left hand's position in the left group
+and the right hand's in the right group (the same for every action token of a chunk, so among
+themselves they still differ by chunk index only); a context token's turn by its own position
+in both groups. The score of an action query against a scene key is then a function of the
+(hand - point) offsets, relative in space, never of where the frame's origin is; among context
+tokens it depends on their mutual offsets. Positions are in the frame the points are in
+(points3d: the torso link's, where `envs.g1.hand_kinematics` also places the hands). Tokens
+without a position sit at that frame's origin, the torso: the instruction's words (points3d
+gives them 0) and the proprio token (`proprio_position`, 0 unless given), so an action token
+reads them at its hands' offsets from the torso. A common translation of every position, the
+proprio token's included, leaves the output unchanged.
+
 Real-time chunking options (Xiaomi-Robotics-0's; each a config flag, off by default): a
 Λ-shaped mask of the action stream's attention, or one that hides what follows a clean prefix
 from it (`attention_mask`); RoPE positions of the tokens still to be denoised shifted beyond

@@ -86,7 +86,8 @@ def build_dataset(config: TrainConfig, run_dir: str, stats: NormStats | None = N
     return ChunkDataset.from_config(config.data, root, feature_source_for(config), stats,
                                     action_stats, scene_stats=scene_stats,
                                     scene_seed=FEATURE_SEED, feature_cache=cache,
-                                    skipped_files_path=os.path.join(run_dir, SKIPPED_FILES_NAME))
+                                    skipped_files_path=os.path.join(run_dir, SKIPPED_FILES_NAME),
+                                    hand_positions=config.model.rope_3d)
 
 
 def _primary_print(message: str) -> None:
@@ -215,7 +216,7 @@ def train(config: TrainConfig, devices: list[jax.Device] | None = None) -> Train
         config.data.prefetch, sharding.batch_sharding(mesh),
     )
     if system2 is not None and dataset.frame_context is None:
-        encode = make_batch_encoder(system2, mesh)
+        encode = make_batch_encoder(system2, mesh, positions=config.model.rope_3d)
         batches = map(encode, batches)
     if primary:
         print(f"[psi0_jax] {config.name}: {num_params:,} parameters, {len(dataset):,} chunks, "

@@ -38,7 +38,12 @@ from psi0_jax.configs.base import to_dict
 from psi0_jax.configs.system1 import DataConfig
 from psi0_jax.configs.system2_source import System2Config
 from psi0_jax.data import feature_cache as store
-from psi0_jax.data.loader import DEPTH_KEY, IMAGES_KEY, INSTRUCTION_IDS_KEY
+from psi0_jax.data.loader import (
+    CONTEXT_POSITIONS_KEY,
+    DEPTH_KEY,
+    IMAGES_KEY,
+    INSTRUCTION_IDS_KEY,
+)
 from psi0_jax.runs import sharding
 from psi0_jax.system2.feature_cache import system2_fingerprint
 from psi0_jax.system2.features import System2Features, params_fingerprint, source_needs_depth
@@ -103,13 +108,23 @@ def open_feature_cache(data: DataConfig, root: str, frozen: FrozenSystem2,
 
 
 def encode_batch(source: System2Features, params: Any, token_table: Int[Array, "I L"],
-                 batch: Batch) -> Batch:
+                 batch: Batch, positions: bool = False) -> Batch:
     """Pure: a loader batch with frames [B, H, W, 3] (and, for a source that reads depth,
     depth [B, H, W]) and instruction ids [B] -> the batch the train step reads,
-    context_tokens [B, N, D] and context_mask [B, N] in place of them."""
+    context_tokens [B, N, D] and context_mask [B, N] in place of them; with `positions`
+    (model.rope_3d) also each token's 3D position, context_positions [B, N, 3], which only a
+    source with `encode_points` (points3d) gives."""
     rest = {k: v for k, v in batch.items()
             if k not in (IMAGES_KEY, DEPTH_KEY, INSTRUCTION_IDS_KEY)}
     token_ids = token_table[batch[INSTRUCTION_IDS_KEY]]
+    if positions:
+        if not hasattr(source, "encode_points"):
+            raise ValueError(f"config field 'model.rope_3d': System-2 {source.name!r} gives no "
+                             "3D positions of its tokens; data.feature_source='points3d' does")
+        tokens, mask, token_positions = source.encode_points(
+            params, batch[IMAGES_KEY], token_ids, depth=batch.get(DEPTH_KEY))
+        return {**rest, "context_tokens": tokens.astype(np.float32), "context_mask": mask,
+                CONTEXT_POSITIONS_KEY: token_positions.astype(np.float32)}
     if source_needs_depth(source):
         if DEPTH_KEY not in batch:
             raise ValueError(f"System-2 {source.name!r} reads depth, but the batch has none: "
@@ -121,13 +136,15 @@ def encode_batch(source: System2Features, params: Any, token_table: Int[Array, "
     return {**rest, "context_tokens": tokens.astype(np.float32), "context_mask": mask}
 
 
-def make_batch_encoder(frozen: FrozenSystem2, mesh: Mesh) -> Callable[[Batch], Batch]:
+def make_batch_encoder(frozen: FrozenSystem2, mesh: Mesh,
+                       positions: bool = False) -> Callable[[Batch], Batch]:
     """`encode_batch` jitted over `mesh` (params and table replicated, batch rows sharded as
-    the train step shards them), closed over device copies of the params and the table."""
+    the train step shards them), closed over device copies of the params and the table;
+    `positions` as `encode_batch` takes it."""
     replicated, rows = sharding.replicated(mesh), sharding.batch_sharding(mesh)
     params = jax.device_put(frozen.params, replicated)
     table = jax.device_put(frozen.token_ids, replicated)
-    encode = jax.jit(lambda p, t, b: encode_batch(frozen.source, p, t, b),
+    encode = jax.jit(lambda p, t, b: encode_batch(frozen.source, p, t, b, positions),
                      in_shardings=(replicated, replicated, rows), out_shardings=rows)
     return lambda batch: encode(params, table, batch)
 

@@ -218,3 +218,21 @@ def test_a_run_without_3d_positions_is_refused():
     assert config.data.feature_source != "points3d"
     with pytest.raises(ConfigError, match=r"model\.rope_3d.*data\.feature_source="):
         config.validate()
+
+
+@pytest.mark.parametrize("scan_layers", [False, True])
+def test_remat_gives_the_same_gradients(params, scan_layers):
+    inputs = make_inputs()
+    weights = stack_block_params(params, ROPE_3D.depth) if scan_layers else params
+
+    def loss(p, config):
+        return jnp.mean(MMDiT(config).apply({"params": p}, **inputs) ** 2)
+
+    grads = jax.jit(jax.grad(loss), static_argnums=1)
+    config = dataclasses.replace(ROPE_3D, scan_layers=scan_layers)
+    plain = grads(weights, config)
+    remat = grads(weights, dataclasses.replace(config, remat=True))
+    for a, b in zip(jax.tree_util.tree_leaves(plain), jax.tree_util.tree_leaves(remat),
+                    strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7)
+    assert all(np.isfinite(g).all() for g in jax.tree_util.tree_leaves(plain))
