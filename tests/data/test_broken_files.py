@@ -35,6 +35,7 @@ from psi0_jax.system1 import flow
 from psi0_jax.system1.action_expert import ACTION_WEIGHT_KEY, ActionExpert
 from psi0_jax.system1.trainer import feature_source_for
 from psi0_jax.system2.text_features import TextProjectionFeatures
+from tests.xla_flags import exact_jit
 
 NUM_FILES, EPISODE_LEN, CHUNK, TOKENS = 6, 20, 4, 4
 
@@ -308,7 +309,7 @@ def test_model_loss_of_a_loader_batch_is_unchanged_by_its_all_ones_weight(clean_
     assert (np.asarray(batch["action_weight"]) == 1.0).all()
     expert = ActionExpert(config.model, config.flow)
     params = expert.init(jax.random.key(0), data.chunk_len, data.num_context_tokens)
-    loss = jax.jit(expert.loss)
+    loss = exact_jit(expert.loss)
     without = {k: v for k, v in batch.items() if k != ACTION_WEIGHT_KEY}
     key = jax.random.key(1)
     assert np.asarray(loss(params, batch, key)[0]).tobytes() == np.asarray(

@@ -17,6 +17,7 @@ from psi0_jax.envs import camera as cam
 from psi0_jax.envs.g1 import constants as c
 from psi0_jax.envs.g1.model import build_g1_model, default_qpos
 from psi0_jax.envs.render import RenderError, make_renderer
+from tests.xla_flags import exact_jit
 
 # Every primitive type, posed off-axis; a cylinder in group 4 (mjx.ray has no cylinders, so
 # the mjx comparison hides that group), a transparent sphere around the middle and a visual
@@ -194,9 +195,11 @@ def test_shading_uses_geom_and_material_colours(small, small_frame):
 
 def test_row_blocks_do_not_change_the_image(small, small_frame):
     mj_model, _, _, data = small
-    camera, frame = small_frame
-    whole = render_jit(cam.scene_from_model(
-        mj_model, CameraConfig(width=W, height=H, rows_per_block=H)), data, camera)
+    camera, _ = small_frame
+    render = exact_jit(cam.render)
+    frame, whole = (render(cam.scene_from_model(
+        mj_model, CameraConfig(width=W, height=H, rows_per_block=rows)), data, camera)
+        for rows in (4, H))
     for a, b in zip(frame, whole, strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 

@@ -11,6 +11,7 @@ import pytest
 
 from psi0_jax.configs.system1 import FlowConfig
 from psi0_jax.system1 import flow
+from tests.xla_flags import exact_jit
 
 B, H, A = 16, 4, 6
 
@@ -350,8 +351,8 @@ def test_soft_weights_blend_the_prefix_with_the_models_clean_estimate():
 def test_zero_weights_are_the_plain_sampler_bit_for_bit():
     field = _row_mixing_field()
     prefix = jax.random.normal(_key(24), (B, H, A))
-    plain = jax.jit(lambda n, key: flow.sample_actions_from_key(field, key, (B, H, A), n, 16))
-    inpainted = jax.jit(lambda n, key: flow.sample_actions_from_key(
+    plain = exact_jit(lambda n, key: flow.sample_actions_from_key(field, key, (B, H, A), n, 16))
+    inpainted = exact_jit(lambda n, key: flow.sample_actions_from_key(
         field, key, (B, H, A), n, 16, prefix=prefix, prefix_weights=jnp.zeros((H,))))
     for steps in (1, 4, 10):
         np.testing.assert_array_equal(np.asarray(inpainted(jnp.int32(steps), _key(25))),

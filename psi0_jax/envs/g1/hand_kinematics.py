@@ -27,8 +27,10 @@ import mujoco
 import numpy as np
 from jaxtyping import Array, Float
 
+from psi0_jax.configs.envs import G1RobotConfig
 from psi0_jax.data.layouts import G1_36
 from psi0_jax.envs.g1 import constants as c
+from psi0_jax.envs.g1.model import build_g1_model
 
 # The arm joints of both sides in g1_36's order (left arm 7, then right arm 7).
 G1_36_ARMS = G1_36.span("left_arm", "right_arm")
@@ -100,9 +102,6 @@ def default_hand_kinematics() -> HandKinematics:
     """The chains of the G1 the project builds by default (`build_g1_model(G1RobotConfig())`).
     The arm links are the same whatever the robot config (colliders, locked fingers and the
     camera change none of them), so training and every task's model agree."""
-    from psi0_jax.configs.envs import G1RobotConfig
-    from psi0_jax.envs.g1.model import build_g1_model
-
     return HandKinematics.from_model(build_g1_model(G1RobotConfig()))
 
 
