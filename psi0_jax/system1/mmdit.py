@@ -653,9 +653,9 @@ def _scanned_blocks(config: MMDiTConfig, *, remat: bool = False,
         # the remat's own CSE barrier would only cost speed (flax's advice for remat in scan).
         body = nn.remat(body, prevent_cse=False)
     # key_mask, cond and the RoPE tables (the context's too) are the same for every layer; the
-    # stacked modulations (when given) carry the layer on axis 1, behind the batch axis, as the table holds them
-    # (per-token action entries [b, layer, h, m]), and the modulation-only outputs are stacked
-    # the same way.
+    # stacked modulations (when given) carry the layer on axis 1, behind the batch axis, as the
+    # table holds them (per-token action entries [b, layer, h, m]), and the modulation-only
+    # outputs are stacked the same way.
     scanned = nn.scan(
         body,
         variable_axes={"params": 0},
