@@ -220,6 +220,9 @@ def test_a_run_without_3d_positions_is_refused():
         config.validate()
 
 
+# Slow: two gradient programs per layout. The fast suite checks remat without rope_3d
+# (test_mmdit.py) and trains a rope_3d model without remat (test_rope_3d_training.py).
+@pytest.mark.slow
 @pytest.mark.parametrize("scan_layers", [False, True])
 def test_remat_gives_the_same_gradients(params, scan_layers):
     inputs = make_inputs()
