@@ -25,6 +25,7 @@ from psi0_jax.system1.mmdit import (
     unpair_stream_params,
     unstack_block_params,
 )
+from tests.system1.params import perturb
 
 TINY = get_model_preset("tiny")
 BATCH = 2
@@ -226,14 +227,6 @@ def test_padded_joint_attention_equals_unpadded():
 
 
 # ------------------------------------------------------------------ scanned blocks (scan_layers)
-def perturb(params, seed=1):
-    leaves, treedef = jax.tree_util.tree_flatten(params)
-    keys = jax.random.split(jax.random.key(seed), len(leaves))
-    return jax.tree_util.tree_unflatten(treedef, [
-        leaf + 0.05 * jax.random.normal(k, leaf.shape, leaf.dtype)
-        for leaf, k in zip(leaves, keys, strict=True)])
-
-
 @functools.cache
 def unrolled_and_scanned(depth):
     """(unrolled config, scanned config, perturbed unrolled params, the same stacked)."""

@@ -24,6 +24,7 @@ from psi0_jax.system1.mmdit import (
     pair_stream_params,
     stack_block_params,
 )
+from tests.system1.params import perturb
 
 TINY = get_model_preset("tiny")  # head dim 16: 12 dims for the 3D positions, 4 for the index
 ROPE_3D = dataclasses.replace(TINY, rope_3d=True, depth=3)
@@ -31,18 +32,9 @@ BATCH, NUM_CONTEXT, NUM_WORDS, CHUNK = 2, 7, 2, 6
 SHIFT = np.asarray([0.9, -1.7, 2.3], np.float32)
 
 
-def perturb(params, seed=1):
-    """Init params plus noise, so that zero-initialised gates and outputs are live."""
-    leaves, treedef = jax.tree_util.tree_flatten(params)
-    keys = jax.random.split(jax.random.key(seed), len(leaves))
-    return jax.tree_util.tree_unflatten(treedef, [
-        leaf + 0.1 * jax.random.normal(k, leaf.shape, leaf.dtype)
-        for leaf, k in zip(leaves, keys, strict=True)])
-
-
 @pytest.fixture(scope="module")
 def params():
-    return perturb(init_params(ROPE_3D, jax.random.key(0), CHUNK, NUM_CONTEXT))
+    return perturb(init_params(ROPE_3D, jax.random.key(0), CHUNK, NUM_CONTEXT), scale=0.1)
 
 
 def make_inputs(seed=0):
