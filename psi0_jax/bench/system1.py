@@ -20,6 +20,7 @@ import jax.numpy as jnp
 from psi0_jax.bench.common import device_name, device_peaks, print_table, time_calls, write_results
 from psi0_jax.bench.profile import print_profile, profile_calls
 from psi0_jax.configs.system1 import FlowConfig, OptimizerConfig
+from psi0_jax.data.loader import CONTEXT_POSITIONS_KEY, HAND_POSITIONS_KEY
 from psi0_jax.runs.cli import run_main
 from psi0_jax.runs.optimizer import make_optimizer
 from psi0_jax.system1 import flow
@@ -30,8 +31,10 @@ from psi0_jax.system1.step import make_train_step
 
 
 def synthetic_batch(key, model_config, batch_size, chunk_len, num_context_tokens):
-    keys = jax.random.split(key, 3)
-    return {
+    """Random inputs of a batch; with `rope_3d`, also scene points within 2 m of the torso
+    and hands within 0.5 m (their values do not change the cost)."""
+    keys = jax.random.split(key, 5)
+    batch = {
         "context_tokens": jax.random.normal(keys[0], (batch_size, num_context_tokens,
                                                       model_config.context_dim)),
         "context_mask": jnp.ones((batch_size, num_context_tokens), bool),
@@ -39,6 +42,17 @@ def synthetic_batch(key, model_config, batch_size, chunk_len, num_context_tokens
         "actions": jax.random.normal(keys[2], (batch_size, chunk_len, model_config.action_dim)),
         "action_mask": jnp.ones((batch_size, model_config.action_dim), bool),
     }
+    if model_config.rope_3d:
+        batch[CONTEXT_POSITIONS_KEY] = jax.random.uniform(
+            keys[3], (batch_size, num_context_tokens, 3), minval=-2.0, maxval=2.0)
+        batch[HAND_POSITIONS_KEY] = jax.random.uniform(
+            keys[4], (batch_size, 2, 3), minval=-0.5, maxval=0.5)
+    return batch
+
+
+# What a sampler reads of a batch: the observation, without the chunk to predict.
+OBSERVATION_KEYS = ("context_tokens", "context_mask", "proprio", CONTEXT_POSITIONS_KEY,
+                    HAND_POSITIONS_KEY)
 
 
 # The executed prefix the clean-prefix sampling bench conditions on: a typical delay.
@@ -143,7 +157,7 @@ def bench_sampling(model_config, chunk_len, num_context_tokens, num_steps, repea
     if paired:
         expert, params = expert.sampling_layout(params)
     batch = synthetic_batch(jax.random.key(1), model_config, 1, chunk_len, num_context_tokens)
-    observation = {k: batch[k] for k in ("context_tokens", "context_mask", "proprio")}
+    observation = {k: batch[k] for k in OBSERVATION_KEYS if k in batch}
     shape = (1, chunk_len, model_config.action_dim)
 
     prefix = jnp.zeros(shape, jnp.float32)
@@ -183,7 +197,8 @@ def bench_sampling(model_config, chunk_len, num_context_tokens, num_steps, repea
 
 def model_config_name(model_config) -> str:
     scanned = ("-stacked" if model_config.unroll_stacked else "-scan") if model_config.scan_layers else ""
-    return f"w{model_config.width}d{model_config.depth}h{model_config.num_heads}{scanned}"
+    rope_3d = "-rope3d" if model_config.rope_3d else ""
+    return f"w{model_config.width}d{model_config.depth}h{model_config.num_heads}{scanned}{rope_3d}"
 
 
 def main(argv: list[str] | None = None) -> list[dict]:
@@ -208,6 +223,9 @@ def main(argv: list[str] | None = None) -> list[dict]:
                         help="run the MM-DiT's blocks as one nn.scan over stacked weights")
     parser.add_argument("--unroll-stacked", action="store_true",
                         help="with --scan-layers: keep the weights stacked but train unrolled")
+    parser.add_argument("--rope-3d", action="store_true",
+                        help="with 3D relative rotary attention (model.rope_3d) on synthetic "
+                             "scene points and hand positions")
     parser.add_argument("--profile", action="store_true",
                         help="also trace the train step and the samplers and sum kernel time by "
                              "kind (matmul, attention, fusion) and by HLO op")
@@ -224,7 +242,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     model_config = dataclasses.replace(
         get_model_preset(args.preset), attention_impl=args.attention,
         dtype="bfloat16" if on_gpu else "float32", scan_layers=args.scan_layers,
-        unroll_stacked=args.unroll_stacked,
+        unroll_stacked=args.unroll_stacked, rope_3d=args.rope_3d,
     )
     model_config.validate()
     print(f"[bench] System-1 on {device_name()}, preset {args.preset}")

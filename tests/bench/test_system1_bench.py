@@ -51,3 +51,10 @@ def test_profiled_samplers_attribute_kernel_time_to_model_ops(tmp_path):
         assert any("MMDiT" in op["source"] for op in profile["top_ops"])
     assert list(tmp_path.glob("trace_p/sample_b1/**/*.xplane.pb"))
 
+
+
+def test_rope_3d_sampling_row_is_named_apart(tmp_path):
+    (row,) = system1.main(["--parts", "sample", "--rope-3d", "--repeats", "2",
+                           "--out", str(tmp_path)])
+    assert row["bench"] == "sample_b1" and row["preset"].endswith("-rope3d")
+    assert row["latency_s"] > 0
