@@ -178,11 +178,12 @@ def rope_3d_tables(
     num_context = context_positions.shape[1]
     both_groups = jnp.broadcast_to(context_positions[:, :, None], (batch, num_context, 2, 3))
     context_angles = rope_3d_angles(both_groups, wavelengths)
-    unturned = jnp.zeros((batch, num_context, index_cos.shape[-1]), jnp.float32)
+    # The context's index pairs do not turn: cos 1, sin 0.
+    unturned = (batch, num_context, index_cos.shape[-1])
     action = (jnp.concatenate([index_cos, jnp.cos(action_angles)], -1),
               jnp.concatenate([index_sin, jnp.sin(action_angles)], -1))
-    context = (jnp.concatenate([jnp.cos(unturned), jnp.cos(context_angles)], -1),
-               jnp.concatenate([unturned, jnp.sin(context_angles)], -1))
+    context = (jnp.concatenate([jnp.ones(unturned, jnp.float32), jnp.cos(context_angles)], -1),
+               jnp.concatenate([jnp.zeros(unturned, jnp.float32), jnp.sin(context_angles)], -1))
     return action, context
 
 

@@ -25,7 +25,7 @@ from psi0_jax.system1.mmdit import (
     unpair_stream_params,
     unstack_block_params,
 )
-from tests.system1.params import perturb
+from tests.system1.params import assert_remat_keeps_the_gradients, perturb
 
 TINY = get_model_preset("tiny")
 BATCH = 2
@@ -157,16 +157,7 @@ def test_wrong_input_width_names_the_input(perturbed_params, inputs):
 
 
 def test_remat_gives_the_same_gradients(perturbed_params, inputs):
-    def loss(params, config):
-        return jnp.mean(MMDiT(config).apply({"params": params}, **inputs) ** 2)
-
-    grads = jax.jit(jax.grad(loss), static_argnums=1)
-    plain = grads(perturbed_params, TINY)
-    remat = grads(perturbed_params, dataclasses.replace(TINY, remat=True))
-    for a, b in zip(jax.tree_util.tree_leaves(plain), jax.tree_util.tree_leaves(remat),
-                    strict=True):
-        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7)
-    assert all(np.isfinite(g).all() for g in jax.tree_util.tree_leaves(plain))
+    assert_remat_keeps_the_gradients(perturbed_params, TINY, inputs)
 
 
 @pytest.mark.skipif(jax.default_backend() == "gpu", reason="checks the CPU error path")

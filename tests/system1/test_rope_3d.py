@@ -24,7 +24,7 @@ from psi0_jax.system1.mmdit import (
     pair_stream_params,
     stack_block_params,
 )
-from tests.system1.params import perturb
+from tests.system1.params import assert_remat_keeps_the_gradients, perturb
 
 TINY = get_model_preset("tiny")  # head dim 16: 12 dims for the 3D positions, 4 for the index
 ROPE_3D = dataclasses.replace(TINY, rope_3d=True, depth=3)
@@ -219,15 +219,5 @@ def test_a_run_without_3d_positions_is_refused():
 def test_remat_gives_the_same_gradients(params, scan_layers):
     inputs = make_inputs()
     weights = stack_block_params(params, ROPE_3D.depth) if scan_layers else params
-
-    def loss(p, config):
-        return jnp.mean(MMDiT(config).apply({"params": p}, **inputs) ** 2)
-
-    grads = jax.jit(jax.grad(loss), static_argnums=1)
-    config = dataclasses.replace(ROPE_3D, scan_layers=scan_layers)
-    plain = grads(weights, config)
-    remat = grads(weights, dataclasses.replace(config, remat=True))
-    for a, b in zip(jax.tree_util.tree_leaves(plain), jax.tree_util.tree_leaves(remat),
-                    strict=True):
-        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7)
-    assert all(np.isfinite(g).all() for g in jax.tree_util.tree_leaves(plain))
+    assert_remat_keeps_the_gradients(
+        weights, dataclasses.replace(ROPE_3D, scan_layers=scan_layers), inputs)
