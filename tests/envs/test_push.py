@@ -391,6 +391,8 @@ def test_reset_and_step_under_jit(task, compiled, config):
                                atol=1e-5)
 
 
+# Slow: the push env's own step compile; the predicate's cases are checked by hand above.
+@pytest.mark.slow
 def test_box_on_the_spot_succeeds_in_sim(task, compiled, config):
     """World 0's box is moved onto its spot, world 1's 5 cm outside the radius, world 2's off the
     table (in front of the robot, below the top); world 3 is left alone. Holding still, only

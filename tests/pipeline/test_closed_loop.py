@@ -326,6 +326,7 @@ def test_evaluate_each_writes_one_folder_per_lower_body(two_lower_bodies, tmp_pa
 
 
 # ------------------------------------------------------------------------------ refusals
+@pytest.mark.slow  # trains a pretraining checkpoint only to refuse it
 def test_egodex_checkpoint_is_refused(egodex_run, task, tmp_path):
     with pytest.raises(CheckpointError, match="egodex48"):
         load_action_expert(egodex_run, expected_layout="g1_36")

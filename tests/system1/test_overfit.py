@@ -5,6 +5,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from psi0_jax.configs.registry import get_train_config
 from psi0_jax.configs.system1 import OptimizerConfig
@@ -58,6 +59,7 @@ def test_tiny_model_overfits_eight_chunks(tmp_path):
     assert error < 0.05 * spread, (error, spread)
 
 
+@pytest.mark.slow  # a second training run; the RTC loss itself is pinned in test_flow.py
 def test_training_rtc_loss_is_finite_and_falls():
     """A few dozen steps of the tiny model with training-time real-time chunking on: the
     prefix-masked loss stays finite and falls, and the step reports the delays it drew."""
