@@ -51,9 +51,15 @@ class VideoEncoding:
     channels: int  # 3 for [T, H, W, 3] RGB frames, 1 for [T, H, W] gray frames
     dtype: str  # numpy dtype of the frames appended
     lossy: bool  # whether `crf` applies (a quality setting of lossy encoders)
+    options: tuple[tuple[str, str], ...] = ()  # further encoder options (FFmpeg's -name value)
 
 
-RGB_H264 = VideoEncoding(CODEC, PIXEL_FORMAT, "rgb24", 3, "uint8", lossy=True)
+# x264's assembly paths read memory whose contents vary from run to run on small frames (a
+# 64x48 episode written twice gave files of different sizes), so the same frames could give a
+# different file each time; `cpu-independent` selects the paths that do not, at no measurable
+# cost, and makes a dataset reproducible byte for byte.
+RGB_H264 = VideoEncoding(CODEC, PIXEL_FORMAT, "rgb24", 3, "uint8", lossy=True,
+                         options=(("x264-params", "cpu-independent=1"),))
 # Depth needs every 16-bit level back exactly, which H.264 in yuv420p cannot give; FFV1 is
 # lossless, codes 16-bit gray natively and muxes into MP4 with the FFmpeg PyAV ships.
 DEPTH_FFV1 = VideoEncoding("ffv1", "gray16le", "gray16le", 1, "uint16", lossy=False)
@@ -112,7 +118,9 @@ class VideoWriter:
         self._av = av
         self._container = av.open(self._partial, "w", format="mp4")
         try:
-            options = {"crf": str(int(crf))} if encoding.lossy else {}
+            options = dict(encoding.options)
+            if encoding.lossy:
+                options["crf"] = str(int(crf))
             self._stream = self._container.add_stream(encoding.codec, rate=self._rate,
                                                       options=options)
             self._stream.width, self._stream.height = self.width, self.height

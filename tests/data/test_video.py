@@ -50,6 +50,19 @@ def test_round_trip_is_close_with_exact_count_and_clock(video_file):
     np.testing.assert_allclose(frame_timestamps(path), np.arange(T) / FPS, atol=1e-9)
 
 
+def test_the_same_frames_give_the_same_file(tmp_path):
+    # Small textured frames: where x264's default assembly paths made each write differ.
+    rng = np.random.default_rng(0)
+    frames = np.clip(_frames(48, 48, 64).astype(np.int16)
+                     + rng.integers(-30, 30, (48, 48, 64, 3)), 0, 255).astype(np.uint8)
+    files = []
+    for k in range(6):
+        path = tmp_path / f"{k}.mp4"
+        write_video(str(path), frames, FPS)
+        files.append(path.read_bytes())
+    assert all(f == files[0] for f in files[1:]), sorted({len(f) for f in files})
+
+
 def test_other_rates_keep_their_clock(tmp_path):
     path = str(tmp_path / "ntsc.mp4")
     write_video(path, _frames(3, 16, 16), 30000 / 1001)
