@@ -8,7 +8,7 @@ CKPT   ?=
 STAMP  := $(VENV)/.installed-stamp
 config_flag = $(if $(CONFIG),--config $(CONFIG),)
 
-.PHONY: install test test-all demo demos pretrain pretrain-vlm features posttrain finetune rl rl-sweep eval-rl sim2sim eval serve bench lint clean
+.PHONY: install test test-all parity demo demos pretrain pretrain-vlm features posttrain finetune rl rl-sweep eval-rl sim2sim eval serve bench lint clean
 
 $(STAMP): pyproject.toml constraints.txt
 	python3 -m venv $(VENV)
@@ -26,6 +26,17 @@ test: install
 
 test-all: install
 	$(PY) -m pytest -n 2 --dist loadfile -q --durations=25 $(ARGS)
+
+# The Qwen3-VL port against transformers: a virtualenv of its own (CPU torch, pinned transformers;
+# never the project's) rewrites tests/system2/fixtures/qwen3_vl_tiny, then our loader and forward
+# pass are compared with it. Seeded: a rebuild differs from the committed fixture by float rounding.
+PARITY_VENV ?= .venv-parity
+PARITY_PINS := torch==2.13.0+cpu transformers==5.23.0 safetensors==0.8.0 tokenizers==0.23.3 pillow==13.0.0 numpy==2.4.6
+parity: install
+	test -x $(PARITY_VENV)/bin/python || python3 -m venv $(PARITY_VENV)
+	$(PARITY_VENV)/bin/python -m pip install -q $(PARITY_PINS)
+	$(PARITY_VENV)/bin/python experiments/qwen3_vl_parity.py --out tests/system2/fixtures/qwen3_vl_tiny
+	$(PY) -m pytest -q -p no:cacheprovider tests/system2/test_qwen3_vl_parity.py
 
 # Every stage at CPU scale (ARGS="--stages pretrain" for one; see python -m psi0_jax.pipeline.demo -h).
 demo: install

@@ -3,10 +3,11 @@ and runs it on one image + instruction; the outputs go beside the checkpoint for
 `tests/system2/test_qwen3_vl_parity.py` to compare against our JAX implementation.
 
 Runs in a virtualenv of its own (torch CPU + a pinned transformers), never the project's:
+`make parity` builds it (`.venv-parity`), rewrites the fixture and runs the comparison. By hand:
 
-    python3.11 -m venv /tmp/parity_venv
-    /tmp/parity_venv/bin/pip install torch==2.13.0+cpu transformers==5.23.0 safetensors tokenizers pillow
-    /tmp/parity_venv/bin/python experiments/qwen3_vl_parity.py --out tests/system2/fixtures/qwen3_vl_tiny
+    python3.11 -m venv .venv-parity
+    .venv-parity/bin/pip install torch==2.13.0+cpu transformers==5.23.0 safetensors tokenizers pillow
+    .venv-parity/bin/python experiments/qwen3_vl_parity.py --out tests/system2/fixtures/qwen3_vl_tiny
 
 What it writes (well under 1 MB): config.json + model.safetensors (save_pretrained), tokenizer.json
 (a small BPE trained here, since Qwen's own is not available offline, with Qwen's special tokens
@@ -31,8 +32,6 @@ from transformers import (
     Qwen3VLConfig,
     Qwen3VLForConditionalGeneration,
 )
-
-from psi0_jax.runs.cli import run_main
 
 SPECIAL_TOKENS = ["<|endoftext|>", "<|im_start|>", "<|im_end|>", "<|vision_start|>", "<|vision_end|>",
                   "<|image_pad|>", "<|video_pad|>"]
@@ -170,4 +169,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    run_main(main)
+    main()  # the reference venv has no psi0_jax (nor jax): nothing of ours imported here
