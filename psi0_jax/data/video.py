@@ -57,9 +57,13 @@ class VideoEncoding:
 # x264's assembly paths read memory whose contents vary from run to run on small frames (a
 # 64x48 episode written twice gave files of different sizes), so the same frames could give a
 # different file each time; `cpu-independent` selects the paths that do not, at no measurable
-# cost, and makes a dataset reproducible byte for byte.
+# cost, and makes a dataset reproducible byte for byte. `b-pyramid=none` keeps the B-frame
+# reorder delay at one frame: with x264's default pyramid the MP4 muxer's edit list, kept in
+# milliseconds, can end the stream a few ticks before its last frame does, and LeRobot's episode
+# tools place the next file's episodes at that stream duration, so in a merged file every later
+# frame sat off the 1/fps grid and its decoder failed to find them.
 RGB_H264 = VideoEncoding(CODEC, PIXEL_FORMAT, "rgb24", 3, "uint8", lossy=True,
-                         options=(("x264-params", "cpu-independent=1"),))
+                         options=(("x264-params", "cpu-independent=1:b-pyramid=none"),))
 # Depth needs every 16-bit level back exactly, which H.264 in yuv420p cannot give; FFV1 is
 # lossless, codes 16-bit gray natively and muxes into MP4 with the FFmpeg PyAV ships.
 DEPTH_FFV1 = VideoEncoding("ffv1", "gray16le", "gray16le", 1, "uint16", lossy=False)

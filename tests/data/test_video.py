@@ -63,6 +63,24 @@ def test_the_same_frames_give_the_same_file(tmp_path):
     assert all(f == files[0] for f in files[1:]), sorted({len(f) for f in files})
 
 
+def test_stream_ends_with_its_last_frame(tmp_path):
+    # LeRobot's episode tools start the next file's episodes at a file's stream duration, so it
+    # must be exactly frames / fps. These frames are ones where x264's B-pyramid left the MP4 edit
+    # list (kept in milliseconds) a few ticks short.
+    import av
+
+    rows, cols = np.mgrid[0:48, 0:64]
+    frames = np.asarray([np.stack([(cols * 2 + 5 * k) % 180 + 30, rows * 2 + 40,
+                                   np.full_like(rows, 60 + 4 * k)], -1) for k in range(40)],
+                        np.uint8)
+    for n in (40, 13, 2):
+        path = str(tmp_path / f"{n}.mp4")
+        write_video(path, frames[:n], FPS)
+        with av.open(path) as container:
+            stream = container.streams.video[0]
+            assert stream.duration * stream.time_base == pytest.approx(n / FPS, abs=1e-9), n
+
+
 def test_other_rates_keep_their_clock(tmp_path):
     path = str(tmp_path / "ntsc.mp4")
     write_video(path, _frames(3, 16, 16), 30000 / 1001)
