@@ -8,7 +8,7 @@ CKPT   ?=
 STAMP  := $(VENV)/.installed-stamp
 config_flag = $(if $(CONFIG),--config $(CONFIG),)
 
-.PHONY: install test test-all demo demos pretrain pretrain-vlm features posttrain finetune rl rl-sweep eval-rl sim2sim eval serve bench lint clean
+.PHONY: install test test-all demo demos pretrain pretrain-vlm features posttrain finetune rl rl-sweep eval-rl sim2sim eval serve bench lint lerobot-check clean
 
 $(STAMP): pyproject.toml constraints.txt
 	python3 -m venv $(VENV)
@@ -94,6 +94,40 @@ bench: install
 
 lint: install
 	$(PY) -m ruff check psi0_jax tests experiments
+
+# Our datasets against the lerobot package itself (slow, optional): its loader, episode deletion
+# and merging with a dataset it records (tests/data/test_lerobot_package.py). LeRobot needs torch,
+# so it gets a venv of its own with the CPU wheel; lerobot 0.4.4 pins torch<2.11, hence --no-deps
+# and the dataset modules' own imports pinned here. torchvision and torchcodec: the builds for torch
+# 2.13 (torchcodec 0.13 is the last CPU-only wheel); torchcodec finds FFmpeg through ffmpeg-libs,
+# links to the copy PyAV bundles.
+LEROBOT_VENV  := .venv-lerobot
+LEROBOT_PY    := $(LEROBOT_VENV)/bin/python
+LEROBOT_STAMP := $(LEROBOT_VENV)/.installed-stamp
+LEROBOT_TORCH := torch==2.13.0+cpu
+LEROBOT_DEPS  := datasets==4.8.5 huggingface-hub==0.35.3 av==15.1.0 jsonlines==4.0.0 \
+	accelerate==1.16.0 packaging==25.0 pillow==13.0.0
+FFMPEG_LIBS   := avutil avcodec avformat avdevice avfilter swscale swresample
+
+$(LEROBOT_STAMP): Makefile
+	python3 -m venv $(LEROBOT_VENV)
+	$(LEROBOT_PY) -m pip install -q --upgrade pip
+	$(LEROBOT_PY) -m pip install -q $(LEROBOT_TORCH)
+	$(LEROBOT_PY) -m pip install -q --no-deps lerobot==0.4.4 torchvision==0.28.0 torchcodec==0.13.0
+	$(LEROBOT_PY) -m pip install -q $(LEROBOT_TORCH) $(LEROBOT_DEPS)
+	libs=$$($(LEROBOT_PY) -c 'import av, os; print(os.path.join(os.path.dirname(av.__file__), os.pardir, "av.libs"))') && \
+	rm -rf $(LEROBOT_VENV)/ffmpeg-libs && mkdir $(LEROBOT_VENV)/ffmpeg-libs && \
+	for f in "$$libs"/*.so*; do ln -s "$$(realpath "$$f")" $(LEROBOT_VENV)/ffmpeg-libs/; done && \
+	for lib in $(FFMPEG_LIBS); do \
+	  f=$$(realpath "$$libs"/lib$$lib-*.so.*); \
+	  ln -s "$$f" $(LEROBOT_VENV)/ffmpeg-libs/lib$$lib.so.$$(basename "$$f" | sed -E 's/.*[.]so[.]([0-9]+).*/\1/'); \
+	done
+	$(LEROBOT_PY) -c 'import torch; assert torch.__version__ == "2.13.0+cpu", torch.__version__'
+	touch $(LEROBOT_STAMP)
+
+lerobot-check: install $(LEROBOT_STAMP)
+	LEROBOT_CHECK=1 LEROBOT_PYTHON=$(abspath $(LEROBOT_PY)) $(PY) -m pytest -q -p no:cacheprovider \
+	  tests/data/test_lerobot_package.py $(ARGS)
 
 clean:
 	rm -rf runs .pytest_cache
