@@ -556,6 +556,26 @@ def test_stats_without_stats_file(tmp_path):
             assert (np.abs(got - want) <= 0.01 * span).all()
 
 
+@pytest.mark.parametrize("version", VERSIONS)
+def test_stats_file_of_other_frames_is_not_used(tmp_path, version):
+    """A tool that appends an episode to a v2.1 dataset updates info.json and
+    episodes_stats.jsonl but not our stats.json: stats whose count is not the dataset's frame
+    count are stale, and the statistics come from the frames instead."""
+    episodes = make_episodes(seed=6, lengths=(200, 300, 250))
+    values = np.concatenate([e.actions for e in episodes]).astype(np.float64)
+    full = write_lerobot_dataset(tmp_path / "full", episodes, version)
+    before = write_lerobot_dataset(tmp_path / "before", episodes[:2], version)
+    stale = json.load(open(os.path.join(before, "meta/stats.json")))
+    json.dump(stale, open(os.path.join(full, "meta/stats.json"), "w"))
+    assert not np.allclose(stale["action"]["mean"], values.mean(0), atol=1e-4)
+    stats = dataset_stats(full, expected_layout="g1_36")
+    np.testing.assert_allclose(stats.mean, values.mean(0), rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(stats.std, values.std(0), rtol=1e-6)
+    span = values.max(0) - values.min(0)
+    want = np.quantile(values, 0.99, axis=0, method="inverted_cdf")
+    assert (np.abs(stats.q99 - want) <= 0.01 * span).all()
+
+
 def test_bad_stats_file_names_it(written, tmp_path):
     root = copy_dataset(written["v3.0"], tmp_path / "ds")
     path = os.path.join(root, "meta/stats.json")

@@ -35,8 +35,9 @@ def dataset_stats(
 ) -> NormStats:
     """NormStats (mean, std, q01, q99 per dim) of one vector feature, bound to the layout.
 
-    Read from `meta/stats.json` when it has them; otherwise mean and std are pooled from
-    v2.1's `meta/episodes_stats.jsonl`, and whatever is still missing (quantiles, typically)
+    Read from `meta/stats.json` when it has them for every frame of the dataset (its count
+    equal to info.json's `total_frames`; otherwise they are stale); else mean and std are
+    pooled from v2.1's `meta/episodes_stats.jsonl`, and whatever is still missing (quantiles)
     is computed by streaming over the episodes (`StreamingStats`: exact moments, quantiles to
     within one histogram bin).
     """
@@ -53,6 +54,10 @@ def dataset_stats(
     if os.path.isfile(stats_path):
         stats_file = load_json(stats_path, "stats")
         entry = stats_file.get(feature) if isinstance(stats_file, dict) else None
+        # Stats of another set of frames are stale: a v2.1 tool that appends or deletes
+        # episodes updates info.json and episodes_stats.jsonl, not our stats.json.
+        if isinstance(entry, dict) and not _counts_all_frames(entry, info):
+            entry = None
         if isinstance(entry, dict):
             source = stats_path
             for name in ("mean", "std", "q01", "q99"):
@@ -75,6 +80,18 @@ def dataset_stats(
                          layout=layout.name)
     except ValueError as err:
         raise LeRobotFormatError(source or root, feature, f"valid statistics ({err})") from err
+
+
+def _counts_all_frames(entry: dict[str, Any], info: dict[str, Any]) -> bool:
+    """Whether a stats.json entry's frame count is the dataset's (info.json's total_frames);
+    an entry without a count, or a dataset without a total, is taken as it is."""
+    count, total = entry.get("count"), info.get("total_frames")
+    if count is None or not isinstance(total, int):
+        return True
+    try:
+        return int(np.asarray(count).reshape(-1)[0]) == total
+    except (TypeError, ValueError, IndexError):
+        return False
 
 
 def _stat_vector(path: str, field: str, value: Any, dim: int) -> Float[np.ndarray, " D"]:

@@ -467,7 +467,8 @@ class _V21Writer(_DatasetWriter):
         self._episodes.close()
         self._episodes_stats.close()
         # Not part of v2.1 proper (it aggregates episodes_stats.jsonl on load), but v2.0
-        # readers and `dataset_stats` use it, and it carries exact dataset-wide quantiles.
+        # readers and `dataset_stats` use it, and it carries exact dataset-wide quantiles
+        # (`dataset_stats` ignores it once its count is not the dataset's: a tool appended).
         _write_json(os.path.join(self.staging, STATS_PATH), stats)
         # Last: info.json is what makes a folder a dataset.
         _write_json(os.path.join(self.staging, INFO_PATH), self.info())
