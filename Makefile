@@ -20,12 +20,13 @@ $(STAMP): pyproject.toml constraints.txt
 
 install: $(STAMP)
 
-# Fast suite (slow tests deselected); one test file per worker so module fixtures compile once.
+# Fast suite (slow tests deselected); a test file runs on one worker, so its module fixtures compile
+# once, and files sharing a costly session fixture run together (tests/scheduling.py).
 test: install
-	$(PY) -m pytest -m "not slow" -n 2 --dist loadfile -q --durations=25 $(ARGS)
+	$(PY) -m pytest -m "not slow" -n 2 --dist loadfile --no-loadscope-reorder -q --durations=25 $(ARGS)
 
 test-all: install
-	$(PY) -m pytest -n 2 --dist loadfile -q --durations=25 $(ARGS)
+	$(PY) -m pytest -n 2 --dist loadfile --no-loadscope-reorder -q --durations=25 $(ARGS)
 
 # The Qwen3-VL port against transformers: a virtualenv of its own (CPU torch, pinned transformers;
 # never the project's) rewrites tests/system2/fixtures/qwen3_vl_tiny, then our loader and forward

@@ -12,6 +12,7 @@ from __future__ import annotations
 import os
 
 from psi0_jax.runs.cli import configure_process
+from tests.scheduling import SharedFixtureScheduling, order_costliest_first
 from tests.xla_flags import suite_xla_flags
 
 # Fast-compile flags before JAX's first computation (tests/xla_flags.py says why).
@@ -24,6 +25,19 @@ import pytest  # noqa: E402
 from jax.experimental.compilation_cache import compilation_cache  # noqa: E402
 
 from psi0_jax.configs.tasks import get_task_config  # noqa: E402
+
+
+def pytest_xdist_make_scheduler(config, log):
+    """`--dist loadfile` (`make test`), with the files sharing a session fixture as one unit."""
+    if config.getvalue("dist") == "loadfile":
+        return SharedFixtureScheduling(config, log)
+    return None
+
+
+def pytest_collection_modifyitems(config, items):
+    if os.environ.get("PYTEST_XDIST_WORKER"):  # the controller queues units in this order
+        order_costliest_first(items)
+
 
 # The shared reach demonstrations are one batch of the debug recording (8 episodes of 60
 # control steps): the very program `record_demos` compiles for the debug task.
