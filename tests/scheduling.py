@@ -51,9 +51,12 @@ COSTLIEST_FIRST = (
 _UNIT_OF_FILE = {path: unit for unit, paths in SHARED_UNITS.items() for path in paths}
 
 
+def file_of(nodeid: str) -> str:
+    return nodeid.split("::", 1)[0]
+
+
 def unit_of(nodeid: str) -> str:
-    path = nodeid.split("::", 1)[0]
-    return _UNIT_OF_FILE.get(path, path)
+    return _UNIT_OF_FILE.get(file_of(nodeid), file_of(nodeid))
 
 
 class SharedFixtureScheduling(LoadFileScheduling):
@@ -70,9 +73,9 @@ def order_costliest_first(items: list[pytest.Item]) -> None:
     first_seen = {unit: k for k, unit in enumerate(dict.fromkeys(unit_of(i.nodeid)
                                                                 for i in items))}
     items.sort(key=lambda i: (rank.get(unit_of(i.nodeid), len(rank)), first_seen[unit_of(i.nodeid)]))
-    strays = sorted({i.nodeid.split("::", 1)[0] for i in items
+    strays = sorted({file_of(i.nodeid) for i in items
                      if set(SHARED_SESSION_FIXTURES) & set(getattr(i, "fixturenames", ()))
-                     and i.nodeid.split("::", 1)[0] not in _UNIT_OF_FILE})
+                     and file_of(i.nodeid) not in _UNIT_OF_FILE})
     if strays:
         warnings.warn(pytest.PytestWarning(
             f"tests/scheduling.py: {strays} use a shared session fixture "
