@@ -46,7 +46,13 @@ from psi0_jax.data.loader import (
 )
 from psi0_jax.runs import sharding
 from psi0_jax.system2.feature_cache import system2_fingerprint
-from psi0_jax.system2.features import System2Features, params_fingerprint, source_needs_depth
+from psi0_jax.system2.features import (
+    System2Features,
+    encode_context,
+    params_fingerprint,
+    source_gives_positions,
+    source_needs_depth,
+)
 from psi0_jax.system2.sources import make_system2
 
 Batch = dict[str, Any]
@@ -116,24 +122,19 @@ def encode_batch(source: System2Features, params: Any, token_table: Int[Array, "
     source with `encode_points` (points3d) gives."""
     rest = {k: v for k, v in batch.items()
             if k not in (IMAGES_KEY, DEPTH_KEY, INSTRUCTION_IDS_KEY)}
-    token_ids = token_table[batch[INSTRUCTION_IDS_KEY]]
+    if positions and not source_gives_positions(source):
+        raise ValueError(f"config field 'model.rope_3d': System-2 {source.name!r} gives no "
+                         "3D positions of its tokens; data.feature_source='points3d' does")
+    if source_needs_depth(source) and DEPTH_KEY not in batch:
+        raise ValueError(f"System-2 {source.name!r} reads depth, but the batch has none: "
+                         "set data.depth=True")
+    tokens, mask, token_positions = encode_context(
+        source, params, batch[IMAGES_KEY], token_table[batch[INSTRUCTION_IDS_KEY]],
+        depth=batch.get(DEPTH_KEY), positions=positions)
+    encoded = {**rest, "context_tokens": tokens.astype(np.float32), "context_mask": mask}
     if positions:
-        if not hasattr(source, "encode_points"):
-            raise ValueError(f"config field 'model.rope_3d': System-2 {source.name!r} gives no "
-                             "3D positions of its tokens; data.feature_source='points3d' does")
-        tokens, mask, token_positions = source.encode_points(
-            params, batch[IMAGES_KEY], token_ids, depth=batch.get(DEPTH_KEY))
-        return {**rest, "context_tokens": tokens.astype(np.float32), "context_mask": mask,
-                CONTEXT_POSITIONS_KEY: token_positions.astype(np.float32)}
-    if source_needs_depth(source):
-        if DEPTH_KEY not in batch:
-            raise ValueError(f"System-2 {source.name!r} reads depth, but the batch has none: "
-                             "set data.depth=True")
-        tokens, mask = source.encode(params, batch[IMAGES_KEY], token_ids,
-                                     depth=batch[DEPTH_KEY])
-    else:
-        tokens, mask = source.encode(params, batch[IMAGES_KEY], token_ids)
-    return {**rest, "context_tokens": tokens.astype(np.float32), "context_mask": mask}
+        encoded[CONTEXT_POSITIONS_KEY] = token_positions.astype(np.float32)
+    return encoded
 
 
 def make_batch_encoder(frozen: FrozenSystem2, mesh: Mesh,

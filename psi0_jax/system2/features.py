@@ -21,6 +21,11 @@ Depth: a source that reads the camera's z-depth as well says so with `needs_dept
 takes it as the keyword `encode(..., depth=[B, H, W])` (metres, 0 = nothing hit). The attribute
 is optional (`source_needs_depth` reads it as False when absent) and callers pass `depth` only
 to a source that asks for it, so the sources without it keep their four-argument `encode`.
+
+Positions: a source whose tokens sit at 3D points (points3d) also has `encode_points`, which
+gives each token's position beside the tokens and mask. `encode_context` is the one call of
+either for the frames of a dataset, shared by System-1's training path and the feature cache's
+build, so a cached token is computed by the very function a live one is.
 """
 
 from __future__ import annotations
@@ -72,6 +77,31 @@ class System2Features(Protocol):
 def source_needs_depth(source: Any) -> bool:
     """Whether `source.encode` must be given the camera's depth (module doc)."""
     return bool(getattr(source, "needs_depth", False))
+
+
+def source_gives_positions(source: Any) -> bool:
+    """Whether `source` gives its tokens' 3D positions (`encode_points`, module doc)."""
+    return hasattr(source, "encode_points")
+
+
+def encode_context(source: System2Features, params: Params, images: UInt8[Array, "B H W 3"],
+                   token_ids: Int[Array, "B L"], depth: Float[Array, "B H W"] | None = None,
+                   positions: bool = False
+                   ) -> tuple[Float[Array, "B N D"], Bool[Array, "B N"],
+                              Float[Array, "B N 3"] | None]:
+    """Pure: frames (with their depth, for a source that reads it) and prompt ids -> tokens,
+    mask and, with `positions`, each token's 3D position (else None)."""
+    if positions:
+        if not source_gives_positions(source):
+            raise ValueError(f"System-2 {source.name!r} gives no 3D positions of its tokens")
+        return tuple(source.encode_points(params, images, token_ids, depth=depth))
+    if not source_needs_depth(source):
+        tokens, mask = source.encode(params, images, token_ids)
+    elif depth is None:
+        raise ValueError(f"System-2 {source.name!r} reads depth [B, H, W], but none was given")
+    else:
+        tokens, mask = source.encode(params, images, token_ids, depth=depth)
+    return tokens, mask, None
 
 
 def pad_to_bucket(sequences: Sequence[Sequence[int]], buckets: Sequence[int], pad_id: int,
