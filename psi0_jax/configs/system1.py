@@ -42,8 +42,11 @@ DEVICE_FEATURE_SOURCES = ("qwen3_vl", "points3d")
 # The feature sources whose tokens carry 3D positions (what MMDiTConfig.rope_3d rotates by).
 POSITIONED_FEATURE_SOURCES = ("points3d",)
 # DataConfig.feature_cache: whether System-1 reads System-2's features from `make features`'s
-# cache beside the dataset instead of running the VLM every batch.
+# cache beside the dataset instead of running System-2 every batch.
 FEATURE_CACHE_MODES = ("off", "auto", "require")
+# The feature sources `make features` caches: the ones that read the frames on device (the
+# text stand-in costs nothing to run).
+CACHED_FEATURE_SOURCES = DEVICE_FEATURE_SOURCES
 
 
 @dataclasses.dataclass(frozen=True)
@@ -282,12 +285,13 @@ class DataConfig:
     # instruction (needs data.images), or "points3d", 3D scene tokens from the frame's depth
     # and colour (needs data.images and data.depth); both configured by TrainConfig.system2
     feature_source: str = "text_projection"
-    # With feature_source 'qwen3_vl': "off" runs System-2 on every batch; "require" reads each
-    # window's frame's tokens from the cache `make features` wrote beside the dataset (no VLM
-    # and no video decoding in training) and refuses a missing, half-written or mismatched one,
-    # naming the field that differs; "auto" reads a matching cache if there is one, else runs
-    # System-2 (saying why). Either refuses a cache of this System-2 that no longer fits the
-    # dataset (episodes, lengths or instructions changed): rerun make features.
+    # With feature_source 'qwen3_vl' or 'points3d': "off" runs System-2 on every batch;
+    # "require" reads each window's frame's tokens (for points3d with model.rope_3d, their 3D
+    # positions too) from the cache `make features` wrote beside the dataset (no System-2 and
+    # no video or depth decoding in training) and refuses a missing, half-written or
+    # mismatched one, naming the field that differs; "auto" reads a matching cache if there
+    # is one, else runs System-2 (saying why). Either refuses a cache of this System-2 that no
+    # longer fits the dataset (episodes, lengths or instructions changed): rerun make features.
     feature_cache: str = "off"
     # One more context token from the dataset's observation.environment_state (target and object
     # positions, the part of the scene a camera would show; psi0_jax.system2.scene_features).
@@ -352,9 +356,10 @@ class DataConfig:
         check_choice(self.on_error, ON_ERROR_MODES, f"{prefix}.on_error")
         check_choice(self.feature_source, FEATURE_SOURCES, f"{prefix}.feature_source")
         check_choice(self.feature_cache, FEATURE_CACHE_MODES, f"{prefix}.feature_cache")
-        check(self.feature_cache == "off" or self.feature_source == "qwen3_vl",
-              f"{prefix}.feature_cache", f"caches hold System-2 (qwen3_vl) features; with "
-              f"data.feature_source={self.feature_source!r} set it to 'off'")
+        check(self.feature_cache == "off" or self.feature_source in CACHED_FEATURE_SOURCES,
+              f"{prefix}.feature_cache", f"caches hold the features of System-2 "
+              f"{' or '.join(CACHED_FEATURE_SOURCES)}; with data.feature_source="
+              f"{self.feature_source!r} set it to 'off'")
         check(not self.scene_token or self.source == "lerobot", f"{prefix}.scene_token",
               f"needs data.source='lerobot' (a dataset with observation.environment_state), "
               f"got source {self.source!r}")

@@ -5,15 +5,24 @@ Layout (under the dataset root):
     features/<key>/manifest.json
     features/<key>/episode_000000.tokens.npy   float16 (or float32) [T, N, D]
     features/<key>/episode_000000.mask.npy     bool [T, N]
+    features/<key>/episode_000000.positions.npy  float32 [T, N, 3]   (points3d only)
 
-`<key>` is a hash of the fingerprint, the System-2 inputs that decide the features (weights,
-layer, image size, text buckets, prompt template, tokenizer, image processor, width), so caches
-of several System-2 configurations live side by side and a lookup never opens the wrong one.
+The tokens and mask are what System-2's `encode` gives; a source whose tokens sit at 3D points
+(points3d) also stores each token's position, as `encode_points` gives it, so a System-1 with
+`model.rope_3d` reads from the cache what a live encode hands it. Positions stay float32
+whatever the tokens' dtype: they are 3 values per token against D, and float16 would move a
+point 3 m away by up to 1 mm (half its float16 step), which RoPE would then rotate by.
+
+`<key>` is a hash of the fingerprint, the System-2 inputs that decide the features (for
+Qwen3-VL: weights, layer, image size, text buckets, prompt template, tokenizer, image
+processor, width; for points3d: its weights and every sampling and feature field, the camera
+mount included), so caches of several System-2 configurations live side by side and a lookup
+never opens the wrong one.
 The manifest holds the fingerprint itself (so a refusal can name the field that differs), the
 System-2 config that built it, and what the dataset looked like (episode count, frame counts,
 instructions), so a dataset that changed since is refused too.
 
-Why one pair of .npy files per episode: np.load(mmap_mode="r") maps them, so training reads
+Why one set of .npy files per episode: np.load(mmap_mode="r") maps them, so training reads
 the rows a batch needs instead of holding every frame's tokens in memory, and a dataset's own
 unit (the episode) stays the unit of the check.
 
@@ -33,7 +42,7 @@ import json
 import os
 import shutil
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from jaxtyping import Bool, Float, Int
@@ -46,6 +55,7 @@ MANIFEST_NAME = "manifest.json"
 STAGING_SUFFIX = ".partial"
 FORMAT_VERSION = 1
 CACHE_DTYPES = ("float16", "float32")
+POSITIONS_DTYPE = "float32"
 
 
 class FeatureCacheError(ValueError):
@@ -73,6 +83,10 @@ def staging_path(root: str | os.PathLike, key: str) -> str:
 
 def episode_files(index: int) -> tuple[str, str]:
     return f"episode_{index:06d}.tokens.npy", f"episode_{index:06d}.mask.npy"
+
+
+def positions_file(index: int) -> str:
+    return f"episode_{index:06d}.positions.npy"
 
 
 def rebuild_command(root: str | os.PathLike, system2: System2Config, data_source: str = "lerobot",
@@ -117,38 +131,51 @@ def summarize_dataset(root: str | os.PathLike, paths: Sequence[str], frame_count
 
 
 class EpisodeWriter:
-    """Episode `index`'s two arrays in the staging folder, written as rows arrive (memory-mapped
-    .npy files, so a build holds one batch of tokens in memory, not the dataset's)."""
+    """Episode `index`'s arrays in the staging folder (tokens and mask, and with `positions`
+    each token's 3D position), written as rows arrive (memory-mapped .npy files, so a build
+    holds one batch of tokens in memory, not the dataset's)."""
 
     def __init__(self, staging: str, index: int, frames: int, token_shape: tuple[int, int],
-                 dtype: str):
+                 dtype: str, positions: bool = False):
         self.index, self.frames, self.dtype = index, frames, dtype
-        self.tokens_name, self.mask_name = episode_files(index)
-        self.paths = [os.path.join(staging, self.tokens_name), os.path.join(staging, self.mask_name)]
-        self.tokens = np.lib.format.open_memmap(self.paths[0], "w+", dtype,
-                                                (frames, *token_shape))
-        self.mask = np.lib.format.open_memmap(self.paths[1], "w+", bool, (frames, token_shape[0]))
+        tokens_name, mask_name = episode_files(index)
+        self.names = {"tokens": tokens_name, "mask": mask_name}
+        shapes = {"tokens": ((frames, *token_shape), dtype), "mask": ((frames, token_shape[0]), bool)}
+        if positions:
+            self.names["positions"] = positions_file(index)
+            shapes["positions"] = ((frames, token_shape[0], 3), POSITIONS_DTYPE)
+        self.arrays = {name: np.lib.format.open_memmap(os.path.join(staging, self.names[name]),
+                                                       "w+", array_dtype, shape)
+                       for name, (shape, array_dtype) in shapes.items()}
+        self.staging = staging
 
-    def write(self, begin: int, tokens: Float[np.ndarray, "R N D"],
-              mask: Bool[np.ndarray, "R N"]) -> None:
-        """Rows begin .. begin + R of the episode."""
+    def write(self, begin: int, tokens: Float[np.ndarray, "R N D"], mask: Bool[np.ndarray, "R N"],
+              positions: Float[np.ndarray, "R N 3"] | None = None) -> None:
+        """Rows begin .. begin + R of the episode (`positions` exactly when the writer was
+        opened with them)."""
+        if (positions is None) != ("positions" not in self.arrays):
+            raise ValueError(f"episode {self.index}: the writer stores "
+                             f"{'positions' if 'positions' in self.arrays else 'no positions'}, "
+                             f"but the batch has {'none' if positions is None else 'them'}")
         stored = tokens.astype(self.dtype)
         if not np.isfinite(stored).all():
             raise FeatureCacheError(
                 f"episode {self.index}: System-2 features overflow {self.dtype} (largest "
                 f"magnitude {float(np.abs(tokens).max()):.3g}); build with --dtype float32")
-        self.tokens[begin : begin + len(tokens)] = stored
-        self.mask[begin : begin + len(mask)] = mask
+        rows = slice(begin, begin + len(tokens))
+        self.arrays["tokens"][rows] = stored
+        self.arrays["mask"][rows] = mask
+        if positions is not None:
+            self.arrays["positions"][rows] = positions
 
     def close(self) -> dict[str, Any]:
         """Flush to disk; returns the episode's manifest entry."""
-        for array, path in ((self.tokens, self.paths[0]), (self.mask, self.paths[1])):
+        for name, array in self.arrays.items():
             array.flush()
-            with open(path, "rb+") as f:
+            with open(os.path.join(self.staging, self.names[name]), "rb+") as f:
                 os.fsync(f.fileno())
-        self.tokens = self.mask = None
-        return {"episode": self.index, "frames": self.frames, "tokens": self.tokens_name,
-                "mask": self.mask_name}
+        self.arrays = {}
+        return {"episode": self.index, "frames": self.frames, **self.names}
 
 
 def begin_staging(root: str | os.PathLike, key: str) -> str:
@@ -214,26 +241,40 @@ def other_caches(root: str | os.PathLike, key: str) -> list[tuple[str, dict[str,
     return found
 
 
-class FrameContext:
-    """Cached context tokens, row-aligned with a loader's concatenated frames: `gather(rows)`
-    gives the tokens and mask of those frames, read from the memory-mapped episode files."""
+class ContextRows(NamedTuple):
+    """Cached context of a loader's rows, as the live encoder gives it to the train step."""
 
-    def __init__(self, tokens: Sequence[np.ndarray], masks: Sequence[np.ndarray]):
+    tokens: Float[np.ndarray, "B N D"]  # float32, as the training path casts them
+    mask: Bool[np.ndarray, "B N"]
+    positions: Float[np.ndarray, "B N 3"] | None  # None unless the cache was opened with them
+
+
+class FrameContext:
+    """Cached context, row-aligned with a loader's concatenated frames: `gather(rows)` gives
+    the tokens and mask of those frames (and their tokens' positions, where opened), read from
+    the memory-mapped episode files."""
+
+    def __init__(self, tokens: Sequence[np.ndarray], masks: Sequence[np.ndarray],
+                 positions: Sequence[np.ndarray] | None = None):
         self.tokens = list(tokens)
         self.masks = list(masks)
+        self.positions = None if positions is None else list(positions)
         self.offsets = np.cumsum([0] + [len(t) for t in self.tokens])
 
     @property
     def num_frames(self) -> int:
         return int(self.offsets[-1])
 
-    def gather(self, rows: Int[np.ndarray, " B"]
-               ) -> tuple[Float[np.ndarray, "B N D"], Bool[np.ndarray, "B N"]]:
+    def gather(self, rows: Int[np.ndarray, " B"]) -> ContextRows:
         episodes = np.searchsorted(self.offsets, rows, side="right") - 1
         local = rows - self.offsets[episodes]
-        tokens = np.stack([self.tokens[e][t] for e, t in zip(episodes, local, strict=True)])
-        masks = np.stack([self.masks[e][t] for e, t in zip(episodes, local, strict=True)])
-        return tokens.astype(np.float32), masks.astype(bool)
+
+        def take(arrays: list[np.ndarray]) -> np.ndarray:
+            return np.stack([arrays[e][t] for e, t in zip(episodes, local, strict=True)])
+
+        return ContextRows(take(self.tokens).astype(np.float32), take(self.masks).astype(bool),
+                           None if self.positions is None
+                           else take(self.positions).astype(np.float32))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -243,6 +284,9 @@ class FeatureCache:
     folder: str
     manifest: dict[str, Any]
     rebuild: str  # the command that rebuilds it, for error messages
+    # Whether `frame_context` opens the tokens' 3D positions too (a System-1 with
+    # model.rope_3d reads them, as the live encoder then gives them).
+    positions: bool = False
 
     def frame_context(self, dataset: DatasetSummary) -> FrameContext:
         """The cache's arrays for `dataset`, after checking it is the dataset the cache was
@@ -257,16 +301,17 @@ class FeatureCache:
                     f"differ: cache {_short(recorded.get(name))}, dataset {_short(now)}); "
                     f"rebuild it with: {self.rebuild}")
         shape = tuple(self.manifest["token_shape"])
-        tokens, masks = [], []
+        tokens, masks, positions = [], [], []
         for entry, frames in zip(self.manifest["files"], dataset.frame_counts, strict=True):
-            token_file = os.path.join(self.folder, entry["tokens"])
-            mask_file = os.path.join(self.folder, entry["mask"])
-            token_array = _open_array(token_file, (frames, *shape), self.manifest["dtype"],
-                                      self.rebuild)
-            mask_array = _open_array(mask_file, (frames, shape[0]), "bool", self.rebuild)
-            tokens.append(token_array)
-            masks.append(mask_array)
-        return FrameContext(tokens, masks)
+            tokens.append(self._open(entry["tokens"], (frames, *shape), self.manifest["dtype"]))
+            masks.append(self._open(entry["mask"], (frames, shape[0]), "bool"))
+            if self.positions:
+                positions.append(self._open(entry["positions"], (frames, shape[0], 3),
+                                            POSITIONS_DTYPE))
+        return FrameContext(tokens, masks, positions if self.positions else None)
+
+    def _open(self, name: str, shape: tuple[int, ...], dtype: str) -> np.ndarray:
+        return _open_array(os.path.join(self.folder, name), shape, dtype, self.rebuild)
 
 
 def _short(value: Any) -> str:
@@ -286,10 +331,12 @@ def _open_array(path: str, shape: tuple[int, ...], dtype: str, rebuild: str) -> 
     return array
 
 
-def find_cache(root: str | os.PathLike, fingerprint: dict[str, Any], rebuild: str) -> FeatureCache:
-    """The complete cache under `root` for `fingerprint`, or a FeatureCacheError saying why
-    there is none: a half-written build, or caches of another System-2 (naming the fields that
-    differ), or nothing at all."""
+def find_cache(root: str | os.PathLike, fingerprint: dict[str, Any], rebuild: str,
+               positions: bool = False) -> FeatureCache:
+    """The complete cache under `root` for `fingerprint` (storing the tokens' 3D positions,
+    if `positions` asks for them), or a FeatureCacheError saying why there is none: a
+    half-written build, or caches of another System-2 (naming the fields that differ), or
+    nothing at all."""
     key = cache_key(fingerprint)
     folder = cache_path(root, key)
     if os.path.isdir(folder):
@@ -299,7 +346,12 @@ def find_cache(root: str | os.PathLike, fingerprint: dict[str, Any], rebuild: st
             raise FeatureCacheError(f"{folder}: its fingerprint differs from the configured "
                                     f"System-2 ({'; '.join(differences)}); rebuild it with: "
                                     f"{rebuild}")
-        return FeatureCache(folder, manifest, rebuild)
+        if positions and not all("positions" in entry for entry in manifest.get("files", [])):
+            raise FeatureCacheError(
+                f"{os.path.join(folder, MANIFEST_NAME)}: the cache of System-2 "
+                f"{manifest.get('source')!r} stores no 3D positions of its tokens, which "
+                f"model.rope_3d reads (a points3d cache stores them); rebuild it with: {rebuild}")
+        return FeatureCache(folder, manifest, rebuild, positions)
     if os.path.isdir(staging_path(root, key)):
         raise FeatureCacheError(
             f"{staging_path(root, key)}: a feature cache build for this System-2 was killed "

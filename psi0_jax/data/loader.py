@@ -91,7 +91,8 @@ INSTRUCTION_IDS_KEY = "instruction_ids"
 # frame at each window's proprio frame, float32 [B, 2, 3] (left, right), from the frame's raw
 # arm joint angles (`envs.g1.hand_kinematics`).
 HAND_POSITIONS_KEY = "hand_positions"
-# What System-2 points3d adds on device with them: each context token's 3D position, [B, N, 3].
+# What System-2 points3d adds with them (on device, or from its feature cache): each context
+# token's 3D position, [B, N, 3].
 CONTEXT_POSITIONS_KEY = "context_positions"
 # Rows of raw states per forward-kinematics call on the host.
 HAND_KINEMATICS_ROWS = 65_536
@@ -137,7 +138,8 @@ class ChunkDataset:
         # None: all ones.
         frame_weights: Float[np.ndarray, " F"] | None = None,
         # Cached System-2 tokens per row of `frames` (data.feature_cache): batches then carry
-        # their frame's context, and neither frames nor instructions go to System-2.
+        # their frame's context (and, opened with positions, CONTEXT_POSITIONS_KEY), and
+        # neither frames nor instructions go to System-2.
         frame_context: FrameContext | None = None,
         # Both hands' positions per row of `frames` (for model.rope_3d), or None.
         hand_frames: Float[np.ndarray, "F 2 3"] | None = None,
@@ -408,7 +410,9 @@ class ChunkDataset:
         and with depth, depth float32 [B, H, W], its z-depth in metres; with hand frames,
         hand_positions float32 [B, 2, 3] (HAND_POSITIONS_KEY).
         Without host context tokens (System-2 on device) context_tokens and context_mask are
-        left out and instruction_ids int32 [B] given instead.
+        left out and instruction_ids int32 [B] given instead; from a feature cache they are
+        the frames' cached ones, with context_positions float32 [B, N, 3] where the cache
+        was opened with positions (CONTEXT_POSITIONS_KEY).
         """
         if batch_size <= 0 or step < 0:
             raise ValueError(f"need batch_size > 0 and step >= 0, got {batch_size}, {step}")
@@ -424,8 +428,10 @@ class ChunkDataset:
             rows = np.minimum(rows, self.window_last_rows[windows][:, None])
         actions[:, :, :dim] = self.action_frames[rows]
         if self.frame_context is not None:
-            context_tokens, context_mask = self.frame_context.gather(starts)
-            batch = {"context_tokens": context_tokens, "context_mask": context_mask}
+            cached = self.frame_context.gather(starts)
+            batch = {"context_tokens": cached.tokens, "context_mask": cached.mask}
+            if cached.positions is not None:
+                batch[CONTEXT_POSITIONS_KEY] = cached.positions
         elif self.context_tokens is None:
             batch = {INSTRUCTION_IDS_KEY: self.episode_instruction[episode]}
         else:

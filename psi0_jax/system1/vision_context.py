@@ -18,9 +18,10 @@ one bucket). Both programs run back to back on the device, and the features neve
 host. The System-2 params are an argument of the encoder, not a constant folded into it.
 
 With a feature cache (`data.feature_cache`, built by `make features`) System-2 does not run at
-all: the loader hands over each window's frame's cached tokens, in the same batch keys, dtypes
-and shapes the encoder gives, so the train step is the same compiled program either way. The
-weights are still loaded, because the cache is trusted only if its fingerprint equals theirs.
+all: the loader hands over each window's frame's cached tokens and mask (and, for points3d with
+model.rope_3d, the tokens' positions), in the same batch keys, dtypes and shapes the encoder
+gives, so the train step is the same compiled program either way. The weights are still loaded,
+because the cache is trusted only if its fingerprint equals theirs.
 """
 
 from __future__ import annotations
@@ -95,15 +96,18 @@ def build_frozen_system2(config: System2Config, instructions: Sequence[str]) -> 
 
 
 def open_feature_cache(data: DataConfig, root: str, frozen: FrozenSystem2,
-                       log: Callable[[str], None] = print) -> store.FeatureCache | None:
+                       log: Callable[[str], None] = print,
+                       positions: bool = False) -> store.FeatureCache | None:
     """The cache `data.feature_cache` asks for: None when off, or (auto) when no cache matches
-    `frozen`; raises FeatureCacheError (require) naming what is missing or differs."""
+    `frozen`; raises FeatureCacheError (require) naming what is missing or differs. With
+    `positions` (model.rope_3d, as `make_batch_encoder` takes it) the cache's batches carry
+    the tokens' 3D positions too."""
     if data.feature_cache == "off":
         return None
     fingerprint = system2_fingerprint(frozen.source, frozen.config, frozen.fingerprint)
     rebuild = store.rebuild_command(root, frozen.config, data.source, data.action_layout)
     try:
-        cache = store.find_cache(root, fingerprint, rebuild)
+        cache = store.find_cache(root, fingerprint, rebuild, positions=positions)
     except store.FeatureCacheError as error:
         if data.feature_cache == "require":
             raise store.FeatureCacheError(f"config field 'data.feature_cache': {error}") from None

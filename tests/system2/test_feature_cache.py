@@ -38,6 +38,16 @@ def cached(config, mode: str = "require"):
     return dataclasses.replace(config, data=dataclasses.replace(config.data, feature_cache=mode))
 
 
+def cached_unrounded(config, tmp_path, build_args):
+    """`config` on a copy of its dataset (without its caches) cached with --dtype float32 by
+    `make features` with `build_args(config, *extra)`."""
+    path = shutil.copytree(config.data.path, tmp_path / "data",
+                           ignore=shutil.ignore_patterns(store.FEATURES_DIR))
+    config = dataclasses.replace(config, data=dataclasses.replace(config.data, path=str(path)))
+    feature_cache.main(build_args(config, "--dtype", "float32"))
+    return config
+
+
 @pytest.fixture(scope="module")
 def built(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("fcache")
@@ -99,19 +109,17 @@ def live_and_cached_batches(config, run_dir):
             "images": live.image_frames[rows], "instruction_ids": frame_instruction[rows]})))
     every_live = {key: np.concatenate([e[key] for e in every])[:count]
                   for key in ("context_tokens", "context_mask")}
-    tokens, mask = from_cache.frame_context.gather(np.arange(count))
+    stored = from_cache.frame_context.gather(np.arange(count))
+    assert stored.positions is None  # the VLM's tokens have none
     return (jax.device_get(encoded), from_cache.batch_at(0, 4, seed=0),
-            (every_live, {"context_tokens": tokens, "context_mask": mask}))
+            (every_live, {"context_tokens": stored.tokens, "context_mask": stored.mask}))
 
 
 @pytest.mark.parametrize("dtype", ["float16", "float32"])
 def test_cached_context_equals_the_live_encoders(built, tmp_path, dtype):
     config, _ = built
-    if dtype == "float32":  # a copy of the dataset, cached unrounded
-        path = shutil.copytree(config.data.path, tmp_path / "data",
-                               ignore=shutil.ignore_patterns(store.FEATURES_DIR))
-        config = dataclasses.replace(config, data=dataclasses.replace(config.data, path=str(path)))
-        feature_cache.main(cli_args(config, "--dtype", "float32"))
+    if dtype == "float32":
+        config = cached_unrounded(config, tmp_path, cli_args)
     live, from_cache, (every_live, every_cached) = live_and_cached_batches(
         config, str(tmp_path / "run"))
     assert set(from_cache) == set(live)
