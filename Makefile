@@ -58,6 +58,7 @@ pretrain-vlm: install
 
 # System-2 features of every frame of a dataset, stored beside it for --data.feature-cache, e.g.
 # make features DATA=runs/demos/debug ARGS="--system2.image-height 32 --system2.image-width 32"
+# (points3d, on demos recorded with --camera --depth: ARGS="--system2.source points3d ...")
 features: install
 	$(if $(DATA),,$(error DATA=<dataset root> is required))
 	$(PY) -m psi0_jax.system2.feature_cache --data.path $(DATA) $(ARGS)

@@ -515,7 +515,7 @@ def iter_recordings(config: DataConfig, root: str | os.PathLike) -> Iterator[_Re
     `data.on_error` says, each warned about when it is met."""
     layout = get_layout(config.action_layout)
     if config.joint_space:
-        _check_image_column(config, root)
+        check_camera_columns(config, root)
         episodes = iter_lerobot_dataset(root, expected_layout=layout.name, images=config.images,
                                         image_size=(config.image_height, config.image_width),
                                         depth=config.images and config.depth,
@@ -527,7 +527,12 @@ def iter_recordings(config: DataConfig, root: str | os.PathLike) -> Iterator[_Re
     return map(_egodex_recording, iter_files(read, find_episode_files(root), config.on_error))
 
 
-def _check_image_column(config: DataConfig, root: str | os.PathLike) -> None:
+def check_camera_columns(config: DataConfig, root: str | os.PathLike) -> None:
+    """A LeRobot dataset has the video columns `config` reads (the head camera with
+    data.images, its depth with data.depth), or a ConfigError names the column and how to
+    record it. Checked from meta/info.json alone, before any video is decoded."""
+    if not config.joint_space:
+        return
     if config.images and config.depth and HEAD_DEPTH_KEY not in image_keys(root):
         needs = ("data.feature_source='points3d' unprojects the head camera's depth"
                  if config.feature_source == "points3d" else "data.depth reads it")
@@ -565,7 +570,7 @@ def _read_episodes(config: DataConfig, root: str | os.PathLike, layout: ActionLa
                    ) -> tuple[list[_Recording], list[SkippedFile]]:
     """The episodes under `root` and the broken files left out (`data.on_error`)."""
     if config.joint_space:
-        _check_image_column(config, root)
+        check_camera_columns(config, root)
         episodes = read_lerobot_dataset(root, expected_layout=layout.name, images=config.images,
                                         image_size=(config.image_height, config.image_width),
                                         depth=config.images and config.depth,

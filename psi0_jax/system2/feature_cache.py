@@ -1,16 +1,22 @@
 """`make features`: System-2 features of every frame of a dataset, computed once and stored
 beside it (`psi0_jax.data.feature_cache` describes the layout), so that System-1 trains on them
-(`--data.feature-cache require`) without running the VLM every batch or decoding the video.
+(`--data.feature-cache require`) without running System-2 every batch or decoding the video.
 
     python -m psi0_jax.system2.feature_cache --data.path DATASET [--system2.* flags]
 
-Pass the same `--system2.*` flags as the training run: they decide the fingerprint, and a
-training run refuses a cache of another one, naming the field. The frames are read by the
-loader's own reader at System-2's image size, an episode at a time (`iter_recordings`: the
-build holds one episode's frames and one batch, never the dataset's), each is encoded with its
-episode's instruction by the source's `encode` in fixed-size batches that straddle episodes
-(the last one padded, so it compiles once), and the result is cast exactly as the training
-path casts it (float32), then stored in `dtype`.
+Two System-2 sources are cached: `qwen3_vl` (the default) and `points3d`
+(`--system2.source points3d`, whose point sampling would otherwise decode depth video and run
+farthest-point sampling every batch). Pass the same `--system2.*` flags as the training run:
+they decide the fingerprint, and a training run refuses a cache of another one, naming the
+field. The frames are read by the loader's own reader at System-2's image size, with their
+depth for a source that reads it (points3d; the dataset must record the head camera's depth),
+an episode at a time (`iter_recordings`: the build holds one episode's frames and one batch,
+never the dataset's). Each is encoded with its episode's instruction by
+`features.encode_context`, the function the training path encodes with, in fixed-size batches
+that straddle episodes (the last one padded, so it compiles once), and the result is cast
+exactly as the training path casts it (float32), then stored in `dtype`. points3d's tokens are
+stored with each token's 3D position (float32 whatever `dtype`), which a System-1 with
+`model.rope_3d` reads.
 
 Storage dtype: float16 by default. The VLM runs in bf16, so its hidden states carry 8 bits of
 mantissa before the float32 projection to System-1's width; float16 keeps 11, a relative
@@ -19,6 +25,8 @@ traffic. `--dtype float32` stores the training path's values as they are: bit-id
 a live encode at the same batch size. At another batch size the live path itself differs by
 up to ~3e-4 relative (XLA's bf16 kernels round differently; measured on CPU with the tiny
 preset), the same order as float16's rounding, which is why float16 is the default.
+points3d runs in float32 throughout, so its live tokens are exact and float16 is then the
+only rounding (2^-11 relative, on unit-RMS tokens); its positions are stored unrounded.
 
 Re-running is cheap: a complete cache of the same fingerprint whose dataset check passes is
 left alone ("up to date"); a half-written one (a killed build), a damaged one or one of an
@@ -32,20 +40,34 @@ import hashlib
 import os
 import time
 from collections.abc import Iterator, Sequence
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import numpy as np
 import tyro
+from jaxtyping import Bool, Float
 
 from psi0_jax.configs.base import check, check_choice, to_dict
-from psi0_jax.configs.system1 import IMAGE_SOURCES, DataConfig
+from psi0_jax.configs.system1 import CACHED_FEATURE_SOURCES, IMAGE_SOURCES, DataConfig
 from psi0_jax.configs.system2_source import System2Config
 from psi0_jax.data import feature_cache as store
-from psi0_jax.data.loader import iter_recordings, read_recordings
+from psi0_jax.data.loader import check_camera_columns, iter_recordings, read_recordings
 from psi0_jax.runs.cli import run_main, use_compilation_cache
-from psi0_jax.system2.features import Params, System2Features, params_fingerprint
+from psi0_jax.system2.features import (
+    Params,
+    System2Features,
+    encode_context,
+    params_fingerprint,
+    source_gives_positions,
+)
 from psi0_jax.system2.sources import make_system2
+
+# The System2Config fields a points3d source is built from (`sources._points3d`), each
+# fingerprinted under its own name so a refusal names it; the seed is in the weights'
+# fingerprint, which it decides.
+POINTS3D_FIELDS = ("image_height", "image_width", "feature_dim", "num_tokens", "num_points",
+                   "max_depth", "num_candidates", "density_neighbours", "density_weight",
+                   "fourier_bands", "fourier_scale")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -53,7 +75,8 @@ class FeatureCacheConfig:
     """What `make features` encodes, with which System-2, and how it stores the result."""
 
     # The dataset (data.path, data.source, data.action_layout); frames are read at System-2's
-    # image size whatever data.image_height/width say, since that is what the VLM takes.
+    # image size, with depth exactly when System-2 reads it, whatever data.image_height/width
+    # and data.depth say, since that is what System-2 takes.
     data: DataConfig = DataConfig(source="lerobot", action_layout="g1_36",
                                   feature_source="qwen3_vl", images=True)
     # The frozen System-2: the same flags as the training run's, or its cache is refused there.
@@ -69,9 +92,13 @@ class FeatureCacheConfig:
         check(self.data.source in IMAGE_SOURCES, "data.source",
               f"needs a dataset with camera frames (one of {IMAGE_SOURCES}), got "
               f"{self.data.source!r}")
-        check(self.system2.source == "qwen3_vl", "system2.source",
-              f"only the VLM's features are cached (the text stand-in costs nothing), got "
-              f"{self.system2.source!r}")
+        check(self.system2.source in CACHED_FEATURE_SOURCES, "system2.source",
+              f"only the features of {' and '.join(CACHED_FEATURE_SOURCES)} are cached (the "
+              f"text stand-in costs nothing), got {self.system2.source!r}")
+        check(self.system2.source != "points3d" or self.data.source == "lerobot", "data.source",
+              f"system2.source='points3d' reads the head camera's depth, which only a LeRobot "
+              f"dataset records (make demos ARGS=\"--camera --depth\"), got "
+              f"{self.data.source!r}")
         check(self.batch_size > 0, "batch_size", f"must be positive, got {self.batch_size}")
         check_choice(self.dtype, store.CACHE_DTYPES, "dtype")
 
@@ -80,6 +107,10 @@ def system2_fingerprint(source: System2Features, config: System2Config,
                         weights_fingerprint: str) -> dict[str, Any]:
     """Everything that decides a frame's features besides the frame and its instruction. Keys
     name the config field a user changes (weights: preset, seed or model_dir)."""
+    if config.source == "points3d":
+        return points3d_fingerprint(source, config, weights_fingerprint)
+    # No "system2.source" entry: the VLM's caches were keyed before points3d had one, and
+    # adding it would orphan them.
     digest = lambda text: hashlib.blake2b(text.encode(), digest_size=16).hexdigest()  # noqa: E731
     return {
         "system2.weights": weights_fingerprint,  # includes the width projection
@@ -94,20 +125,50 @@ def system2_fingerprint(source: System2Features, config: System2Config,
     }
 
 
+def points3d_fingerprint(source: System2Features, config: System2Config,
+                         weights_fingerprint: str) -> dict[str, Any]:
+    """`system2_fingerprint` of a points3d source: its config fields (POINTS3D_FIELDS), its
+    weights, and what is fixed in code but decides its points (the camera mount, the frame
+    the points are in; the word hash's table size). JSON types throughout (lists, not
+    tuples), so the manifest's copy compares equal."""
+    mount = source.mount
+    return {
+        "system2.source": config.source,
+        "system2.weights": weights_fingerprint,
+        **{f"system2.{name}": getattr(config, name) for name in POINTS3D_FIELDS},
+        "camera_mount": {"rotation": [list(row) for row in mount.rotation],
+                         "position": list(mount.position), "fovy": mount.fovy},
+        "word_buckets": source.word_buckets,
+    }
+
+
 def dataset_config(config: FeatureCacheConfig) -> DataConfig:
-    """The reader's config: frames at System-2's size."""
+    """The reader's config: frames at System-2's size, with depth for a source that reads it
+    (and data.feature_source naming it, so a dataset without the column is refused saying
+    why)."""
     return dataclasses.replace(config.data, images=True, image_height=config.system2.image_height,
-                               image_width=config.system2.image_width)
+                               image_width=config.system2.image_width,
+                               depth=config.system2.source == "points3d",
+                               feature_source=config.system2.source)
+
+
+class EncodedRows(NamedTuple):
+    """A batch of encoded frames, cast as the training path casts them."""
+
+    begin: int  # dataset row of the first
+    tokens: Float[np.ndarray, "R N D"]  # float32
+    mask: Bool[np.ndarray, "R N"]
+    positions: Float[np.ndarray, "R N 3"] | None  # float32, for a source that gives them
 
 
 def encode_frames(source: System2Features, params: Params, images: np.ndarray,
-                  token_ids: np.ndarray, batch_size: int
-                  ) -> Iterator[tuple[int, np.ndarray, np.ndarray]]:
-    """(first row, float32 tokens [R, N, D], mask [R, N]) of frames [F, H, W, 3] with their
-    prompt ids [F, L], batch by batch (the last padded by repeating its final row, so the
-    encoder compiles once)."""
+                  token_ids: np.ndarray, batch_size: int, depth: np.ndarray | None = None
+                  ) -> Iterator[EncodedRows]:
+    """The encoded rows of frames [F, H, W, 3] (with their depth [F, H, W] for a source that
+    reads it) and their prompt ids [F, L], batch by batch (the last padded by repeating its
+    final row, so the encoder compiles once)."""
     batcher = FrameBatcher(source, params, batch_size)
-    yield from batcher.add(images, token_ids)
+    yield from batcher.add(images, token_ids, depth)
     yield from batcher.flush()
 
 
@@ -115,45 +176,54 @@ class FrameBatcher:
     """Frames arriving an episode at a time, encoded in batches of exactly `batch_size` that
     straddle episodes as the frames come (so a cache equals a live encode at that batch size,
     however the frames were split), the last one padded by repeating its final row. Holds
-    fewer than `batch_size` frames between calls."""
+    fewer than `batch_size` frames between calls. A source that gives its tokens' positions
+    (points3d) is encoded with them, whatever System-1 later makes of them."""
 
     def __init__(self, source: System2Features, params: Params, batch_size: int):
-        self._encode = jax.jit(lambda p, x, t: tuple(source.encode(p, x, t)))
+        self.positions = source_gives_positions(source)
+        self._encode = jax.jit(lambda p, x, t, d: encode_context(source, p, x, t, d,
+                                                                 self.positions))
         self.params = params
         self.batch_size = batch_size
-        self._images: np.ndarray | None = None  # frames not yet encoded
-        self._token_ids: np.ndarray | None = None
+        # Frames not yet encoded, row-aligned: images, token_ids and (with depth) depth.
+        self._held: dict[str, np.ndarray] = {}
         self.begin = 0  # dataset row of the first frame held
 
-    def add(self, images: np.ndarray, token_ids: np.ndarray
-            ) -> Iterator[tuple[int, np.ndarray, np.ndarray]]:
+    def add(self, images: np.ndarray, token_ids: np.ndarray, depth: np.ndarray | None = None
+            ) -> Iterator[EncodedRows]:
         """Every full batch the new frames complete."""
-        if self._images is not None and len(self._images):
-            images = np.concatenate([self._images, images])
-            token_ids = np.concatenate([self._token_ids, token_ids])
-        full = len(images) - len(images) % self.batch_size
+        frames = {"images": images, "token_ids": token_ids}
+        if depth is not None:
+            frames["depth"] = depth
+        if self._held:
+            frames = {name: np.concatenate([self._held[name], rows])
+                      for name, rows in frames.items()}
+        count = len(frames["images"])
+        full = count - count % self.batch_size
         for start in range(0, full, self.batch_size):
-            yield self._batch(images[start : start + self.batch_size],
-                              token_ids[start : start + self.batch_size])
+            yield self._batch({name: rows[start : start + self.batch_size]
+                               for name, rows in frames.items()})
         # Copies: a view would keep the whole episode's frames alive until the next call.
-        self._images, self._token_ids = images[full:].copy(), token_ids[full:].copy()
+        self._held = {name: rows[full:].copy() for name, rows in frames.items()}
 
-    def flush(self) -> Iterator[tuple[int, np.ndarray, np.ndarray]]:
+    def flush(self) -> Iterator[EncodedRows]:
         """The frames left, padded to a full batch."""
-        if self._images is None or not len(self._images):
+        if not self._held or not len(self._held["images"]):
             return
-        count = len(self._images)
+        count = len(self._held["images"])
         rows = np.minimum(np.arange(self.batch_size), count - 1)
-        yield self._batch(self._images[rows], self._token_ids[rows], count)
-        self._images = self._token_ids = None
+        yield self._batch({name: held[rows] for name, held in self._held.items()}, count)
+        self._held = {}
 
-    def _batch(self, images: np.ndarray, token_ids: np.ndarray, count: int | None = None
-               ) -> tuple[int, np.ndarray, np.ndarray]:
-        tokens, mask = jax.device_get(self._encode(self.params, images, token_ids))
-        count = len(images) if count is None else count
+    def _batch(self, frames: dict[str, np.ndarray], count: int | None = None) -> EncodedRows:
+        tokens, mask, positions = jax.device_get(self._encode(
+            self.params, frames["images"], frames["token_ids"], frames.get("depth")))
+        count = len(frames["images"]) if count is None else count
         begin, self.begin = self.begin, self.begin + count
         # The training path casts to float32 the same way (vision_context.encode_batch).
-        return begin, np.asarray(tokens, np.float32)[:count], np.asarray(mask)[:count]
+        return EncodedRows(begin, np.asarray(tokens, np.float32)[:count],
+                           np.asarray(mask)[:count],
+                           None if positions is None else np.asarray(positions, np.float32)[:count])
 
 
 @dataclasses.dataclass(frozen=True)
@@ -174,6 +244,9 @@ def build_feature_cache(config: FeatureCacheConfig, log=print) -> BuildResult:
     rebuild = store.rebuild_command(root, config.system2, config.data.source,
                                     config.data.action_layout)
     data = dataset_config(config)
+    # Before anything is written: a dataset without the camera (or depth) column would leave
+    # a staging folder that training then reports as a killed build.
+    check_camera_columns(data, root)
     # Lengths and instructions first (no video decoded), to tell whether a cache is up to date.
     summary = _summary(root, read_recordings(dataclasses.replace(data, images=False), root))
     if not config.overwrite and os.path.isdir(store.cache_path(root, key)):
@@ -197,15 +270,16 @@ def build_feature_cache(config: FeatureCacheConfig, log=print) -> BuildResult:
     offsets = [0]  # first dataset row of each episode seen, and one past the last
     files = []
 
-    def dispatch(begin: int, tokens: np.ndarray, mask: np.ndarray) -> None:
+    def dispatch(begin: int, tokens: np.ndarray, mask: np.ndarray,
+                 positions: np.ndarray | None) -> None:
         # A batch may straddle episodes: each writer takes its own rows, and closes when full.
         for index in sorted(writers):
             lo, hi = max(begin, offsets[index]), min(begin + len(tokens), offsets[index + 1])
             if lo >= hi:
                 continue
-            writer = writers[index]
-            writer.write(lo - offsets[index], tokens[lo - begin : hi - begin],
-                         mask[lo - begin : hi - begin])
+            rows = slice(lo - begin, hi - begin)
+            writers[index].write(lo - offsets[index], tokens[rows], mask[rows],
+                                 None if positions is None else positions[rows])
             if hi == offsets[index + 1]:
                 files.append(writers.pop(index).close())
 
@@ -219,10 +293,10 @@ def build_feature_cache(config: FeatureCacheConfig, log=print) -> BuildResult:
         _check_against_summary(root, summary, index, episode)
         writers[index] = store.EpisodeWriter(staging, index, episode.num_frames,
                                              (source.num_tokens, source.feature_dim),
-                                             config.dtype)
+                                             config.dtype, positions=batcher.positions)
         offsets.append(offsets[-1] + episode.num_frames)
         ids = prompt_ids[np.full(episode.num_frames, table.index(episode.instruction))]
-        for batch in batcher.add(episode.images, ids):
+        for batch in batcher.add(episode.images, ids, episode.depth):
             dispatch(*batch)
         del episode  # before the reader decodes the next one
     if len(offsets) - 1 != len(summary.episodes):
