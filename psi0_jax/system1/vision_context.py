@@ -18,9 +18,10 @@ one bucket). Both programs run back to back on the device, and the features neve
 host. The System-2 params are an argument of the encoder, not a constant folded into it.
 
 With a feature cache (`data.feature_cache`, built by `make features`) System-2 does not run at
-all: the loader hands over each window's frame's cached tokens, in the same batch keys, dtypes
-and shapes the encoder gives, so the train step is the same compiled program either way. The
-weights are still loaded, because the cache is trusted only if its fingerprint equals theirs.
+all: the loader hands over each window's frame's cached tokens and mask (and, for points3d with
+model.rope_3d, the tokens' positions), in the same batch keys, dtypes and shapes the encoder
+gives, so the train step is the same compiled program either way. The weights are still loaded,
+because the cache is trusted only if its fingerprint equals theirs.
 """
 
 from __future__ import annotations
@@ -46,7 +47,13 @@ from psi0_jax.data.loader import (
 )
 from psi0_jax.runs import sharding
 from psi0_jax.system2.feature_cache import system2_fingerprint
-from psi0_jax.system2.features import System2Features, params_fingerprint, source_needs_depth
+from psi0_jax.system2.features import (
+    System2Features,
+    encode_context,
+    params_fingerprint,
+    source_gives_positions,
+    source_needs_depth,
+)
 from psi0_jax.system2.sources import make_system2
 
 Batch = dict[str, Any]
@@ -89,15 +96,18 @@ def build_frozen_system2(config: System2Config, instructions: Sequence[str]) -> 
 
 
 def open_feature_cache(data: DataConfig, root: str, frozen: FrozenSystem2,
-                       log: Callable[[str], None] = print) -> store.FeatureCache | None:
+                       log: Callable[[str], None] = print,
+                       positions: bool = False) -> store.FeatureCache | None:
     """The cache `data.feature_cache` asks for: None when off, or (auto) when no cache matches
-    `frozen`; raises FeatureCacheError (require) naming what is missing or differs."""
+    `frozen`; raises FeatureCacheError (require) naming what is missing or differs. With
+    `positions` (model.rope_3d, as `make_batch_encoder` takes it) the cache's batches carry
+    the tokens' 3D positions too."""
     if data.feature_cache == "off":
         return None
     fingerprint = system2_fingerprint(frozen.source, frozen.config, frozen.fingerprint)
     rebuild = store.rebuild_command(root, frozen.config, data.source, data.action_layout)
     try:
-        cache = store.find_cache(root, fingerprint, rebuild)
+        cache = store.find_cache(root, fingerprint, rebuild, positions=positions)
     except store.FeatureCacheError as error:
         if data.feature_cache == "require":
             raise store.FeatureCacheError(f"config field 'data.feature_cache': {error}") from None
@@ -116,24 +126,19 @@ def encode_batch(source: System2Features, params: Any, token_table: Int[Array, "
     source with `encode_points` (points3d) gives."""
     rest = {k: v for k, v in batch.items()
             if k not in (IMAGES_KEY, DEPTH_KEY, INSTRUCTION_IDS_KEY)}
-    token_ids = token_table[batch[INSTRUCTION_IDS_KEY]]
+    if positions and not source_gives_positions(source):
+        raise ValueError(f"config field 'model.rope_3d': System-2 {source.name!r} gives no "
+                         "3D positions of its tokens; data.feature_source='points3d' does")
+    if source_needs_depth(source) and DEPTH_KEY not in batch:
+        raise ValueError(f"System-2 {source.name!r} reads depth, but the batch has none: "
+                         "set data.depth=True")
+    tokens, mask, token_positions = encode_context(
+        source, params, batch[IMAGES_KEY], token_table[batch[INSTRUCTION_IDS_KEY]],
+        depth=batch.get(DEPTH_KEY), positions=positions)
+    encoded = {**rest, "context_tokens": tokens.astype(np.float32), "context_mask": mask}
     if positions:
-        if not hasattr(source, "encode_points"):
-            raise ValueError(f"config field 'model.rope_3d': System-2 {source.name!r} gives no "
-                             "3D positions of its tokens; data.feature_source='points3d' does")
-        tokens, mask, token_positions = source.encode_points(
-            params, batch[IMAGES_KEY], token_ids, depth=batch.get(DEPTH_KEY))
-        return {**rest, "context_tokens": tokens.astype(np.float32), "context_mask": mask,
-                CONTEXT_POSITIONS_KEY: token_positions.astype(np.float32)}
-    if source_needs_depth(source):
-        if DEPTH_KEY not in batch:
-            raise ValueError(f"System-2 {source.name!r} reads depth, but the batch has none: "
-                             "set data.depth=True")
-        tokens, mask = source.encode(params, batch[IMAGES_KEY], token_ids,
-                                     depth=batch[DEPTH_KEY])
-    else:
-        tokens, mask = source.encode(params, batch[IMAGES_KEY], token_ids)
-    return {**rest, "context_tokens": tokens.astype(np.float32), "context_mask": mask}
+        encoded[CONTEXT_POSITIONS_KEY] = token_positions.astype(np.float32)
+    return encoded
 
 
 def make_batch_encoder(frozen: FrozenSystem2, mesh: Mesh,
