@@ -457,9 +457,10 @@ class TrainConfig:
     # layout-specific projections are re-initialised when its action layout differs. "" = from
     # scratch. Ignored on resume, where the train state already holds everything.
     init_from: str = ""
-    # The frozen System-2 when data.feature_source is "qwen3_vl" (preset or model_dir, layer,
-    # image size, text buckets, width, seed); recorded in the checkpoint so that the closed loop
-    # rebuilds the same one. Unused with the text stand-in.
+    # The frozen System-2 when data.feature_source is "qwen3_vl" or "points3d" (preset or
+    # model_dir, layer, image size, text buckets, width, seed, points3d's sampling); recorded
+    # in the checkpoint so that the closed loop rebuilds the same one. Unused with the text
+    # stand-in.
     system2: System2Config = System2Config(source="qwen3_vl")
 
     def validate(self) -> None:

@@ -161,17 +161,6 @@ class EncodedRows(NamedTuple):
     positions: Float[np.ndarray, "R N 3"] | None  # float32, for a source that gives them
 
 
-def encode_frames(source: System2Features, params: Params, images: np.ndarray,
-                  token_ids: np.ndarray, batch_size: int, depth: np.ndarray | None = None
-                  ) -> Iterator[EncodedRows]:
-    """The encoded rows of frames [F, H, W, 3] (with their depth [F, H, W] for a source that
-    reads it) and their prompt ids [F, L], batch by batch (the last padded by repeating its
-    final row, so the encoder compiles once)."""
-    batcher = FrameBatcher(source, params, batch_size)
-    yield from batcher.add(images, token_ids, depth)
-    yield from batcher.flush()
-
-
 class FrameBatcher:
     """Frames arriving an episode at a time, encoded in batches of exactly `batch_size` that
     straddle episodes as the frames come (so a cache equals a live encode at that batch size,
