@@ -55,6 +55,7 @@ from brax.envs.base import Env
 from jaxtyping import Array, Float
 
 from psi0_jax.configs.rl import RLConfig
+from psi0_jax.configs.tasks import TASK_CONFIGS, get_task_config
 from psi0_jax.envs import render as rendering
 from psi0_jax.envs.g1 import constants as c
 from psi0_jax.envs.g1.interface import COMMANDS, roll_pitch_yaw, rotation_z, wrap_angle
@@ -348,6 +349,25 @@ def undisturbed(config: RLConfig) -> RLConfig:
     return dataclasses.replace(config, g1=dataclasses.replace(config.g1, randomization=quiet))
 
 
+def in_task_physics(config: RLConfig, task_name: str) -> RLConfig:
+    """The G1 run's config in the physics of task config `task_name` (`configs.tasks`): that
+    task's robot (timestep, solver budget, gains, the full model) stepped at the run's own
+    control period, so each policy tick spans as many physics steps as it does under the task.
+    Everything else (commands, disturbances, rewards) stays the run's. A task whose physics
+    rate is not a whole multiple of the run's control rate is refused, naming both."""
+    if config.env_name != "g1_locomotion":
+        raise ValueError(f"only a G1 run has task physics to run in, not {config.env_name!r}")
+    task = get_task_config(task_name).task
+    ctrl_dt = config.g1.robot.ctrl_dt
+    substeps = task.physics_hz * ctrl_dt
+    if abs(substeps - round(substeps)) > 1e-6 or round(substeps) < 1:
+        raise ValueError(f"task {task_name!r}: its physics rate {task.physics_hz:g} Hz "
+                         "(task.robot.n_substeps / task.robot.ctrl_dt) is not a whole multiple "
+                         f"of the run's control rate {1.0 / ctrl_dt:g} Hz (g1.robot.ctrl_dt)")
+    robot = dataclasses.replace(task.robot, ctrl_dt=ctrl_dt, n_substeps=round(substeps))
+    return dataclasses.replace(config, g1=dataclasses.replace(config.g1, robot=robot))
+
+
 def evaluation_model(config: RLConfig, full_model: bool | None = None) -> RLConfig:
     """The config of the env a run is evaluated on: its own, except that a run trained with
     welded fingers goes to the full model unless `full_model` (None: the run's
@@ -362,12 +382,14 @@ def evaluation_model(config: RLConfig, full_model: bool | None = None) -> RLConf
 def evaluate_run(run_dir: str, env: Env | None = None, step: int | None = None,
                  num_episodes: int | None = None, seed: int | None = None,
                  render: bool | None = None, nominal: bool = False,
-                 full_model: bool | None = None) -> tuple[str, str | None]:
+                 full_model: bool | None = None, task_physics: str = ""
+                 ) -> tuple[str, str | None]:
     """Evaluate a run's checkpoint (newest by default) and render one rollout; unset arguments
     come from the run's saved `evaluation` config. `nominal` switches the training disturbances
     off (see `undisturbed`) and writes `eval_nominal.json` instead of `eval.json`; `full_model`
-    picks the model of a run trained with welded fingers (see `evaluation_model`).
-    Returns (eval json path, video path|None)."""
+    picks the model of a run trained with welded fingers (see `evaluation_model`);
+    `task_physics`, a task config name, runs it in that task's physics (see `in_task_physics`)
+    and appends `_physics_<name>` to the file names. Returns (eval json path, video path|None)."""
     policy_fn, assets = load_policy(run_dir, step)
     config = config_from_assets(assets, run_dir)
     settings = config.evaluation
@@ -376,9 +398,13 @@ def evaluate_run(run_dir: str, env: Env | None = None, step: int | None = None,
             raise ValueError("pass either env or nominal=True: a given env keeps its disturbances")
         config = undisturbed(config)
     evaluated = evaluation_model(config, full_model)
+    if task_physics:
+        # The tasks simulate the full model, whatever the run trained on.
+        evaluated = in_task_physics(evaluated, task_physics)
     if env is not None and evaluated != config:
-        raise ValueError("pass either env or the full model: the run trained with welded "
-                         "fingers, and a given env is not rebuilt")
+        raise ValueError("pass either env or another model: the run trained with welded "
+                         "fingers or is asked for a task's physics, and a given env is not "
+                         "rebuilt")
     if env is None:
         env = make_env(evaluated)
     num_episodes = settings.num_episodes if num_episodes is None else num_episodes
@@ -399,7 +425,12 @@ def evaluate_run(run_dir: str, env: Env | None = None, step: int | None = None,
     results["disturbances"] = "none" if nominal else "training"
     if evaluated.env_name == "g1_locomotion":
         results["model"] = "fingers_locked" if evaluated.fingers_locked else "full"
-    name = "eval_nominal" if nominal else "eval"
+        robot = evaluated.g1.robot
+        results["physics"] = {"task": task_physics or None, "timestep": robot.physics_dt,
+                              "n_substeps": robot.n_substeps, "iterations": robot.iterations,
+                              "ls_iterations": robot.ls_iterations}
+    name = ("eval_nominal" if nominal else "eval") + (f"_physics_{task_physics}"
+                                                      if task_physics else "")
     eval_path = write_eval(os.path.join(run_dir, f"{name}.json"), results)
     print(f"[psi0_jax.system0] update {assets['checkpoint_step']}: return "
           f"{results['episode/return_mean']:.3f}, fall rate {results['episode/fall_rate']:.2f}, "
@@ -416,7 +447,7 @@ def evaluate_run(run_dir: str, env: Env | None = None, step: int | None = None,
             for dim in COMMAND_DIMS), flush=True)
     video_path = None
     if view is not None:
-        path = os.path.join(run_dir, "rollout_nominal.mp4" if nominal else "rollout.mp4")
+        path = os.path.join(run_dir, name.replace("eval", "rollout", 1) + ".mp4")
         size = {"width": settings.video_width, "height": settings.video_height}
         if reuse:
             model, _, camera = view
@@ -444,6 +475,9 @@ class EvalArgs:
     # A run trained with welded fingers: True evaluates it on the full 43-actuator model, False
     # on its locked training model; None = the run's evaluation.full_model (True by default).
     full_model: bool | None = None
+    # A task config name (e.g. "reach"): evaluate in that task's physics (its timestep, solver
+    # and robot), where the closed loop will run the policy; writes eval_physics_<name>.json.
+    task_physics: str = ""
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -452,10 +486,14 @@ def main(argv: list[str] | None = None) -> None:
     if not os.path.isdir(run_dir):
         raise SystemExit(f"error: no run directory {run_dir}; train it first "
                          f"(make rl CONFIG={args.config}) or pass --run-dir")
+    if args.task_physics and args.task_physics not in TASK_CONFIGS.names():
+        raise SystemExit(f"error: --task-physics {args.task_physics!r} is not a task config "
+                         f"(known: {', '.join(TASK_CONFIGS.names())})")
     use_compilation_cache()
     try:
         evaluate_run(run_dir, step=args.step, num_episodes=args.num_episodes, seed=args.seed,
-                     render=args.render, nominal=args.nominal, full_model=args.full_model)
+                     render=args.render, nominal=args.nominal, full_model=args.full_model,
+                     task_physics=args.task_physics)
     except (CheckpointError, RenderError, ValueError) as error:
         raise SystemExit(f"error: {error}") from None
 

@@ -7,7 +7,7 @@ moments (hundreds of MB at 8,192 worlds); the policy needs only the `params` ite
 and observation statistics) and `assets` (config, shapes, joint names). The copy is a complete
 orbax checkpoint of that one step with those two items, so `load_policy`, `make eval` and the
 closed loop read it like the original; it cannot be resumed from, on purpose. Beside the step go
-the run's `RUN_RECORDS` that exist (its config, training summary and evaluations), so an export
+the run's records (`run_records`: its config, training summary and evaluations), so an export
 says what it is and how well it does; the assets name the git revision that trained it.
 """
 
@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import re
 import shutil
 import tempfile
 
@@ -25,7 +26,17 @@ from psi0_jax.runs.cli import run_main
 from psi0_jax.system0.checkpoint import restore_policy
 
 POLICY_ITEMS = ("params", "assets")
-RUN_RECORDS = ("config.json", "summary.json", "eval.json", "eval_nominal.json")
+RUN_RECORDS = ("config.json", "summary.json")
+# Every evaluation of the run goes with it: eval.json, eval_nominal.json and those in a task's
+# physics (eval_physics_<task>.json, `evaluate --task-physics`).
+EVAL_RECORDS = re.compile(r"eval(_nominal)?(_physics_\w+)?\.json")
+
+
+def run_records(run_dir: str) -> list[str]:
+    """The names of `run_dir`'s records an export carries (`RUN_RECORDS` and the evaluations)."""
+    return sorted(name for name in os.listdir(run_dir)
+                  if os.path.isfile(os.path.join(run_dir, name))
+                  and (name in RUN_RECORDS or EVAL_RECORDS.fullmatch(name)))
 
 
 def export_policy(run_dir: str, out_dir: str, step: int | None = None) -> str:
@@ -56,10 +67,8 @@ def export_policy(run_dir: str, out_dir: str, step: int | None = None) -> str:
         (shutil.copytree if os.path.isdir(src) else shutil.copy2)(src, os.path.join(staging, name))
     final = os.path.join(out_dir, str(step))
     os.rename(staging, final)
-    for name in RUN_RECORDS:
-        record = os.path.join(run_dir, name)
-        if os.path.isfile(record):
-            shutil.copy2(record, os.path.join(out_dir, name))
+    for name in run_records(run_dir):
+        shutil.copy2(os.path.join(run_dir, name), os.path.join(out_dir, name))
     restore_policy(out_dir, step)  # proof that it loads on its own
     return final
 

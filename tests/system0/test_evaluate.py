@@ -243,3 +243,30 @@ def test_undisturbed_switches_off_pushes_noise_and_latency_only():
     quiet.validate()
     with pytest.raises(ValueError, match="point_mass"):
         undisturbed(get_rl_config("point_mass"))
+
+
+def test_task_physics_is_the_tasks_robot_at_the_runs_control_rate():
+    from psi0_jax.configs.rl import get_rl_config
+    from psi0_jax.configs.tasks import get_task_config
+    from psi0_jax.system0.evaluate import in_task_physics
+
+    run = get_rl_config("g1_locomotion")
+    for name, substeps in (("reach", 6), ("debug", 3)):
+        task_robot = get_task_config(name).task.robot
+        moved = in_task_physics(run, name)
+        robot = moved.g1.robot
+        assert robot.ctrl_dt == run.g1.robot.ctrl_dt and robot.n_substeps == substeps
+        assert robot.physics_dt == pytest.approx(task_robot.physics_dt)  # the task's timestep
+        assert dataclasses.replace(robot, ctrl_dt=task_robot.ctrl_dt,
+                                   n_substeps=task_robot.n_substeps) == task_robot
+        # Only the physics moved: commands, disturbances, rewards and PPO are the run's.
+        assert dataclasses.replace(moved.g1, robot=run.g1.robot) == run.g1
+        assert dataclasses.replace(moved, g1=run.g1) == run
+        moved.validate()
+    # 300 Hz physics is 7.5 ticks of a 40 Hz controller.
+    odd = dataclasses.replace(run, g1=dataclasses.replace(
+        run.g1, robot=dataclasses.replace(run.g1.robot, ctrl_dt=0.025)))
+    with pytest.raises(ValueError, match=r"300 Hz.*control rate 40 Hz \(g1.robot.ctrl_dt\)"):
+        in_task_physics(odd, "reach")
+    with pytest.raises(ValueError, match="point_mass"):
+        in_task_physics(get_rl_config("point_mass"), "reach")

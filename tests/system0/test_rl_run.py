@@ -407,11 +407,17 @@ def test_load_policy_from_the_checkpoint_directory_alone(full_run, tmp_path):
 
 def test_exported_policy_loads_without_the_train_state(full_run, tmp_path):
     _, result = full_run
+    run_dir = str(tmp_path / "run")
+    shutil.copytree(result.run_dir, run_dir)
+    # An evaluation in a task's physics travels with the policy too; a stray file does not.
+    for name in ("eval_nominal_physics_reach.json", "eval.json.partial", "notes.json"):
+        with open(os.path.join(run_dir, name), "w") as f:
+            f.write("{}")
     out = str(tmp_path / "exported")
-    step_dir = rl_export.export_policy(result.run_dir, out)
-    records = [name for name in rl_export.RUN_RECORDS
-               if os.path.isfile(os.path.join(result.run_dir, name))]
-    assert "config.json" in records and "summary.json" in records
+    step_dir = rl_export.export_policy(run_dir, out)
+    records = rl_export.run_records(run_dir)
+    assert {"config.json", "summary.json", "eval_nominal_physics_reach.json"} <= set(records)
+    assert not {"eval.json.partial", "notes.json"} & set(records)
     assert sorted(os.listdir(out)) == sorted([str(NUM_UPDATES), *records])
     assert "train_state" not in os.listdir(step_dir)
     _, exported, assets = rl_checkpoint.restore_policy(out)
@@ -505,3 +511,11 @@ def test_g1_debug_run_trains_checkpoints_and_evaluates(tmp_path):
     assert evaluation["fall/count"] == round(evaluation["episode/fall_rate"] * 2)
     with open(result.eval_path) as f:
         assert json.load(f) == evaluation  # the disturbed evaluation is kept
+    # In the debug reach task's physics (150 Hz: 3 substeps per 50 Hz tick), into its own file.
+    task_path, _ = evaluate_run(result.run_dir, render=False, task_physics="debug")
+    assert task_path.endswith("eval_physics_debug.json")
+    with open(task_path) as f:
+        in_task = json.load(f)
+    assert in_task["physics"]["task"] == "debug" and in_task["physics"]["n_substeps"] == 3
+    assert in_task["physics"]["timestep"] == pytest.approx(1.0 / 150.0)
+    assert evaluation["physics"]["n_substeps"] == 2 and evaluation["physics"]["task"] is None
