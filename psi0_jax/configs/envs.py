@@ -58,6 +58,9 @@ class G1RobotConfig:
     foot_collider: str = "spheres"  # "spheres": 4 per foot at the sole corners; "box": 1 per foot
     foot_sphere_radius: float = 0.015  # m; spheres keep the sole's lowest point where the XML has it
     foot_friction: float = 0.8  # sliding friction of foot colliders (they win by priority)
+    # Capsules along the soles and shins that collide left with right (feet, shins, each foot
+    # with the other shin), so crossing legs meet as on the robot; invisible, massless.
+    leg_self_collision: bool = True
     hand_colliders: bool = True  # add capsule colliders to palms and fingers (no pairs yet)
     hand_collider_radius: float = 0.01  # m, finger capsules
     palm_collider_radius: float = 0.025  # m, palm capsule
@@ -140,6 +143,7 @@ class RewardConfig:
     feet_air_time: float = 2.0  # sum over touchdowns of clip(air - low, max=high - low), moving
     feet_phase: float = 1.0  # exp(-|z_feet - z_clock|^2 / feet_phase_sigma): swing on the clock
     feet_slip: float = -0.25  # sum over feet in contact of |v_xy|^2 (penalty)
+    self_collision: float = -1.0  # legs touching each other (pairs in contact, robot.leg_self_collision)
     stand_still: float = -0.5  # sum |q - q_ref| of the legs and waist when told to stand (penalty)
     # Off: feet_phase already asks for the swing height, and both at once fight over it.
     feet_clearance: float = 0.0  # sum over feet of (z - target)^2 * |v_xy| (penalty)
@@ -172,7 +176,7 @@ class RewardConfig:
         check(0 < self.soft_limit_factor <= 1, f"{prefix}.soft_limit_factor",
               f"must lie in (0, 1], got {self.soft_limit_factor}")
         for name in ("upright", "torque", "action_rate", "joint_limit", "termination",
-                     "feet_clearance", "feet_slip", "stand_still"):
+                     "feet_clearance", "feet_slip", "stand_still", "self_collision"):
             check(getattr(self, name) <= 0, f"{prefix}.{name}", "a penalty scale must be <= 0")
 
 

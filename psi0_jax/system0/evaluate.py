@@ -402,9 +402,8 @@ def evaluate_run(run_dir: str, env: Env | None = None, step: int | None = None,
         # The tasks simulate the full model, whatever the run trained on.
         evaluated = in_task_physics(evaluated, task_physics)
     if env is not None and evaluated != config:
-        raise ValueError("pass either env or another model: the run trained with welded "
-                         "fingers or is asked for a task's physics, and a given env is not "
-                         "rebuilt")
+        raise ValueError("pass either env or another model (the full model of a run trained "
+                         "with welded fingers, or a task's physics): a given env is not rebuilt")
     if env is None:
         env = make_env(evaluated)
     num_episodes = settings.num_episodes if num_episodes is None else num_episodes

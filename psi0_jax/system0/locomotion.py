@@ -110,6 +110,10 @@ class G1LocomotionEnv(MjxEnv):
             m.sensor_adr[c.sensor_ids(m, c.foot_contact_sensor_names(side, kind))]
             for side in c.SIDES
         ])
+        # The (found, ...) reading of each leg self-collision pair; none without the capsules.
+        self._self_contact_adr = (
+            m.sensor_adr[c.sensor_ids(m, c.self_contact_sensor_names())]
+            if config.robot.leg_self_collision else np.zeros((0,), np.int64))
         data = mujoco.MjData(m)
         data.qpos[:] = qpos0
         mujoco.mj_kinematics(m, data)
@@ -425,6 +429,8 @@ class G1LocomotionEnv(MjxEnv):
                                         gait.swing_height_target(phase, rc.swing_height),
                                         rc.feet_phase_sigma),
             "feet_slip": rw.feet_slip(contact, foot_velocity_xy),
+            "self_collision": rw.self_collision(
+                (data.sensordata[self._self_contact_adr] > 0).astype(jnp.float32)),
             "stand_still": rw.stand_still(data.qpos[self._addr.lower_qpos],
                                           self.reference_pose(command),
                                           moving.astype(jnp.float32)),

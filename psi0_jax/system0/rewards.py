@@ -20,6 +20,7 @@ REWARD_NAMES = (
     "feet_air_time",
     "feet_phase",
     "feet_slip",
+    "self_collision",
     "stand_still",
     "feet_clearance",
     "upright",
@@ -92,6 +93,11 @@ def feet_slip(contact: Float[Array, "*b feet"], foot_velocity_xy: Float[Array, "
               ) -> Float[Array, "*b"]:
     """sum over feet in contact of |v_xy|^2: a planted foot should not slide."""
     return jnp.sum(contact * jnp.sum(jnp.square(foot_velocity_xy), axis=-1), axis=-1)
+
+
+def self_collision(pairs_in_contact: Float[Array, "*b pairs"]) -> Float[Array, "*b"]:
+    """How many of the leg self-collision pairs touch (0/1 each)."""
+    return jnp.sum(pairs_in_contact, axis=-1)
 
 
 def stand_still(joint_pos: Float[Array, "*b n"], reference: Float[Array, "*b n"],

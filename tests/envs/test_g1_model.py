@@ -1,3 +1,4 @@
+import dataclasses
 import shutil
 
 import mujoco
@@ -44,14 +45,18 @@ def test_assets_dir_honours_search_path(tmp_path):
         gm.build_g1_model(G1RobotConfig(assets_dir=str(tmp_path / "empty")))
 
 
-def test_collisions_come_from_explicit_feet_floor_pairs(g1_model):
+def test_collisions_come_from_explicit_feet_floor_and_leg_pairs(g1_model):
     m = g1_model
     assert np.all(m.geom_contype == 0) and np.all(m.geom_conaffinity == 0)
     floor = c.geom_ids(m, [c.FLOOR_GEOM])[0]
     feet = set(c.geom_ids(m, [n for s in c.SIDES for n in c.foot_collider_names(s, "spheres")]))
-    assert m.npair == 8
-    for p in range(m.npair):
-        assert {m.pair_geom1[p], m.pair_geom2[p]} - {floor} <= feet
+    assert m.npair == 8 + len(c.SELF_COLLISION_PAIRS)
+    pairs = {frozenset((int(m.pair_geom1[p]), int(m.pair_geom2[p]))) for p in range(m.npair)}
+    legs = {frozenset(int(c.geom_ids(m, [c.self_collider_name(part)])[0]) for part in parts)
+            for parts in c.SELF_COLLISION_PAIRS}
+    assert legs <= pairs
+    for pair in pairs - legs:
+        assert pair - {floor} <= feet
     hand = c.geom_ids(m, [f"{b}_collider" for b in c.HAND_BODIES])
     assert np.all(m.geom_type[hand] == mujoco.mjtGeom.mjGEOM_CAPSULE)
 
@@ -69,7 +74,7 @@ def test_actuators_are_pd_servos_with_group_gains(g1_model):
 
 def test_box_feet_and_default_pose(g1_model):
     box = gm.build_g1_model(G1RobotConfig(foot_collider="box", visual_meshes=False))
-    assert box.npair == 2
+    assert box.npair == 2 + len(c.SELF_COLLISION_PAIRS)  # a box per foot on the floor
     for m, kind in ((g1_model, "spheres"), (box, "box")):
         qpos = gm.default_qpos(m, G1RobotConfig(foot_collider=kind))
         data = mujoco.MjData(m)
@@ -100,3 +105,28 @@ def test_robot_stands_under_pd_in_mujoco(g1_model):
 def test_invalid_robot_config_is_rejected():
     with pytest.raises(ConfigError, match="robot.foot_collider"):
         gm.build_g1_model(G1RobotConfig(foot_collider="mesh"))
+
+
+def test_crossed_legs_collide_and_the_standing_pose_does_not(g1_model):
+    m = g1_model
+    config = G1RobotConfig()
+    qpos = gm.default_qpos(m, config)
+    data = mujoco.MjData(m)
+    found = m.sensor_adr[c.sensor_ids(m, c.self_contact_sensor_names())]
+    data.qpos[:] = qpos
+    mujoco.mj_forward(m, data)
+    assert np.all(data.sensordata[found] == 0)
+    # Both hips rolled 0.4 rad inward (adduction: negative on the left, positive on the right):
+    # the shins meet.
+    data.qpos[c.joint_indices(m, ["left_hip_roll_joint", "right_hip_roll_joint"])] = [-0.4, 0.4]
+    mujoco.mj_forward(m, data)
+    shins = c.SELF_COLLISION_PAIRS.index(("left_shin", "right_shin"))
+    assert data.sensordata[found[shins]] >= 1
+    # The capsules are invisible to the camera and weightless: the dynamics are the model's.
+    plain = gm.build_g1_model(dataclasses.replace(config, leg_self_collision=False))
+    np.testing.assert_array_equal(m.body_mass, plain.body_mass)
+    np.testing.assert_array_equal(m.body_inertia, plain.body_inertia)
+    colliders = c.geom_ids(m, [c.self_collider_name(f"{side}_{part}") for side in c.SIDES
+                               for part in c.SELF_COLLISION_PARTS])
+    assert np.all(m.geom_rgba[colliders, 3] == 0)
+    assert m.npair == plain.npair + len(c.SELF_COLLISION_PAIRS)

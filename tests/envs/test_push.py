@@ -170,8 +170,11 @@ def test_model_has_the_expected_pairs_and_no_mesh_colliders(task, config):
     feet = {f"{g}_floor" for side in c.SIDES
             for g in c.foot_collider_names(side, cfg.robot.foot_collider)}
     hands = {hand_box_pair_name(side, part) for side in c.SIDES for part in cfg.hand_box_parts}
-    assert pairs == feet | hands | {BOX_TABLE_PAIR}
+    legs = set(c.self_collision_pair_names())
+    assert pairs == feet | hands | {BOX_TABLE_PAIR} | legs
     for i in range(m.npair):
+        if name(mujoco.mjtObj.mjOBJ_PAIR, i) in legs:
+            continue  # the robot's legs against each other (tests/envs/test_g1_model.py)
         geoms = {name(mujoco.mjtObj.mjOBJ_GEOM, m.pair_geom1[i]),
                  name(mujoco.mjtObj.mjOBJ_GEOM, m.pair_geom2[i])}
         assert (c.FLOOR_GEOM in geoms or BOX_GEOM in geoms), geoms

@@ -133,7 +133,12 @@ def test_randomize_values_and_axes(env):
     keys = jax.random.split(jax.random.PRNGKey(3), 5)
     batch, in_axes = randomize(env.mj_model, keys, config)
     assert batch.body_mass.shape == (5, env.mj_model.nbody)
-    friction = np.asarray(batch.pair_friction[:, :, 0])
+    # The feet on the floor (the legs' self-collision pairs are frictionless, condim 1).
+    m = env.mj_model
+    floor = c.geom_ids(m, [c.FLOOR_GEOM])[0]
+    on_floor = np.flatnonzero((m.pair_geom1 == floor) | (m.pair_geom2 == floor))
+    assert len(on_floor) == 8
+    friction = np.asarray(batch.pair_friction[:, on_floor, 0])
     assert np.all((friction >= config.friction[0]) & (friction <= config.friction[1]))
     assert np.all(friction == friction[:, :1])  # one value per world
     kp_ratio = np.asarray(batch.actuator_gainprm[:, :, 0]) / env.mj_model.actuator_gainprm[:, 0]

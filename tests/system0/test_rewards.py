@@ -89,6 +89,9 @@ def test_feet_phase_slip_and_stand_still():
     q, ref = jnp.array([0.1, -0.2]), jnp.zeros(2)
     assert rw.stand_still(q, ref, jnp.array(0.0)) == pytest.approx(0.3)
     assert rw.stand_still(q, ref, jnp.array(1.0)) == 0.0
+    # Two of the four leg pairs touch, per world.
+    assert np.asarray(rw.self_collision(jnp.array([[0.0, 1.0, 1.0, 0.0],
+                                                   [0.0, 0.0, 0.0, 0.0]]))).tolist() == [2.0, 0.0]
 
 
 def test_gait_clock():

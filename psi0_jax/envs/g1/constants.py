@@ -120,6 +120,29 @@ def foot_contact_sensor_names(side: str, kind: str) -> tuple[str, ...]:
     return tuple(f"{geom}_floor_contact" for geom in foot_collider_names(side, kind))
 
 
+# Legs that cross would pass through each other in a model with feet-floor contacts only. A
+# capsule along each sole and each shin, paired left-right and each foot with the other shin,
+# are the places a narrow G1 gait hits itself (`robot.leg_self_collision`).
+SELF_COLLISION_PARTS = ("foot", "shin")
+SELF_COLLISION_PAIRS = (("left_foot", "right_foot"), ("left_shin", "right_shin"),
+                        ("left_foot", "right_shin"), ("right_foot", "left_shin"))
+
+
+def self_collider_name(part: str) -> str:
+    """Geom name of a leg self-collision capsule, `part` like "left_foot" or "right_shin"."""
+    return f"{part}_self_collider"
+
+
+def self_collision_pair_names() -> tuple[str, ...]:
+    """Contact-pair names of the `SELF_COLLISION_PAIRS`, in that order."""
+    return tuple(f"{a}_{b}_self" for a, b in SELF_COLLISION_PAIRS)
+
+
+def self_contact_sensor_names() -> tuple[str, ...]:
+    """Contact sensors (found, force) of the `SELF_COLLISION_PAIRS`, in that order."""
+    return tuple(f"{a}_{b}_self_contact" for a, b in SELF_COLLISION_PAIRS)
+
+
 def locked_joint_numeric(joint: str) -> str:
     """Name of the numeric field in which the model builder records a welded joint."""
     return f"{LOCKED_JOINT_PREFIX}{joint}"

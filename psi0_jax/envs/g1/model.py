@@ -5,6 +5,8 @@ What changes against the XML, and why:
   feet get primitive spheres (or a box) and the hands capsules, all named in `constants`;
 - every geom has contype = conaffinity = 0 and contacts come from explicit pairs only, so the
   collision work is known at build time (feet-floor here; the task scenes add hand-object pairs);
+  with `robot.leg_self_collision` transparent capsules on the soles and shins collide left with
+  right, so legs that cross meet instead of passing through each other;
 - visual meshes stay when their files exist and are dropped cleanly when they don't (GPU
   machines carry a slim copy of the assets with XML only);
 - all 43 actuators become PD position servos with one kp/kd per joint group from config;
@@ -137,6 +139,48 @@ def _add_foot_colliders(spec: mujoco.MjSpec, config: G1RobotConfig,
         geom.friction = [config.foot_friction, 0.005, 0.0001]
         geom.rgba = [0.8, 0.3, 0.3, 1.0]
     return names
+
+
+# Sizes of the leg self-collision capsules: a G1 sole is ~6 cm wide and ~5 cm thick at the
+# heel, its shin ~7 cm across; the shin capsule stops short of the knee and ankle joints, so
+# a leg's own capsules never overlap its other links' neighbours.
+_SOLE_CAPSULE_RADIUS = 0.03
+_SHIN_CAPSULE_RADIUS = 0.035
+_SHIN_CAPSULE_ENDS = (0.06, 0.26)  # m below the knee link's origin (the ankle sits at 0.30)
+
+
+def _add_leg_self_colliders(spec: mujoco.MjSpec, corners: dict[str, dict[str, np.ndarray]]
+                            ) -> None:
+    """A capsule along each sole (heel to toe, its underside at the sole) and each shin, paired
+    as `constants.SELF_COLLISION_PAIRS` with one contact sensor per pair. Frictionless and
+    condim 1 (one constraint row each): they only have to keep the legs apart. Transparent and
+    massless, so neither the camera nor the dynamics see them."""
+    for side, foot_body in zip(c.SIDES, c.FOOT_BODIES, strict=True):
+        points = corners[side]
+        heel = (points["heel_inner"] + points["heel_outer"]) / 2
+        toe = (points["toe_inner"] + points["toe_outer"]) / 2
+        lift = np.array([0.0, 0.0, _SOLE_CAPSULE_RADIUS])
+        parts = {
+            f"{side}_foot": (spec.body(foot_body), heel + lift, toe + lift, _SOLE_CAPSULE_RADIUS),
+            f"{side}_shin": (spec.body(f"{side}_knee_link"),
+                             np.array([0.0, 0.0, -_SHIN_CAPSULE_ENDS[0]]),
+                             np.array([0.0, 0.0, -_SHIN_CAPSULE_ENDS[1]]), _SHIN_CAPSULE_RADIUS),
+        }
+        for part, (body, start, end, radius) in parts.items():
+            geom = body.add_geom(name=c.self_collider_name(part),
+                                 type=mujoco.mjtGeom.mjGEOM_CAPSULE, size=[radius, 0, 0])
+            geom.fromto = np.concatenate([start, end])
+            geom.contype, geom.conaffinity, geom.group = 0, 0, 3
+            geom.mass = 0.0
+            geom.rgba = [0.8, 0.6, 0.2, 0.0]
+    for (a, b), pair, sensor in zip(c.SELF_COLLISION_PAIRS, c.self_collision_pair_names(),
+                                    c.self_contact_sensor_names(), strict=True):
+        ga, gb = c.self_collider_name(a), c.self_collider_name(b)
+        spec.add_pair(name=pair, geomname1=ga, geomname2=gb, condim=1)
+        spec.add_sensor(name=sensor, type=mujoco.mjtSensor.mjSENS_CONTACT,
+                        objtype=mujoco.mjtObj.mjOBJ_GEOM, objname=ga,
+                        reftype=mujoco.mjtObj.mjOBJ_GEOM, refname=gb,
+                        intprm=[_CONTACT_DATA_FOUND_FORCE, _CONTACT_REDUCE_MAXFORCE, 1])
 
 
 def _add_hand_colliders(spec: mujoco.MjSpec, config: G1RobotConfig) -> None:
@@ -336,6 +380,8 @@ def build_g1_spec(config: G1RobotConfig,
                             objtype=mujoco.mjtObj.mjOBJ_GEOM, objname=geom_name,
                             reftype=mujoco.mjtObj.mjOBJ_GEOM, refname=c.FLOOR_GEOM,
                             intprm=[_CONTACT_DATA_FOUND_FORCE, _CONTACT_REDUCE_MAXFORCE, 1])
+    if config.leg_self_collision:  # after the sensor wipe above, which would delete its sensors
+        _add_leg_self_colliders(spec, corners)
 
     spec.option.timestep = config.physics_dt
     spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
