@@ -141,9 +141,9 @@ def _add_foot_colliders(spec: mujoco.MjSpec, config: G1RobotConfig,
     return names
 
 
-# Sizes of the leg self-collision capsules: a G1 sole is ~6 cm wide and ~5 cm thick at the
-# heel, its shin ~7 cm across; the shin capsule stops short of the knee and ankle joints, so
-# a leg's own capsules never overlap its other links' neighbours.
+# Sizes of the leg self-collision capsules, chosen to cover the sole and shin of menagerie's
+# G1 meshes; the shin capsule stops short of the knee and ankle joints, so a leg's own
+# capsules never overlap its other links' neighbours.
 _SOLE_CAPSULE_RADIUS = 0.03
 _SHIN_CAPSULE_RADIUS = 0.035
 _SHIN_CAPSULE_ENDS = (0.06, 0.26)  # m below the knee link's origin (the ankle sits at 0.30)
