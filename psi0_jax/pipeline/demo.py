@@ -11,9 +11,10 @@
    those demonstrations (chunk 16, constant learning rate);
 5. fine-tuning from the post-trained checkpoint (chunk 30, cosine);
 6. the three tiers in closed loop on the 43-DoF G1: the fine-tuned System-1 sends the 28
-   upper-body targets and the 8 commands, System-0's policy turns the commands into leg and
-   waist targets, over seeded parallel episodes; and the same System-1 with the scripted stance
-   holding the legs, which separates what System-1 learnt from what the tiny System-0 can do.
+   upper-body targets and the 8 commands, the shipped walking System-0 (`g1_walk`, trained on
+   a GPU; `--system0 trained` takes stage 1's tiny policy instead) turns the commands into leg
+   and waist targets, over seeded parallel episodes; and the same System-1 with the scripted
+   stance holding the legs, which separates what System-1 learnt from what System-0 does.
    Each writes metrics.json (success rate with a confidence interval, falls, tracking, jerk),
    a plot and an MP4.
 
@@ -46,11 +47,14 @@ from psi0_jax.data.layouts import EGODEX48, FINGERTIPS, HANDS
 from psi0_jax.pipeline.evaluate import evaluate_lower_bodies
 from psi0_jax.pipeline.executors import EXECUTORS
 from psi0_jax.pipeline.record_demos import record_dataset
+from psi0_jax.runs.checkpoints import CheckpointError
 from psi0_jax.runs.cli import run_main, use_compilation_cache
+from psi0_jax.system0.checkpoint import DEFAULT_POLICY, policy_path
 from psi0_jax.system0.train import train as train_rl
 from psi0_jax.system1.inference import LoadedExpert, load_action_expert
 from psi0_jax.system1.trainer import build_dataset, train
 
+TRAINED_SYSTEM0 = "trained"  # `--system0` for stage 1's own policy
 STAGES = ("system0", "pretrain", "demos", "posttrain", "finetune", "closed_loop")
 
 
@@ -79,6 +83,9 @@ class DemoPlan:
     replan_every: int = 10  # control steps between System-1 samples
     delay: int = 3  # modelled inference latency (control steps) for async / rtc
     compare_sync: bool = False  # also evaluate the stance with the synchronous executor
+    # The closed loop's System-0: a shipped policy's name or a run/export directory, or
+    # "trained" for the tiny policy stage 1 trained (which shows the stage, not a gait).
+    system0: str = DEFAULT_POLICY
     tensorboard: bool = True
 
     def run_dir(self, stage: str) -> str:
@@ -93,7 +100,12 @@ class DemoPlan:
         for name in ("demo_episodes", "demo_batch", "eval_episodes"):
             if getattr(self, name) < 1:
                 raise ValueError(f"--{name.replace('_', '-')}: must be >= 1")
-        # The closed loop would refuse it only after every stage has trained.
+        # The closed loop would refuse these only after every stage has trained.
+        if "closed_loop" in self.stages and self.system0 != TRAINED_SYSTEM0:
+            try:
+                policy_path(self.system0)
+            except CheckpointError as error:
+                raise ValueError(f"--system0: {error}") from None
         if (self.executor == "rtc_trained" and "closed_loop" in self.stages
                 and not TRAIN_CONFIGS.get(self.finetune_config).flow.training_rtc):
             raise ValueError(f"--executor rtc_trained needs a System-1 trained with "
@@ -235,10 +247,11 @@ def run_joint_space(plan: DemoPlan, stage: str, init_from: str) -> dict[str, Any
 def run_closed_loop(plan: DemoPlan) -> dict[str, Any]:
     system1 = plan.run_dir("finetune")
     # The three tiers and the scripted stance on the same episodes, in one compiled program.
-    modes = [("three_tiers", plan.run_dir("system0")), ("stance", None)]
-    if not os.path.isdir(plan.run_dir("system0")):
-        print(f"[demo] closed loop: no System-0 run at {plan.run_dir('system0')}; evaluating "
-              "with the scripted stance only", flush=True)
+    system0 = plan.run_dir("system0") if plan.system0 == TRAINED_SYSTEM0 else plan.system0
+    modes = [("three_tiers", system0), ("stance", None)]
+    if plan.system0 == TRAINED_SYSTEM0 and not os.path.isdir(system0):
+        print(f"[demo] closed loop: no System-0 run at {system0}; evaluating with the scripted "
+              "stance only", flush=True)
         modes = modes[1:]
     runs = [(modes, plan.executor)]
     if plan.compare_sync:
@@ -355,6 +368,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--delay", type=int, default=defaults.delay)
     parser.add_argument("--compare-sync", action="store_true",
                         help="also evaluate the stance with the synchronous executor")
+    parser.add_argument("--system0", default=defaults.system0,
+                        help="the closed loop's System-0: a shipped policy's name, a run or "
+                             f"export directory, or {TRAINED_SYSTEM0!r} for stage 1's tiny "
+                             "policy")
     parser.add_argument("--no-tensorboard", action="store_true")
     args = parser.parse_args(argv)
     plan = DemoPlan(
@@ -366,7 +383,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         finetune_config=args.finetune_config, train_steps=args.train_steps,
         eval_episodes=args.eval_episodes, executor=args.executor,
         replan_every=args.replan_every, delay=args.delay, compare_sync=args.compare_sync,
-        tensorboard=not args.no_tensorboard)
+        system0=args.system0, tensorboard=not args.no_tensorboard)
     try:
         plan.validate()
     except ValueError as error:

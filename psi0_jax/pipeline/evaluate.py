@@ -96,7 +96,7 @@ from psi0_jax.pipeline.latency import max_delay_steps, parse_latency
 from psi0_jax.pipeline.rollout_metrics import summarize_rollout, wilson_interval
 from psi0_jax.runs.checkpoints import CheckpointError
 from psi0_jax.runs.cli import run_main, use_compilation_cache
-from psi0_jax.system0.checkpoint import restore_policy
+from psi0_jax.system0.checkpoint import DEFAULT_POLICY, STANCE, lower_body_choice, restore_policy
 from psi0_jax.system1.inference import load_action_expert
 
 STANCE_NOTE = "scripted stance (no System-0 given; the legs ignore the 8 commands)"
@@ -485,8 +485,10 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m psi0_jax.pipeline.evaluate",
                                      description="Closed-loop System-1 + System-0 evaluation")
     parser.add_argument("--system1", required=True, help="System-1 run dir (g1_36 checkpoint)")
-    parser.add_argument("--system0", default=None,
-                        help="System-0 run dir; omitted: the task's scripted stance")
+    parser.add_argument("--system0", default=DEFAULT_POLICY,
+                        help="System-0 run dir, export or shipped policy name (default: "
+                             f"{DEFAULT_POLICY!r}, shipped), or {STANCE!r}: the task's "
+                             "scripted stance")
     parser.add_argument("--task", default="debug",
                         help="task config name (debug, reach, reach_moving, reach_moving_debug)")
     parser.add_argument("--episodes", type=int, default=64, help="parallel seeded episodes")
@@ -544,8 +546,10 @@ def main(argv: list[str] | None = None) -> None:
                         help="executors of the delay sweep (default: all; rtc_trained only "
                              "for a checkpoint trained with flow.training_rtc)")
     args = parser.parse_args(argv)
+    args.system0 = lower_body_choice(args.system0)
     if args.with_stance and args.system0 is None:
-        parser.error("--with-stance compares the scripted stance with a --system0 run; give one")
+        parser.error(f"--with-stance compares the scripted stance with a System-0 policy; "
+                     f"--system0 {STANCE} is the stance already")
     sweep_only = {"--executor": args.executor != "sync", "--delay": args.delay is not None,
                   "--latency": bool(args.latency), "--with-stance": args.with_stance}
     if args.delays is None and args.sweep_executors is not None:

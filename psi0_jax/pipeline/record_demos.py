@@ -62,7 +62,7 @@ from psi0_jax.envs.tasks.reach_expert import (
     record_demonstrations,
 )
 from psi0_jax.runs.cli import run_main, use_compilation_cache
-from psi0_jax.system0.checkpoint import restore_policy
+from psi0_jax.system0.checkpoint import DEFAULT_POLICY, STANCE, lower_body_choice, restore_policy
 
 RECORD_FILE = "recording.json"
 
@@ -167,9 +167,11 @@ def main(argv: list[str] | None = None) -> RecordingResult:
     parser.add_argument("--version", default="v3.0", choices=SUPPORTED_VERSIONS)
     parser.add_argument("--batch-episodes", type=int, default=4096,
                         help="worlds per jitted rollout (more episodes take several)")
-    parser.add_argument("--system0", default=None,
-                        help="System-0 run directory whose policy walks the expert's commands "
-                             "(default: the scripted stance)")
+    parser.add_argument("--system0", default=DEFAULT_POLICY,
+                        help="System-0 policy that walks the expert's commands: a run "
+                             "directory, export or shipped name (default: "
+                             f"{DEFAULT_POLICY!r}, shipped), or {STANCE!r} for the task's "
+                             "scripted stance")
     parser.add_argument("--camera", action="store_true",
                         help="also record the head camera as the video column "
                              "observation.images.head")
@@ -214,7 +216,7 @@ def main(argv: list[str] | None = None) -> RecordingResult:
     use_compilation_cache()
     try:
         result = record_dataset(config, out, args.seed, args.version, args.overwrite,
-                                args.batch_episodes, args.system0)
+                                args.batch_episodes, lower_body_choice(args.system0))
     except (FileExistsError, RuntimeError, ValueError) as error:
         raise SystemExit(f"error: {error}") from None
     print(f"[psi0_jax.data] {config.name}: expert success {result.success_rate:.1%} of "

@@ -330,6 +330,16 @@ def make_policy(networks: ActorCritic) -> Policy:
 # Trained policies that ship inside the package (`system0.export` output, one folder per name),
 # so that a machine without a GPU runs a walking System-0 without training one.
 SHIPPED_POLICIES_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "policies")
+# What the pipeline's `--system0` means when it is not given, and the word that asks for the
+# tasks' scripted stance instead of a policy.
+DEFAULT_POLICY = "g1_walk"
+STANCE = "stance"
+
+
+def lower_body_choice(value: str | None) -> str | None:
+    """A `--system0` value as the pipeline takes it: None for the scripted stance (`STANCE`),
+    else the run directory, export or shipped name to load."""
+    return None if value in (None, STANCE) else value
 
 
 def shipped_policies() -> tuple[str, ...]:

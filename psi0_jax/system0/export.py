@@ -7,13 +7,15 @@ moments (hundreds of MB at 8,192 worlds); the policy needs only the `params` ite
 and observation statistics) and `assets` (config, shapes, joint names). The copy is a complete
 orbax checkpoint of that one step with those two items, so `load_policy`, `make eval` and the
 closed loop read it like the original; it cannot be resumed from, on purpose. Beside the step go
-the run's records (`run_records`: its config, training summary and evaluations), so an export
+the run's records (`run_records`: its config, training summary and the evaluations of that
+step), so an export
 says what it is and how well it does; the assets name the git revision that trained it.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import re
 import shutil
@@ -32,11 +34,31 @@ RUN_RECORDS = ("config.json", "summary.json")
 EVAL_RECORDS = re.compile(r"eval(_nominal)?(_physics_\w+)?\.json")
 
 
-def run_records(run_dir: str) -> list[str]:
-    """The names of `run_dir`'s records an export carries (`RUN_RECORDS` and the evaluations)."""
-    return sorted(name for name in os.listdir(run_dir)
-                  if os.path.isfile(os.path.join(run_dir, name))
-                  and (name in RUN_RECORDS or EVAL_RECORDS.fullmatch(name)))
+def evaluated_update(path: str) -> int | None:
+    """The checkpoint update an evaluation record describes (its `checkpoint_update`), None
+    for a record that does not say or cannot be read."""
+    try:
+        with open(path) as f:
+            update = json.load(f).get("checkpoint_update")
+    except (OSError, ValueError, AttributeError):
+        return None
+    return update if isinstance(update, int) else None
+
+
+def run_records(run_dir: str, step: int | None = None) -> list[str]:
+    """The names of `run_dir`'s records an export of update `step` carries: `RUN_RECORDS` and
+    the evaluations of that update. An evaluation of another update (one written before the
+    run resumed and trained on) stays behind: its figures describe another policy."""
+    names = []
+    for name in sorted(os.listdir(run_dir)):
+        path = os.path.join(run_dir, name)
+        if not os.path.isfile(path):
+            continue
+        if name in RUN_RECORDS:
+            names.append(name)
+        elif EVAL_RECORDS.fullmatch(name) and (step is None or evaluated_update(path) == step):
+            names.append(name)
+    return names
 
 
 def export_policy(run_dir: str, out_dir: str, step: int | None = None) -> str:
@@ -67,7 +89,7 @@ def export_policy(run_dir: str, out_dir: str, step: int | None = None) -> str:
         (shutil.copytree if os.path.isdir(src) else shutil.copy2)(src, os.path.join(staging, name))
     final = os.path.join(out_dir, str(step))
     os.rename(staging, final)
-    for name in run_records(run_dir):
+    for name in run_records(run_dir, step):
         shutil.copy2(os.path.join(run_dir, name), os.path.join(out_dir, name))
     restore_policy(out_dir, step)  # proof that it loads on its own
     return final

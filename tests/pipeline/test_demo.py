@@ -31,6 +31,7 @@ def test_pretrain_stage_runs_reloads_and_evaluates(tmp_path, capsys):
     (["--stages", "pretrain,walk"], "unknown stage"),
     (["--eval-episodes", "0"], "--eval-episodes"),
     (["--executor", "rtc_trained"], "finetune-config 'demo_finetune' trains without it"),
+    (["--system0", "g1_wlak"], r"--system0: .*'g1_wlak' is neither.*g1_walk"),
 ])
 def test_bad_plans_are_refused_before_any_work(tmp_path, argv, message, capsys):
     with pytest.raises(SystemExit, match=message):
@@ -53,7 +54,9 @@ def test_every_stage_runs_end_to_end_at_tiny_scale(tmp_path, capsys):
         assert os.path.exists(os.path.join(out_dir, "metrics.json"))
     three = json.load(open(os.path.join(
         results["closed_loop"]["evaluations"]["three_tiers"]["out_dir"], "metrics.json")))
-    assert three["run"]["system0"] == str(tmp_path / "demo_system0")
+    # Stage 1 trains its tiny policy; the closed loop walks on the shipped one.
+    assert os.path.isdir(tmp_path / "demo_system0" / "checkpoints")
+    assert three["run"]["system0"] == "g1_walk"
     stance = json.load(open(os.path.join(
         results["closed_loop"]["evaluations"]["stance"]["out_dir"], "metrics.json")))
     assert stance["run"]["system0_step"] is None

@@ -409,15 +409,19 @@ def test_exported_policy_loads_without_the_train_state(full_run, tmp_path):
     _, result = full_run
     run_dir = str(tmp_path / "run")
     shutil.copytree(result.run_dir, run_dir)
-    # An evaluation in a task's physics travels with the policy too; a stray file does not.
-    for name in ("eval_nominal_physics_reach.json", "eval.json.partial", "notes.json"):
+    # An evaluation in a task's physics travels with the policy too; a stray file, and an
+    # evaluation of an earlier update, do not.
+    records_written = {"eval_nominal_physics_reach.json": {"checkpoint_update": NUM_UPDATES},
+                       "eval_physics_reach.json": {"checkpoint_update": NUM_UPDATES - 2},
+                       "eval.json.partial": {}, "notes.json": {}}
+    for name, record in records_written.items():
         with open(os.path.join(run_dir, name), "w") as f:
-            f.write("{}")
+            json.dump(record, f)
     out = str(tmp_path / "exported")
     step_dir = rl_export.export_policy(run_dir, out)
-    records = rl_export.run_records(run_dir)
+    records = rl_export.run_records(run_dir, NUM_UPDATES)
     assert {"config.json", "summary.json", "eval_nominal_physics_reach.json"} <= set(records)
-    assert not {"eval.json.partial", "notes.json"} & set(records)
+    assert not {"eval_physics_reach.json", "eval.json.partial", "notes.json"} & set(records)
     assert sorted(os.listdir(out)) == sorted([str(NUM_UPDATES), *records])
     assert "train_state" not in os.listdir(step_dir)
     _, exported, assets = rl_checkpoint.restore_policy(out)
