@@ -26,6 +26,10 @@ What is measured (every jitted program is compiled by its first call, timed apar
   fewer joints and actuators, the same bodies, observation and action layout), in both parts as
   `psi0_jax@fingers_locked`; the summary's `*_speedup_fingers_locked` is its rate over the full
   model's at the same worlds in the same run (`--lock-fingers off` skips it).
+- leg self-collision: ours again without the sole and shin capsules that collide left with
+  right (`robot.leg_self_collision` off: 4 fewer collision pairs), as
+  `psi0_jax@no_self_collision`; the summary's `*_ratio_self_collision` is ours over it, so a
+  value below 1 is what the pairs cost (`--self-collision-cost off` skips it).
 - ppo (for the same envs): env steps/s of whole PPO updates (rollout, GAE, epochs x minibatches
   of SGD): ours through `make_update_step`, Playground's env through brax's `ppo.train` (the
   trainer Playground ships recipes for), with the same worlds, unroll length, minibatches,
@@ -128,15 +132,17 @@ def _model_facts(mj_model: mujoco.MjModel, mjx_model: mjx.Model, substeps: int,
 
 def make_our_env(config_name: str = "g1_locomotion", n_substeps: int | None = None,
                  ctrl_dt: float | None = None, iterations: int | None = None,
-                 ls_iterations: int | None = None, lock_fingers: bool | None = None
-                 ) -> EnvUnderTest:
+                 ls_iterations: int | None = None, lock_fingers: bool | None = None,
+                 leg_self_collision: bool | None = None) -> EnvUnderTest:
     """Our task from a registered env config, optionally at other control/physics timesteps,
-    another solver budget (Newton iterations, line-search iterations per iteration) or with
-    the finger joints welded (`robot.lock_fingers`)."""
+    another solver budget (Newton iterations, line-search iterations per iteration), with
+    the finger joints welded (`robot.lock_fingers`) or without the legs' self-collision pairs
+    (`robot.leg_self_collision`)."""
     config = get_env_config(config_name)
     base = config.robot
     overrides = {"n_substeps": n_substeps, "ctrl_dt": ctrl_dt, "iterations": iterations,
-                 "ls_iterations": ls_iterations, "lock_fingers": lock_fingers}
+                 "ls_iterations": ls_iterations, "lock_fingers": lock_fingers,
+                 "leg_self_collision": leg_self_collision}
     robot = dataclasses.replace(base, **{k: v for k, v in overrides.items() if v is not None})
     config = dataclasses.replace(config, robot=robot)
     env = G1LocomotionEnv(config)
@@ -148,6 +154,8 @@ def make_our_env(config_name: str = "g1_locomotion", n_substeps: int | None = No
         tags.append(f"solver{robot.iterations}x{robot.ls_iterations}")
     if robot.lock_fingers != base.lock_fingers:
         tags.append("fingers_locked" if robot.lock_fingers else "fingers_free")
+    if robot.leg_self_collision != base.leg_self_collision:
+        tags.append("self_collision" if robot.leg_self_collision else "no_self_collision")
     impl = f"{OURS}@{'+'.join(tags)}" if tags else OURS
     facts = _model_facts(env.mj_model, env.sys, robot.n_substeps, env.dt)
     facts.update(env=f"G1LocomotionEnv({config_name})", meshes="n/a")
@@ -447,15 +455,21 @@ def speedup(rows: list[dict], bench: str, ours: str, theirs: str = PLAYGROUND
 
 def summarize(rows: list[dict], equal_impl: str | None,
               equal_solver_impl: str | None = None,
-              locked_impl: str | None = None) -> dict[str, Any]:
+              locked_impl: str | None = None,
+              no_self_collision_impl: str | None = None) -> dict[str, Any]:
     """Speedups of ours over Playground: as configured, at their substeps (`equal_impl`) and at
-    their substeps and solver budget (`equal_solver_impl`), where those rows were run; and of
-    ours with welded fingers (`locked_impl`) over ours with the full model."""
+    their substeps and solver budget (`equal_solver_impl`), where those rows were run; of
+    ours with welded fingers (`locked_impl`) over ours with the full model; and of ours over
+    ours without the legs' self-collision pairs (`no_self_collision_impl`)."""
     summary = {"env_speedup_vs_playground": speedup(rows, "env_step", OURS),
                "ppo_speedup_vs_playground": speedup(rows, "ppo", OURS)}
     if locked_impl is not None:
         summary["env_speedup_fingers_locked"] = speedup(rows, "env_step", locked_impl, OURS)
         summary["ppo_speedup_fingers_locked"] = speedup(rows, "ppo", locked_impl, OURS)
+    if no_self_collision_impl is not None:
+        for bench, name in (("env_step", "env"), ("ppo", "ppo")):
+            summary[f"{name}_ratio_self_collision"] = speedup(rows, bench, OURS,
+                                                               no_self_collision_impl)
     for suffix, impl in (("equal_substeps", equal_impl), ("equal_solver", equal_solver_impl)):
         if impl is not None:
             summary[f"env_speedup_vs_playground_{suffix}"] = speedup(rows, "env_step", impl)
@@ -495,6 +509,9 @@ def main(argv: list[str] | None = None) -> list[dict]:
     parser.add_argument("--lock-fingers", choices=("on", "off"), default="on",
                         help="on: also run ours with the finger joints welded "
                              "(robot.lock_fingers), reported against the full model")
+    parser.add_argument("--self-collision-cost", choices=("on", "off"), default="on",
+                        help="on: also run ours without the legs' self-collision pairs "
+                             "(robot.leg_self_collision off), reported as ours over it")
     parser.add_argument("--parts", default="env,ppo", help="which of env,ppo to run")
     parser.add_argument("--ppo-worlds", type=_ints, default=[8192] if on_gpu else [8])
     parser.add_argument("--ppo-unroll", type=int, default=20)
@@ -518,12 +535,16 @@ def main(argv: list[str] | None = None) -> list[dict]:
     print(f"[bench] System-0 on {device_name()}; playground: "
           f"{'yes' if use_playground else 'no (not installed or --playground off)'}", flush=True)
     targets = [make_our_env(args.env_config)]
-    equal_impl = equal_solver_impl = locked_impl = None
+    equal_impl = equal_solver_impl = locked_impl = no_self_collision_impl = None
     if args.lock_fingers == "on" and not targets[0].env.config.robot.lock_fingers:
         targets.append(make_our_env(args.env_config, lock_fingers=True))
         locked_impl = targets[-1].impl
+    if (args.self_collision_cost == "on"
+            and targets[0].env.config.robot.leg_self_collision):
+        targets.append(make_our_env(args.env_config, leg_self_collision=False))
+        no_self_collision_impl = targets[-1].impl
     if use_playground:
-        # Ours (full, then locked fingers), theirs, then ours at their timesteps: a run cut
+        # Ours (full, locked fingers, no self-collision), theirs, then ours at their timesteps: a run cut
         # short by a time limit keeps the main pairs (rows are written as they come).
         theirs = make_playground_env()
         ours = targets[0]
@@ -556,7 +577,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
               f"(first call {row['first_call_s']:.1f} s)", flush=True)
         # Written after every row, so a run cut short still leaves what it measured.
         write_results(args.name, rows, args.out,
-                      summary=summarize(rows, equal_impl, equal_solver_impl, locked_impl))
+                      summary=summarize(rows, equal_impl, equal_solver_impl, locked_impl,
+                                         no_self_collision_impl))
 
     if "env" in parts:
         for num_worlds in args.worlds:
@@ -573,7 +595,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
                 bench = bench_playground_ppo if t.impl == PLAYGROUND else bench_our_ppo
                 record(bench(t, shape, args.ppo_repeats))
 
-    summary = summarize(rows, equal_impl, equal_solver_impl, locked_impl)
+    summary = summarize(rows, equal_impl, equal_solver_impl, locked_impl,
+                                         no_self_collision_impl)
     for bench, columns in (("env_step", ENV_COLUMNS), ("ppo", PPO_COLUMNS)):
         table = [r for r in rows if r["bench"] == bench]
         if table:

@@ -109,10 +109,9 @@ def system2_fingerprint(source: System2Features, config: System2Config,
     name the config field a user changes (weights: preset, seed or model_dir)."""
     if config.source == "points3d":
         return points3d_fingerprint(source, config, weights_fingerprint)
-    # No "system2.source" entry: the VLM's caches were keyed before points3d had one, and
-    # adding it would orphan them.
     digest = lambda text: hashlib.blake2b(text.encode(), digest_size=16).hexdigest()  # noqa: E731
     return {
+        "system2.source": config.source,
         "system2.weights": weights_fingerprint,  # includes the width projection
         "system2.layer": config.layer,
         "system2.image_height": config.image_height,

@@ -106,6 +106,26 @@ def test_summary_reports_locked_fingers_against_the_full_model():
     assert "env_speedup_fingers_locked" not in system0.summarize(rows, None)
 
 
+def test_our_env_without_self_collision_is_named_and_has_four_pairs_fewer():
+    base = system0.make_our_env("debug")
+    bare = system0.make_our_env("debug", leg_self_collision=False)
+    assert bare.impl == f"{system0.OURS}@no_self_collision"
+    assert base.env.mj_model.npair - bare.env.mj_model.npair == 4
+    assert (bare.facts["nv"], bare.facts["nu"]) == (base.facts["nv"], base.facts["nu"])
+
+
+def test_summary_reports_ours_over_ours_without_self_collision():
+    bare = f"{system0.OURS}@no_self_collision"
+    rows = [{"bench": "env_step", "impl": impl, "num_worlds": n, "substeps": 2,
+             "env_steps_per_s": rate * n}
+            for n in (8, 32) for impl, rate in ((system0.OURS, 3.0), (bare, 4.0))]
+    summary = system0.summarize(rows, None, no_self_collision_impl=bare)
+    ratio = summary["env_ratio_self_collision"]
+    assert (ratio["ours"], ratio["theirs"]) == (system0.OURS, bare)
+    assert ratio["by_num_worlds"] == {"8": 0.75, "32": 0.75}
+    assert summary["ppo_ratio_self_collision"] is None
+
+
 # ----------------------------------------------------------------------------------------------
 # PPO end to end
 # ----------------------------------------------------------------------------------------------
@@ -195,7 +215,7 @@ def test_ppo_part_on_the_g1_writes_finite_rows_and_speedup(tmp_path):
     """`--parts ppo` end to end at tiny scale: our G1 (debug config), and Playground's
     G1JoystickFlatTerrain under brax's `ppo.train` where Playground is installed."""
     argv = ["--parts", "ppo", "--env-config", "debug", "--equal-substeps", "off",
-            "--lock-fingers", "off",
+            "--lock-fingers", "off", "--self-collision-cost", "off",
             "--ppo-worlds", "4", "--ppo-unroll", "4", "--ppo-minibatches", "2",
             "--ppo-epochs", "1", "--ppo-updates-per-call", "1", "--ppo-repeats", "1",
             "--ppo-hidden", "16", "--out", str(tmp_path), "--name", "s0"]
