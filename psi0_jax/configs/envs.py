@@ -224,12 +224,18 @@ class UpperBodyConfig:
     """The arms and hands follow a random sum of sinusoids: a disturbance the legs must absorb."""
 
     num_sinusoids: int = 3  # sinusoids per joint, fresh each episode
-    amplitude: float = 0.3  # total amplitude as a fraction of each joint's half range
+    amplitude: float = 0.3  # arms: total amplitude as a fraction of each joint's half range
+    # Hands: total amplitude as a fraction of each finger joint's distance from its default to
+    # its farther limit; above 1 the targets clip at the limits, so a hand dwells there, closed
+    # or open, as the tasks' hands do (the push expert makes a fist). An actor that never saw
+    # its fingers there reads their positions as nonsense and falls.
+    hand_amplitude: float = 1.5
     frequency: tuple[float, float] = (0.05, 0.8)  # Hz
 
     def validate(self, prefix: str = "upper_body") -> None:
         check(self.num_sinusoids >= 1, f"{prefix}.num_sinusoids", "must be >= 1")
         check(0 <= self.amplitude <= 1, f"{prefix}.amplitude", "must lie in [0, 1]")
+        check(0 <= self.hand_amplitude <= 2, f"{prefix}.hand_amplitude", "must lie in [0, 2]")
         _check_range(self.frequency, f"{prefix}.frequency", 0.0, 25.0)
 
 

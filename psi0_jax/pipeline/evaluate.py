@@ -485,10 +485,11 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m psi0_jax.pipeline.evaluate",
                                      description="Closed-loop System-1 + System-0 evaluation")
     parser.add_argument("--system1", required=True, help="System-1 run dir (g1_36 checkpoint)")
-    parser.add_argument("--system0", default=DEFAULT_POLICY,
-                        help="System-0 run dir, export or shipped policy name (default: "
-                             f"{DEFAULT_POLICY!r}, shipped), or {STANCE!r}: the task's "
-                             "scripted stance")
+    parser.add_argument("--system0", default=STANCE,
+                        help="System-0 run dir, export or shipped policy name (e.g. "
+                             f"{DEFAULT_POLICY!r}), or {STANCE!r}: the task's scripted stance "
+                             "(the default while the shipped policy falls when the hands "
+                             "close)")
     parser.add_argument("--task", default="debug",
                         help="task config name (debug, reach, reach_moving, reach_moving_debug)")
     parser.add_argument("--episodes", type=int, default=64, help="parallel seeded episodes")
@@ -548,8 +549,8 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     args.system0 = lower_body_choice(args.system0)
     if args.with_stance and args.system0 is None:
-        parser.error(f"--with-stance compares the scripted stance with a System-0 policy; "
-                     f"--system0 {STANCE} is the stance already")
+        parser.error("--with-stance compares the scripted stance with a System-0 policy; "
+                     f"give one with --system0 (e.g. {DEFAULT_POLICY})")
     sweep_only = {"--executor": args.executor != "sync", "--delay": args.delay is not None,
                   "--latency": bool(args.latency), "--with-stance": args.with_stance}
     if args.delays is None and args.sweep_executors is not None:

@@ -167,11 +167,11 @@ def main(argv: list[str] | None = None) -> RecordingResult:
     parser.add_argument("--version", default="v3.0", choices=SUPPORTED_VERSIONS)
     parser.add_argument("--batch-episodes", type=int, default=4096,
                         help="worlds per jitted rollout (more episodes take several)")
-    parser.add_argument("--system0", default=DEFAULT_POLICY,
+    parser.add_argument("--system0", default=STANCE,
                         help="System-0 policy that walks the expert's commands: a run "
-                             "directory, export or shipped name (default: "
-                             f"{DEFAULT_POLICY!r}, shipped), or {STANCE!r} for the task's "
-                             "scripted stance")
+                             f"directory, export or shipped name (e.g. {DEFAULT_POLICY!r}), "
+                             f"or {STANCE!r} for the task's scripted stance (the default "
+                             "while the shipped policy falls when the hands close)")
     parser.add_argument("--camera", action="store_true",
                         help="also record the head camera as the video column "
                              "observation.images.head")

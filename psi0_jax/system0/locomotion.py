@@ -100,6 +100,7 @@ class G1LocomotionEnv(MjxEnv):
         lower_range = m.jnt_range[c.joint_ids(m, c.LOWER_BODY_JOINTS)]
         self._lower_range = lower_range.astype(np.float32)
         self._upper_range = upper_range.astype(np.float32)
+        self._upper_is_hand = np.isin(np.array(c.UPPER_BODY_JOINTS_G1_36), c.HAND_JOINTS)
         self._pelvis = int(c.body_ids(m, [c.PELVIS_BODY])[0])
         self._torso = int(c.body_ids(m, [c.TORSO_BODY])[0])
         self._foot_sites = c.site_ids(m, c.FOOT_SITES)
@@ -231,11 +232,17 @@ class G1LocomotionEnv(MjxEnv):
         cfg = self.config.upper_body
         shape = (len(c.UPPER_BODY_JOINTS_G1_36), cfg.num_sinusoids)
         k_amp, k_freq, k_phase = jax.random.split(rng, 3)
-        half_range = 0.5 * (self._upper_range[:, 1] - self._upper_range[:, 0])
+        low, high = self._upper_range[:, 0], self._upper_range[:, 1]
+        # Arms swing a fraction of their half range about the default; fingers as far as their
+        # farther limit (clipped at the nearer one), so closed and open hands are both seen.
+        arm_scale = cfg.amplitude * 0.5 * (high - low)
+        hand_scale = cfg.hand_amplitude * np.maximum(self._default_upper - low,
+                                                     high - self._default_upper)
+        scale = np.where(self._upper_is_hand, hand_scale, arm_scale)
         # Each sinusoid gets a random share of the total, so the sum never exceeds it.
         share = jax.random.uniform(k_amp, shape) / cfg.num_sinusoids
         return {
-            "amplitude": share * cfg.amplitude * half_range[:, None],
+            "amplitude": share * scale[:, None],
             "frequency": jax.random.uniform(k_freq, shape, minval=cfg.frequency[0],
                                             maxval=cfg.frequency[1]),
             "phase": jax.random.uniform(k_phase, shape, minval=0.0, maxval=2 * math.pi),

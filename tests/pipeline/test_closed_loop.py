@@ -344,7 +344,7 @@ def test_egodex_checkpoint_is_refused(egodex_run, task, tmp_path):
 
 def test_with_stance_needs_a_system0(tmp_path, capsys):
     with pytest.raises(SystemExit):
-        eval_pipeline.main(["--system1", str(tmp_path), "--system0", "stance", "--with-stance"])
+        eval_pipeline.main(["--system1", str(tmp_path), "--with-stance"])
     assert "--with-stance compares" in capsys.readouterr().err
     assert not os.listdir(tmp_path)
 
@@ -358,13 +358,14 @@ def test_with_stance_evaluates_both_lower_bodies_into_two_folders(tmp_path, monk
     eval_pipeline.main(["--system1", run, "--system0", "s0", "--out-dir", "out/"])
     eval_pipeline.main(["--system1", run, "--out-dir", "out/"])
     eval_pipeline.main(["--system1", run, "--system0", "stance", "--out-dir", "out/"])
-    (both, _), (one, _), (shipped, _), (stance, _) = calls
+    eval_pipeline.main(["--system1", run, "--system0", "g1_walk", "--out-dir", "out/"])
+    (both, _), (one, _), (shipped, _), (stance, _), (walk, _) = calls
     default = eval_pipeline.default_out_dir(run, "reach")
     assert default == str(tmp_path / "finetune" / "eval_pipeline" / "reach")
     assert both[:3] == (run, ["s0", None], [default, default + "_stance"])
     assert one[:3] == (run, ["s0"], ["out/"])
-    # Without --system0 the three tiers walk on the shipped policy; "stance" asks for the script.
-    assert shipped[1] == ["g1_walk"] and stance[1] == [None]
+    # Without --system0, and with "stance", the scripted stance holds the legs.
+    assert shipped[1] == [None] and stance[1] == [None] and walk[1] == ["g1_walk"]
 
 
 def test_pipeline_refuses_replan_longer_than_chunk(pipeline):

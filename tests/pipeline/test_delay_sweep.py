@@ -69,7 +69,7 @@ def test_cli_hands_the_sweep_its_arguments(tmp_path, monkeypatch):
                         "--seed", "3", "--delays", "0,160", "--sweep-executors", "sync,rtc",
                         "--out-dir", str(tmp_path)])
     (args, _), = calls
-    assert args[:9] == ("run", "g1_walk", (0.0, 160.0), "reach_moving", ("sync", "rtc"), 8, 3,
+    assert args[:9] == ("run", None, (0.0, 160.0), "reach_moving", ("sync", "rtc"), 8, 3,
                         str(tmp_path), None)
 
 

@@ -282,3 +282,21 @@ def test_reference_pose_squats_to_the_commanded_height(env):
     np.testing.assert_allclose(high, env._default_lower, atol=0.02)  # standing ~0.778 m
     assert np.all(low[knees] > env._default_lower[knees] + 1.0)  # the 0.60 m squat
     assert np.all(env.action_scales > 0) and env.action_scales.shape == (15,)
+
+
+def test_fingers_swing_to_their_far_limits_and_arms_a_fraction_of_their_range(env):
+    """The tasks close the Dex3 hands into a fist: training must show the actor its fingers at
+    both ends of their range, while the arms keep their fraction of a half range."""
+    cfg = env.config.upper_body
+    keys = jax.random.split(jax.random.PRNGKey(9), 64)
+    times = jnp.linspace(0.0, 20.0, 201)
+    targets = np.asarray(jax.vmap(lambda key: jax.vmap(
+        lambda t: env._upper_body_target(env._sample_upper_body(key), t))(times))(keys))
+    low, high = env._upper_range[:, 0], env._upper_range[:, 1]
+    default = env._default_upper
+    hand = np.isin(np.array(c.UPPER_BODY_JOINTS_G1_36), c.HAND_JOINTS)
+    far = np.where(default - low > high - default, low, high)
+    reached = np.abs(targets - far).min(axis=(0, 1)) < 0.05 * (high - low)
+    assert reached[hand].all(), np.array(c.UPPER_BODY_JOINTS_G1_36)[hand & ~reached]
+    swing = np.abs(targets - default).max(axis=(0, 1))
+    assert np.all(swing[~hand] <= cfg.amplitude * 0.5 * (high - low)[~hand] + 1e-5)
