@@ -10,13 +10,13 @@ import numpy as np
 import pytest
 
 from psi0_jax.configs.camera import VISUAL_RANDOMIZATIONS, CameraConfig, VisualRandomizationConfig
-from psi0_jax.configs.tasks import get_task_config
+from psi0_jax.configs.tasks import ReachExpertConfig, get_task_config
 from psi0_jax.data.lerobot import read_lerobot_dataset
 from psi0_jax.pipeline import record_demos
 
 # Eight worlds per rollout, the debug recording's own batch: the program the reach-task tests
-# compile for their shared demonstrations (tests/conftest.py), which the session's compilation
-# cache then serves. 10 episodes take two rollouts of it, the second cut to 2 episodes.
+# run for their shared demonstrations (tests/conftest.py). 10 episodes take two rollouts of it,
+# the second cut to 2 episodes.
 BATCH_EPISODES = get_task_config("debug").recording.num_episodes
 NUM_EPISODES = BATCH_EPISODES + 2
 
@@ -28,9 +28,24 @@ def _config(num_episodes: int = NUM_EPISODES):
 
 
 @pytest.fixture(scope="module")
-def recorded(tmp_path_factory):
+def recorded(tmp_path_factory, reach_task):
+    """The debug recording through `record_dataset`, its rollouts run on the session's debug
+    task with its default expert: the same computation as the task and expert the recorder
+    builds, whose jitted rollout `reach_demos` has already traced and compiled (a fresh task
+    would trace the MJX rollout again, which takes longer than running it)."""
+    config = _config()
+    assert config.task == reach_task.config and config.expert == ReachExpertConfig()
+    record = record_demos.record_demonstrations
+
+    def on_the_session_task(task, num_episodes, episode_steps, key, expert=None, **kwargs):
+        assert task.config == reach_task.config and expert is not None
+        # No expert: the session task's default one, the expert of `reach_demos`.
+        return record(reach_task, num_episodes, episode_steps, key, **kwargs)
+
     out = str(tmp_path_factory.mktemp("demos") / "reach")
-    return record_demos.record_dataset(_config(), out, seed=3, batch_episodes=BATCH_EPISODES)
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(record_demos, "record_demonstrations", on_the_session_task)
+        return record_demos.record_dataset(config, out, seed=3, batch_episodes=BATCH_EPISODES)
 
 
 def test_dataset_reads_back_the_kept_episodes(recorded):
