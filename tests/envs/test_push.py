@@ -4,7 +4,8 @@ MJX compiles cost tens of seconds on a CPU, so the fast tests share three compil
 all on one batch of NUM_WORLDS worlds: the vmapped reset, the vmapped step and the vmapped
 expert (module-scoped fixtures). The expert's episodes run as a Python loop over the shared
 step rather than through the demo recorder's own scan, which would compile the step again;
-the recorder's path is the slow test. Pure pieces (predicates, the walk controller, the palm
+the recorder's path is the slow test. The interface's shapes come from that step's trace
+(`eval_shape` of the jitted step reuses it). Pure pieces (predicates, the walk controller, the palm
 waypoints, the scene sampler) are checked on hand-computed cases without physics.
 """
 
@@ -88,14 +89,22 @@ def expert(task, config):
 def expert_rollout(compiled, expert, task):
     """NUM_WORLDS expert episodes from the stand-off pose, the scripted stance on the legs."""
     _, step, state = compiled
+
+    # Jitted: run op by op, these small reads cost more per step than the physics.
+    @jax.jit
+    def box_and_palm(state):
+        return (jax.vmap(task.box_pos)(state.pipeline_state),
+                jax.vmap(task.palm_pos)(state.pipeline_state, state.info["hand"]))
+
     records = {"box": [], "success": [], "fallen": [], "dropped": [], "distance": [],
                "actions": [], "palm": []}
     start = state
     for _ in range(EXPERT_STEPS):
         action = expert(state)
         state = step(state, action)
-        records["box"].append(jax.vmap(task.box_pos)(state.pipeline_state))
-        records["palm"].append(jax.vmap(task.palm_pos)(state.pipeline_state, state.info["hand"]))
+        box, palm = box_and_palm(state)
+        records["box"].append(box)
+        records["palm"].append(palm)
         records["success"].append(state.info["success"])
         records["fallen"].append(state.info["fallen"])
         records["dropped"].append(state.info["box_dropped"])
@@ -347,19 +356,22 @@ def test_palm_waypoints_by_hand():
 
 
 # ---------------------------------------------------------------------------- task under jit
-def test_interface_shapes(task):
-    state = jax.eval_shape(task.reset, jax.random.PRNGKey(0))
-    state = jax.eval_shape(task.step, state, jax.ShapeDtypeStruct((G1_36.dim,), jnp.float32))
+def test_interface_shapes(task, compiled):
+    # The shared vmapped step's shapes (one leading world axis): its trace is the one the
+    # expert's rollout runs, so this checks the interface without tracing the physics again.
+    _, step, state = compiled
+    state = step.eval_shape(state, jax.ShapeDtypeStruct((NUM_WORLDS, G1_36.dim), jnp.float32))
     assert task.action_size == G1_36.dim == 36
-    assert {k: v.shape for k, v in state.obs.items()} == {"state": (36,), "target": (3,),
-                                                           "box": (3,)}
+    assert {k: v.shape[1:] for k, v in state.obs.items()} == {"state": (36,), "target": (3,),
+                                                               "box": (3,)}
+    assert {v.shape[0] for v in jax.tree.leaves(state)} == {NUM_WORLDS}
     assert task.observation_size == {"state": (36,), "target": (3,), "box": (3,)}
-    assert state.reward.shape == () and state.done.shape == ()
+    assert state.reward.shape == state.done.shape == (NUM_WORLDS,)
     for key, shape in (("target_world", (3,)), ("box_start", (3,)), ("standoff", (3,)),
                        ("last_action", (36,)), ("lower_target", (len(c.LOWER_BODY_JOINTS),)),
                        ("success", ()),
                        ("fallen", ()), ("box_dropped", ()), ("on_spot_steps", ())):
-        assert state.info[key].shape == shape, key
+        assert state.info[key].shape == (NUM_WORLDS, *shape), key
     assert set(state.metrics) == {"distance", "success", "nonfinite_resets"}
 
 
