@@ -73,6 +73,9 @@ def test_done_worlds_start_a_new_episode():
     np.testing.assert_allclose(np.asarray(state.info["steps"]), [1.0, 3.0])
 
 
+# Slow: a G1 trace of its own; the randomised sibling below traces the same wrapper around the
+# G1 (and checks the same shapes), and the toy envs cover the wrapper without randomisation.
+@pytest.mark.slow
 def test_g1_env_traces_through_the_training_wrapper():
     env = G1LocomotionEnv(get_env_config("debug"))
     wrapped = wrap_for_training(env, episode_length=10)
@@ -172,6 +175,7 @@ def test_g1_worlds_carry_their_randomised_fields():
     assert models["body_mass"].shape == (2, env.mj_model.nbody)
     assert models["actuator_gainprm"].shape == (2,) + env.mj_model.actuator_gainprm.shape
     after = jax.eval_shape(wrapped.step, state, jax.ShapeDtypeStruct((2, 15), jnp.float32))
+    assert after.obs["state"].shape == (2, env.actor_obs_size)
     assert jax.tree.structure(after) == jax.tree.structure(state)
 
 
