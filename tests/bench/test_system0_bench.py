@@ -93,11 +93,15 @@ def test_our_env_with_locked_fingers_is_named_and_smaller():
     assert system0.make_our_env("debug", lock_fingers=False).impl == system0.OURS
 
 
+def _env_rows(rates: dict[str, float]) -> list[dict]:
+    """env_step rows at 8 and 32 worlds, each impl at `rates[impl]` env steps/s per world."""
+    return [{"bench": "env_step", "impl": impl, "num_worlds": n, "substeps": 2,
+             "env_steps_per_s": rate * n} for n in (8, 32) for impl, rate in rates.items()]
+
+
 def test_summary_reports_locked_fingers_against_the_full_model():
     locked = f"{system0.OURS}@fingers_locked"
-    rows = [{"bench": "env_step", "impl": impl, "num_worlds": n, "substeps": 2,
-             "env_steps_per_s": rate * n}
-            for n in (8, 32) for impl, rate in ((system0.OURS, 2.0), (locked, 3.0))]
+    rows = _env_rows({system0.OURS: 2.0, locked: 3.0})
     summary = system0.summarize(rows, None, locked_impl=locked)
     ratio = summary["env_speedup_fingers_locked"]
     assert (ratio["ours"], ratio["theirs"]) == (locked, system0.OURS)
@@ -116,10 +120,8 @@ def test_our_env_without_self_collision_is_named_and_has_four_pairs_fewer():
 
 def test_summary_reports_ours_over_ours_without_self_collision():
     bare = f"{system0.OURS}@no_self_collision"
-    rows = [{"bench": "env_step", "impl": impl, "num_worlds": n, "substeps": 2,
-             "env_steps_per_s": rate * n}
-            for n in (8, 32) for impl, rate in ((system0.OURS, 3.0), (bare, 4.0))]
-    summary = system0.summarize(rows, None, no_self_collision_impl=bare)
+    summary = system0.summarize(_env_rows({system0.OURS: 3.0, bare: 4.0}), None,
+                                no_self_collision_impl=bare)
     ratio = summary["env_ratio_self_collision"]
     assert (ratio["ours"], ratio["theirs"]) == (system0.OURS, bare)
     assert ratio["by_num_worlds"] == {"8": 0.75, "32": 0.75}
