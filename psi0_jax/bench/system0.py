@@ -544,8 +544,9 @@ def main(argv: list[str] | None = None) -> list[dict]:
         targets.append(make_our_env(args.env_config, leg_self_collision=False))
         no_self_collision_impl = targets[-1].impl
     if use_playground:
-        # Ours (full, locked fingers, no self-collision), theirs, then ours at their timesteps: a run cut
-        # short by a time limit keeps the main pairs (rows are written as they come).
+        # Ours (full, locked fingers, no self-collision), theirs, then ours at their
+        # timesteps: a run cut short by a time limit keeps the main pairs (rows are written as
+        # they come).
         theirs = make_playground_env()
         ours = targets[0]
         targets.append(theirs)
@@ -578,7 +579,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
         # Written after every row, so a run cut short still leaves what it measured.
         write_results(args.name, rows, args.out,
                       summary=summarize(rows, equal_impl, equal_solver_impl, locked_impl,
-                                         no_self_collision_impl))
+                                        no_self_collision_impl))
 
     if "env" in parts:
         for num_worlds in args.worlds:
@@ -596,7 +597,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
                 record(bench(t, shape, args.ppo_repeats))
 
     summary = summarize(rows, equal_impl, equal_solver_impl, locked_impl,
-                                         no_self_collision_impl)
+                        no_self_collision_impl)
     for bench, columns in (("env_step", ENV_COLUMNS), ("ppo", PPO_COLUMNS)):
         table = [r for r in rows if r["bench"] == bench]
         if table:

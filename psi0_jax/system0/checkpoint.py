@@ -330,8 +330,8 @@ def make_policy(networks: ActorCritic) -> Policy:
 # Trained policies that ship inside the package (`system0.export` output, one folder per name),
 # so that a machine without a GPU runs a walking System-0 without training one.
 SHIPPED_POLICIES_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "policies")
-# What the pipeline's `--system0` means when it is not given, and the word that asks for the
-# tasks' scripted stance instead of a policy.
+# The shipped policy the demo's closed loop walks on, and the `--system0` word that asks for
+# the tasks' scripted stance instead of a policy.
 DEFAULT_POLICY = "g1_walk"
 STANCE = "stance"
 

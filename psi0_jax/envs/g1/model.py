@@ -46,6 +46,14 @@ _CONTACT_DATA_FOUND_FORCE = (1 << 0) | (1 << 1)
 _CONTACT_REDUCE_MAXFORCE = 2  # MJX: with "none" every sensor reads the first contact
 
 
+def _add_contact_sensor(spec: mujoco.MjSpec, name: str, geom: str, other: str) -> None:
+    """A contact sensor between two geoms reading (found, force) of their strongest contact."""
+    spec.add_sensor(name=name, type=mujoco.mjtSensor.mjSENS_CONTACT,
+                    objtype=mujoco.mjtObj.mjOBJ_GEOM, objname=geom,
+                    reftype=mujoco.mjtObj.mjOBJ_GEOM, refname=other,
+                    intprm=[_CONTACT_DATA_FOUND_FORCE, _CONTACT_REDUCE_MAXFORCE, 1])
+
+
 def g1_assets_dir(search_path: Sequence[str] | None = None) -> Path:
     """The folder that holds `g1_with_hands.xml`.
 
@@ -177,10 +185,7 @@ def _add_leg_self_colliders(spec: mujoco.MjSpec, corners: dict[str, dict[str, np
                                     c.self_contact_sensor_names(), strict=True):
         ga, gb = c.self_collider_name(a), c.self_collider_name(b)
         spec.add_pair(name=pair, geomname1=ga, geomname2=gb, condim=1)
-        spec.add_sensor(name=sensor, type=mujoco.mjtSensor.mjSENS_CONTACT,
-                        objtype=mujoco.mjtObj.mjOBJ_GEOM, objname=ga,
-                        reftype=mujoco.mjtObj.mjOBJ_GEOM, refname=gb,
-                        intprm=[_CONTACT_DATA_FOUND_FORCE, _CONTACT_REDUCE_MAXFORCE, 1])
+        _add_contact_sensor(spec, sensor, ga, gb)
 
 
 def _add_hand_colliders(spec: mujoco.MjSpec, config: G1RobotConfig) -> None:
@@ -376,10 +381,7 @@ def build_g1_spec(config: G1RobotConfig,
         geoms = c.foot_collider_names(side, config.foot_collider)
         sensors = c.foot_contact_sensor_names(side, config.foot_collider)
         for geom_name, sensor_name in zip(geoms, sensors, strict=True):
-            spec.add_sensor(name=sensor_name, type=mujoco.mjtSensor.mjSENS_CONTACT,
-                            objtype=mujoco.mjtObj.mjOBJ_GEOM, objname=geom_name,
-                            reftype=mujoco.mjtObj.mjOBJ_GEOM, refname=c.FLOOR_GEOM,
-                            intprm=[_CONTACT_DATA_FOUND_FORCE, _CONTACT_REDUCE_MAXFORCE, 1])
+            _add_contact_sensor(spec, sensor_name, geom_name, c.FLOOR_GEOM)
     if config.leg_self_collision:  # after the sensor wipe above, which would delete its sensors
         _add_leg_self_colliders(spec, corners)
 
