@@ -145,6 +145,9 @@ class RewardConfig:
     feet_slip: float = -0.25  # sum over feet in contact of |v_xy|^2 (penalty)
     self_collision: float = -1.0  # legs touching each other (pairs in contact, robot.leg_self_collision)
     stand_still: float = -0.5  # sum |q - q_ref| of the legs and waist when told to stand (penalty)
+    # Playground's G1 joystick has this term (its joint_deviation_hip, -0.25): without it the
+    # gait twists the pelvis on its hip yaw joints and the yaw rate swings about any command.
+    hip_deviation: float = -0.25  # sum |q - q_ref| of hip yaw, and roll unless stepping sideways
     # Off: feet_phase already asks for the swing height, and both at once fight over it.
     feet_clearance: float = 0.0  # sum over feet of (z - target)^2 * |v_xy| (penalty)
     upright: float = -2.0  # |projected gravity xy|^2 of the pelvis (penalty)
@@ -176,7 +179,8 @@ class RewardConfig:
         check(0 < self.soft_limit_factor <= 1, f"{prefix}.soft_limit_factor",
               f"must lie in (0, 1], got {self.soft_limit_factor}")
         for name in ("upright", "torque", "action_rate", "joint_limit", "termination",
-                     "feet_clearance", "feet_slip", "stand_still", "self_collision"):
+                     "feet_clearance", "feet_slip", "stand_still", "self_collision",
+                     "hip_deviation"):
             check(getattr(self, name) <= 0, f"{prefix}.{name}", "a penalty scale must be <= 0")
 
 
@@ -307,7 +311,8 @@ class G1LocomotionConfig:
     upper_body: UpperBodyConfig = UpperBodyConfig()
     gait: GaitConfig = GaitConfig()
     curriculum: CurriculumConfig = CurriculumConfig()
-    obs_history: int = 3  # actor frames stacked, oldest first
+    # Five frames (0.1 s) let the actor estimate its own velocity, which it does not observe.
+    obs_history: int = 5  # actor frames stacked, oldest first
     action_scale: float = 0.25  # rad of target offset per unit action, if not per_joint_action_scales
     per_joint_action_scales: bool = True  # use joint_action_scales; False: action_scale for all
     joint_action_scales: JointActionScales = JointActionScales()  # rad per unit action, per joint

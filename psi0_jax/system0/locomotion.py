@@ -101,6 +101,10 @@ class G1LocomotionEnv(MjxEnv):
         self._lower_range = lower_range.astype(np.float32)
         self._upper_range = upper_range.astype(np.float32)
         self._upper_is_hand = np.isin(np.array(c.UPPER_BODY_JOINTS_G1_36), c.HAND_JOINTS)
+        # Left and right hip roll / hip yaw, as indices into the 15 lower-body joints.
+        lower_names = list(c.LOWER_BODY_JOINTS)
+        self._hip_roll = np.array([lower_names.index(f"{side}_hip_roll_joint") for side in c.SIDES])
+        self._hip_yaw = np.array([lower_names.index(f"{side}_hip_yaw_joint") for side in c.SIDES])
         self._pelvis = int(c.body_ids(m, [c.PELVIS_BODY])[0])
         self._torso = int(c.body_ids(m, [c.TORSO_BODY])[0])
         self._foot_sites = c.site_ids(m, c.FOOT_SITES)
@@ -416,6 +420,9 @@ class G1LocomotionEnv(MjxEnv):
         command = info["command"]
         velocity_command = command[COMMANDS.slice("base_velocity")]
         moving = self.is_moving_command(command)
+        lateral = jnp.abs(velocity_command[1]) > cfg.commands.moving_threshold
+        lower_qpos = data.qpos[self._addr.lower_qpos]
+        reference = self.reference_pose(command)
         # The clock at the end of this step: where the feet should be now.
         phase = self.gait_phase({"step": info["step"] + 1, "command": command})
         tilt = jnp.arccos(jnp.clip(-gravity[2], -1.0, 1.0))
@@ -438,14 +445,15 @@ class G1LocomotionEnv(MjxEnv):
             "feet_slip": rw.feet_slip(contact, foot_velocity_xy),
             "self_collision": rw.self_collision(
                 (data.sensordata[self._self_contact_adr] > 0).astype(jnp.float32)),
-            "stand_still": rw.stand_still(data.qpos[self._addr.lower_qpos],
-                                          self.reference_pose(command),
-                                          moving.astype(jnp.float32)),
+            "stand_still": rw.stand_still(lower_qpos, reference, moving.astype(jnp.float32)),
+            "hip_deviation": rw.hip_deviation(
+                lower_qpos[self._hip_roll], lower_qpos[self._hip_yaw], reference[self._hip_roll],
+                reference[self._hip_yaw], lateral.astype(jnp.float32)),
             "feet_clearance": rw.feet_clearance(foot_height, foot_speed, rc.clearance_target),
             "upright": rw.upright(gravity),
             "torque": rw.torque(data.actuator_force[self._addr.lower_act]),
             "action_rate": rw.action_rate(action, info["last_action"]),
-            "joint_limit": rw.joint_limit(data.qpos[self._addr.lower_qpos], self._lower_range[:, 0],
+            "joint_limit": rw.joint_limit(lower_qpos, self._lower_range[:, 0],
                                           self._lower_range[:, 1], rc.soft_limit_factor),
             "termination": rw.termination(fell),
         }

@@ -22,6 +22,7 @@ REWARD_NAMES = (
     "feet_slip",
     "self_collision",
     "stand_still",
+    "hip_deviation",
     "feet_clearance",
     "upright",
     "torque",
@@ -105,6 +106,17 @@ def stand_still(joint_pos: Float[Array, "*b n"], reference: Float[Array, "*b n"]
     """sum |q - q_ref| while the command asks to stand: stand in the reference pose rather
     than fidget (0 while moving)."""
     return jnp.sum(jnp.abs(joint_pos - reference), axis=-1) * (1.0 - moving)
+
+
+def hip_deviation(hip_roll: Float[Array, "*b 2"], hip_yaw: Float[Array, "*b 2"],
+                  reference_roll: Float[Array, "*b 2"], reference_yaw: Float[Array, "*b 2"],
+                  lateral: Float[Array, "*b"]) -> Float[Array, "*b"]:
+    """sum |q - q_ref| of both hips' yaw, and roll unless the command steps sideways (`lateral`
+    1): a gait that twists the pelvis about its hips swings the yaw rate it is asked to track,
+    and sideways steps need the roll."""
+    yaw = jnp.sum(jnp.abs(hip_yaw - reference_yaw), axis=-1)
+    roll = jnp.sum(jnp.abs(hip_roll - reference_roll), axis=-1)
+    return yaw + roll * (1.0 - lateral)
 
 
 def feet_clearance(foot_height: Float[Array, "*b feet"], foot_speed_xy: Float[Array, "*b feet"],

@@ -94,6 +94,14 @@ def test_feet_phase_slip_and_stand_still():
                                                    [0.0, 0.0, 0.0, 0.0]]))).tolist() == [2.0, 0.0]
 
 
+def test_hip_deviation_frees_the_roll_only_for_sideways_steps():
+    roll, yaw = jnp.array([0.1, -0.2]), jnp.array([0.05, 0.0])
+    reference = jnp.array([0.0, -0.1])
+    # |0.1| + |-0.1| of roll plus |0.05| + |0.1| of yaw; stepping sideways only the yaw counts.
+    assert rw.hip_deviation(roll, yaw, reference, reference, jnp.array(0.0)) == pytest.approx(0.35)
+    assert rw.hip_deviation(roll, yaw, reference, reference, jnp.array(1.0)) == pytest.approx(0.15)
+
+
 def test_gait_clock():
     from psi0_jax.envs import gait
 
