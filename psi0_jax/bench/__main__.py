@@ -1,6 +1,6 @@
 """`make bench`: every benchmark in turn; each prints a table and writes bench/results/*.json.
 
-    python -m psi0_jax.bench                                   # System-1, System-0, pipeline
+    python -m psi0_jax.bench                                   # System-1, System-2, System-0, pipeline
     python -m psi0_jax.bench --only system0 --worlds 8,32 --steps 20
 
 Flags after `--only NAME` go to that benchmark (see `python -m psi0_jax.bench.NAME --help`).
@@ -9,10 +9,11 @@ The benchmarks take different flags, so running all of them takes none.
 
 import argparse
 
-from psi0_jax.bench import pipeline, system0, system1
+from psi0_jax.bench import pipeline, system0, system1, system2
 from psi0_jax.runs.cli import run_main
 
-BENCHES = {"system1": system1.main, "system0": system0.main, "pipeline": pipeline.main}
+BENCHES = {"system1": system1.main, "system2": system2.main, "system0": system0.main,
+           "pipeline": pipeline.main}
 
 
 def main(argv: list[str] | None = None) -> None:
