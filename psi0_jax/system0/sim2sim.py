@@ -8,8 +8,9 @@ implementation of contacts and constraints, stepped one world at a time with no 
 physics. The policy observes exactly what its env gave it (`interface.actor_frame`, noise-free,
 stacked as deep as its checkpoint says, on its own gait clock) and its actions mean the same
 targets (`interface.LowerBodyActions`), one tick late if it trained with action latency; the
-arms hold the default pose. The model is the full 43-actuator G1 even for a policy trained with
-welded fingers (`robot.lock_fingers`).
+arms and hands hold the default pose, or any fixed upper-body pose given (`upper_body`). The
+model is the full 43-actuator G1 even for a policy trained with welded fingers
+(`robot.lock_fingers`).
 
 The episode follows a fixed schedule of commands (`SCHEDULE`: stand, walk forward, walk sideways,
 turn, walk back, stand) and `sim2sim.json` in the output folder records, per segment, the mean
@@ -76,7 +77,9 @@ class MuJoCoRunner:
     it: `reset()`, then `step(command)` once per control period."""
 
     def __init__(self, policy: Any, params: Any, assets: dict[str, Any],
-                 config: RLConfig | None = None):
+                 config: RLConfig | None = None, upper_body: np.ndarray | None = None):
+        """`upper_body`: PD targets of the 28 upper-body joints (`UPPER_BODY_JOINTS_G1_36`
+        order) held throughout; None holds the default pose."""
         config = config_from_assets(assets, "policy assets") if config is None else config
         # The full model always, also for a policy trained with welded fingers: it observes
         # the same frame and plays against the fingers' own dynamics here.
@@ -89,6 +92,11 @@ class MuJoCoRunner:
         env = self.env
         addr = env._addr
         self._addr = addr
+        self.upper_body = np.asarray(env._default_upper if upper_body is None else upper_body,
+                                     np.float32)
+        if self.upper_body.shape != env._default_upper.shape:
+            raise ValueError(f"upper_body has shape {self.upper_body.shape}, expected "
+                             f"{env._default_upper.shape} (UPPER_BODY_JOINTS_G1_36)")
         delayed = bool(trained_action_delay(assets))
 
         def act(history, qpos, qvel, xmat, command, last_action, step):
@@ -110,6 +118,7 @@ class MuJoCoRunner:
         env, data, addr = self.env, self.data, self._addr
         mujoco.mj_resetData(self.model, data)
         data.qpos[:] = env._qpos0
+        data.qpos[addr.upper_qpos] = self.upper_body
         data.qpos[addr.lower_qpos] = np.asarray(env.reference_pose(jnp.asarray(command)))
         reference = env.actions.reference
         if reference is not None:
@@ -128,7 +137,7 @@ class MuJoCoRunner:
             data.xmat.astype(np.float32), jnp.asarray(command), self._last_action,
             jnp.asarray(self._step, jnp.int32))
         data.ctrl[addr.lower_act] = np.asarray(target)
-        data.ctrl[addr.upper_act] = env._default_upper
+        data.ctrl[addr.upper_act] = self.upper_body
         for _ in range(env.config.robot.n_substeps):
             mujoco.mj_step(self.model, data)
         self._history, self._last_action = np.asarray(history), np.asarray(action)

@@ -9,6 +9,7 @@ import json
 import os
 import re
 
+import numpy as np
 import pytest
 
 from psi0_jax.runs import provenance
@@ -74,6 +75,26 @@ def test_g1_walk_stands_then_walks_5s_in_the_reach_tasks_physics(g1_walk):
     assert forward["steps"] == 200
     # Standing it stays put; told to walk it goes forward (its heading-frame velocity).
     assert stand["error/vx"] < 0.2 and forward["error/vx"] < 0.45, result
+
+
+def test_g1_walk_keeps_its_feet_with_both_hands_closed(g1_walk):
+    """The fingers of both hands held at their far limits (a grasp) for 2 s of standing and
+    2 s of walking: it trained with fingers swinging that far, and does not fall. (Its feet
+    drift with the hands closed: the actor reads the finger joints, see docs/experiments.)"""
+    policy, params, assets = g1_walk
+    config = in_task_physics(checkpoint.config_from_assets(assets, "g1_walk"), "reach")
+    probe = sim2sim.MuJoCoRunner(policy, params, assets, config)
+    env = probe.env
+    low, high = env._upper_range[:, 0], env._upper_range[:, 1]
+    far = np.where(np.abs(high) >= np.abs(low), high, low)
+    closed = np.where(env._upper_is_hand, far, env._default_upper)
+    moved = np.abs(closed - env._default_upper)[env._upper_is_hand]
+    assert (moved > 1.0).sum() >= 12  # really closed: all but the thumbs' rotation, by > 1 rad
+    runner = sim2sim.MuJoCoRunner(policy, params, assets, config, upper_body=closed)
+    schedule = (sim2sim.Segment("stand", 2.0), sim2sim.Segment("forward", 2.0, vx=0.3))
+    result = sim2sim.run_schedule(runner, schedule)
+    assert not result["fell"], result
+    assert [segment["steps"] for segment in result["segments"]] == [100, 100]
 
 
 def test_a_task_refuses_a_policy_whose_actor_frame_differs_from_the_codes(g1_walk):
