@@ -234,12 +234,19 @@ class UpperBodyConfig:
     # or open, as the tasks' hands do (the push expert makes a fist). An actor that never saw
     # its fingers there reads their positions as nonsense and falls.
     hand_amplitude: float = 1.5
+    # Swinging fingers pass their far limits only in passing; a task holds a hand closed (or
+    # pointing) for seconds, and an actor that reads its finger joints drifts off under a pose
+    # held that long. So each hand, with this chance per episode, holds one random shape
+    # instead: each finger a uniform fraction of the way from its default to its far limit.
+    hand_hold_probability: float = 0.5
     frequency: tuple[float, float] = (0.05, 0.8)  # Hz
 
     def validate(self, prefix: str = "upper_body") -> None:
         check(self.num_sinusoids >= 1, f"{prefix}.num_sinusoids", "must be >= 1")
         check(0 <= self.amplitude <= 1, f"{prefix}.amplitude", "must lie in [0, 1]")
         check(0 <= self.hand_amplitude <= 2, f"{prefix}.hand_amplitude", "must lie in [0, 2]")
+        check(0 <= self.hand_hold_probability <= 1, f"{prefix}.hand_hold_probability",
+              f"must lie in [0, 1], got {self.hand_hold_probability}")
         _check_range(self.frequency, f"{prefix}.frequency", 0.0, 25.0)
 
 

@@ -100,7 +100,13 @@ class G1LocomotionEnv(MjxEnv):
         lower_range = m.jnt_range[c.joint_ids(m, c.LOWER_BODY_JOINTS)]
         self._lower_range = lower_range.astype(np.float32)
         self._upper_range = upper_range.astype(np.float32)
-        self._upper_is_hand = np.isin(np.array(c.UPPER_BODY_JOINTS_G1_36), c.HAND_JOINTS)
+        upper_names = np.array(c.UPPER_BODY_JOINTS_G1_36)
+        self._upper_is_hand = np.isin(upper_names, c.HAND_JOINTS)
+        self._upper_is_right = np.char.startswith(upper_names, "right_")
+        low, high = upper_range[:, 0], upper_range[:, 1]
+        # Each joint's limit farther from its default: where a finger closes (or opens) to.
+        self._upper_far = np.where(default_upper - low > high - default_upper, low,
+                                   high).astype(np.float32)
         # Left and right hip roll / hip yaw, as indices into the 15 lower-body joints.
         lower_names = list(c.LOWER_BODY_JOINTS)
         self._hip_roll = np.array([lower_names.index(f"{side}_hip_roll_joint") for side in c.SIDES])
@@ -232,10 +238,13 @@ class G1LocomotionEnv(MjxEnv):
         target = jnp.where(heading > 0, target, yaw)
         return command.at[COMMANDS.slice("target_yaw")].set(wrap_angle(target))
 
-    def _sample_upper_body(self, rng: Key[Array, ""]) -> dict[str, Float[Array, "28 k"]]:
+    def _sample_upper_body(self, rng: Key[Array, ""]) -> dict[str, Float[Array, "28 ..."]]:
+        """One episode's upper-body motion: per joint, `num_sinusoids` sinusoids (amplitude,
+        frequency, phase [28, k]) about the default plus a constant `offset` [28] (a held hand
+        shape; 0 elsewhere)."""
         cfg = self.config.upper_body
         shape = (len(c.UPPER_BODY_JOINTS_G1_36), cfg.num_sinusoids)
-        k_amp, k_freq, k_phase = jax.random.split(rng, 3)
+        k_amp, k_freq, k_phase, k_hold, k_shape = jax.random.split(rng, 5)
         low, high = self._upper_range[:, 0], self._upper_range[:, 1]
         # Arms swing a fraction of their half range about the default; fingers as far as their
         # farther limit (clipped at the nearer one), so closed and open hands are both seen.
@@ -245,11 +254,17 @@ class G1LocomotionEnv(MjxEnv):
         scale = np.where(self._upper_is_hand, hand_scale, arm_scale)
         # Each sinusoid gets a random share of the total, so the sum never exceeds it.
         share = jax.random.uniform(k_amp, shape) / cfg.num_sinusoids
+        # A holding hand (left, right) keeps one random shape instead of swinging.
+        hand_holds = jax.random.bernoulli(k_hold, cfg.hand_hold_probability, (2,))
+        holding = jnp.asarray(self._upper_is_hand) & hand_holds[self._upper_is_right.astype(int)]
+        fraction = jax.random.uniform(k_shape, (shape[0],))
+        offset = fraction * (self._upper_far - self._default_upper)
         return {
-            "amplitude": share * scale[:, None],
+            "amplitude": jnp.where(holding[:, None], 0.0, share * scale[:, None]),
             "frequency": jax.random.uniform(k_freq, shape, minval=cfg.frequency[0],
                                             maxval=cfg.frequency[1]),
             "phase": jax.random.uniform(k_phase, shape, minval=0.0, maxval=2 * math.pi),
+            "offset": jnp.where(holding, offset, 0.0),
         }
 
     def _upper_body_target(self, params: dict[str, Array], time: Float[Array, ""],
@@ -263,7 +278,8 @@ class G1LocomotionEnv(MjxEnv):
         joint's target is clipped at its range)."""
         angle = 2 * math.pi * params["frequency"] * time + params["phase"]
         amplitude = strength * params["amplitude"]
-        raw = self._default_upper + jnp.sum(amplitude * jnp.sin(angle), axis=-1)
+        raw = self._default_upper + strength * params["offset"] + jnp.sum(
+            amplitude * jnp.sin(angle), axis=-1)
         rate = jnp.sum(amplitude * 2 * math.pi * params["frequency"] * jnp.cos(angle), axis=-1)
         low, high = self._upper_range[:, 0], self._upper_range[:, 1]
         inside = (raw > low) & (raw < high)

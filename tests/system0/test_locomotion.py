@@ -212,7 +212,12 @@ def test_upper_body_reference_moves_within_joint_ranges(env):
     assert targets.shape == (101, len(c.UPPER_BODY_JOINTS_G1_36))
     low, high = env._upper_range[:, 0], env._upper_range[:, 1]
     assert np.all((targets >= low - 1e-6) & (targets <= high + 1e-6))
-    assert np.all(targets.std(axis=0) > 0)  # every joint moves
+    # Every joint moves, but the fingers of a hand that holds a shape this episode.
+    swinging = np.asarray(params["amplitude"]).sum(axis=-1) > 0
+    hand = np.isin(np.array(c.UPPER_BODY_JOINTS_G1_36), c.HAND_JOINTS)
+    assert swinging[~hand].all()
+    assert np.all(targets.std(axis=0)[swinging] > 0)
+    assert np.all(targets.std(axis=0)[~swinging] < 1e-6)
     still = jax.tree.map(jnp.zeros_like, params)
     np.testing.assert_allclose(np.asarray(env._upper_body_target(still, 3.0)),
                                np.clip(env._default_upper, low, high), atol=1e-6)
@@ -263,8 +268,10 @@ def test_disturbances_ramp_with_the_curriculum(env):
     wave = np.sum(np.asarray(params["amplitude"]) * np.sin(
         2 * np.pi * np.asarray(params["frequency"]) * 1.3 + np.asarray(params["phase"])), axis=-1)
     low, high = env._upper_range[:, 0], env._upper_range[:, 1]
+    offset = np.asarray(params["offset"])
     np.testing.assert_allclose(np.asarray(env._upper_body_target(params, time, 0.5)),
-                               np.clip(env._default_upper + 0.5 * wave, low, high), atol=1e-5)
+                               np.clip(env._default_upper + 0.5 * (offset + wave), low, high),
+                               atol=1e-5)
 
 
 def test_resets_start_moving_and_off_the_default_pose(rollout):
@@ -300,3 +307,33 @@ def test_fingers_swing_to_their_far_limits_and_arms_a_fraction_of_their_range(en
     assert reached[hand].all(), np.array(c.UPPER_BODY_JOINTS_G1_36)[hand & ~reached]
     swing = np.abs(targets - default).max(axis=(0, 1))
     assert np.all(swing[~hand] <= cfg.amplitude * 0.5 * (high - low)[~hand] + 1e-5)
+
+
+def test_a_hand_holds_one_random_shape_for_an_episode_about_half_the_time(env):
+    """Tasks hold a hand closed or pointing for seconds; training shows held shapes too."""
+    keys = jax.random.split(jax.random.PRNGKey(11), 64)
+    times = jnp.linspace(0.0, 20.0, 41)
+    params = jax.vmap(env._sample_upper_body)(keys)
+    targets = np.asarray(jax.vmap(lambda p: jax.vmap(
+        lambda t: env._upper_body_target(p, t))(times))(params))  # [episode, time, 28]
+    names = np.array(c.UPPER_BODY_JOINTS_G1_36)
+    hand = np.isin(names, c.HAND_JOINTS)
+    holds = []
+    for side in c.SIDES:
+        fingers = hand & np.char.startswith(names, side)
+        still = targets[:, :, fingers].std(axis=1).max(axis=-1) < 1e-6  # [episode]
+        holds.append(still)
+        held = targets[still][:, 0][:, fingers]  # each holding episode's shape
+        far = env._upper_far[fingers]
+        default = env._default_upper[fingers]
+        # Each finger somewhere between its default and its far limit, shapes all different.
+        low, high = np.minimum(default, far), np.maximum(default, far)
+        assert np.all((held >= low - 1e-6) & (held <= high + 1e-6))
+        assert len({tuple(np.round(shape, 4)) for shape in held}) == len(held)
+    held_fraction = np.mean(holds)
+    assert 0.3 < held_fraction < 0.7, held_fraction
+    never = G1LocomotionEnv(dataclasses.replace(env.config, upper_body=dataclasses.replace(
+        env.config.upper_body, hand_hold_probability=0.0)))
+    swing = jax.vmap(never._sample_upper_body)(keys)
+    assert np.all(np.asarray(swing["offset"]) == 0)
+    assert np.all(np.asarray(swing["amplitude"]).sum(axis=-1) > 0)
