@@ -51,7 +51,7 @@ it only our rows run. How it is loaded, and why:
   body has an explicit <inertial>), so the physics does not change; the row says which;
 - `import mujoco_playground` imports its dm_control suite, whose swimmer needs lxml, which
   neither our env nor the G1 task uses; where lxml is missing a stand-in module that fails on
-  first use is registered for the import only (see `_stand_in_lxml`).
+  first use is registered for the import only (see `stand_in_lxml`).
 
 On a CPU with few cores, run it pinned to one (`taskset -c 0 python -m ...`): jaxlib's CPU
 Cholesky (MJX's Newton solver) splits batches over the same thread pool it runs on, and with two
@@ -167,7 +167,7 @@ def playground_available() -> bool:
 
 
 @contextlib.contextmanager
-def _stand_in_lxml():
+def stand_in_lxml():
     """Let `import mujoco_playground` succeed without lxml (used only by its dm_control
     swimmer, never by the G1 task); any use of the stand-in raises."""
     if importlib.util.find_spec("lxml") is not None:
@@ -190,7 +190,7 @@ def _stand_in_lxml():
 
 
 def _import_playground():
-    with _stand_in_lxml():
+    with stand_in_lxml():
         import mujoco_playground  # noqa: F401  (the package import runs every registry)
         from mujoco_playground._src.locomotion.g1 import base as g1_base
         from mujoco_playground._src.locomotion.g1 import g1_constants, joystick

@@ -28,7 +28,10 @@ at the first `done` or at the time limit). The returned dict (and `eval.json`) h
   follows the robot); `tracking/heading_mode_fraction` says how many there were. NaN (null in
   JSON) where no step qualified. Next to each, `still_error/<dim>`: the same mean absolute
   error for a robot that holds its reset pose (zero velocity, its first heading and height), on
-  the same steps: a tracking error is only as good as its distance below this baseline;
+  the same steps: a tracking error is only as good as its distance below this baseline. For
+  the three velocities, `tracking_gain/<dim>`: the least-squares slope of the measured velocity
+  on the commanded one over alive steps, 1 for a robot that follows, 0 for one that ignores the
+  command (a mean error alone cannot tell a sluggish robot from a noisy one);
 - G1 locomotion only, where the falls happen, each against how common that moment is among
   alive steps: `fall/count`, `fall/step_median`, `fall/within_1s_of_push_fraction` (falls whose
   last push came at most 1 s before) against `steps/within_1s_of_push_fraction`, and
@@ -157,7 +160,7 @@ class G1CommandTracker:
         """What a robot that holds the pose of `data` measures: its torso angles, height and
         heading, at zero velocity."""
         velocity = np.isin(np.array(COMMAND_DIMS), ("vx", "vy", "yaw_rate"))
-        return jnp.where(velocity, 0.0, self.measure(data))
+        return jnp.where(velocity, 0.0, self.measure(data))  # see _VELOCITY_DIMS
 
 
 # ----------------------------------------------------------------------------------------------
@@ -242,6 +245,24 @@ def _masked_mean(values: np.ndarray, mask: np.ndarray) -> float:
     return float((values * mask).sum() / count) if count > 0 else math.nan
 
 
+_VELOCITY_DIMS = ("vx", "vy", "yaw_rate")
+
+
+def _gain(command: np.ndarray, measured: np.ndarray, mask: np.ndarray) -> float:
+    """Least-squares slope of `measured` on `command` over the masked entries (NaN without
+    spread in the command)."""
+    weight = mask.astype(np.float64)
+    count = weight.sum()
+    if count == 0:
+        return math.nan
+    command_mean = (command * weight).sum() / count
+    measured_mean = (measured * weight).sum() / count
+    spread = ((command - command_mean) ** 2 * weight).sum()
+    if spread <= 1e-12:
+        return math.nan
+    return float(((command - command_mean) * (measured - measured_mean) * weight).sum() / spread)
+
+
 def summarize_episodes(records: dict[str, Any], episode_length: int, seed: int,
                        step_s: float = math.nan) -> dict[str, float]:
     """The module docstring's keys from per-step records [T, N]; `step_s` (seconds per env
@@ -282,6 +303,10 @@ def summarize_episodes(records: dict[str, Any], episode_length: int, seed: int,
             if "still_error" in records:
                 results[f"still_error/{dim}"] = _masked_mean(
                     np.abs(records["still_error"][..., i]), mask)
+            if "still_error" in records and dim in _VELOCITY_DIMS:
+                # At rest a velocity is 0, so the still error is -command exactly.
+                command = -records["still_error"][..., i]
+                results[f"tracking_gain/{dim}"] = _gain(command, command + error[..., i], alive)
         results["tracking/heading_mode_fraction"] = _masked_mean(heading, alive)
     if "since_push" in records:
         results.update(_where_falls_happen(records, alive, ended, terminated & ~nonfinite,
@@ -444,6 +469,9 @@ def evaluate_run(run_dir: str, env: Env | None = None, step: int | None = None,
         print("[psi0_jax.system0] tracking error (standing-still baseline): " + ", ".join(
             f"{dim} {results[f'tracking_error/{dim}']:.3f} ({results[f'still_error/{dim}']:.3f})"
             for dim in COMMAND_DIMS), flush=True)
+        print("[psi0_jax.system0] tracking gain (measured on commanded velocity, 1 follows): "
+              + ", ".join(f"{dim} {results[f'tracking_gain/{dim}']:.2f}"
+                          for dim in _VELOCITY_DIMS), flush=True)
     video_path = None
     if view is not None:
         path = os.path.join(run_dir, name.replace("eval", "rollout", 1) + ".mp4")

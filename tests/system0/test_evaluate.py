@@ -103,6 +103,26 @@ def test_tracking_errors_hand_computed():
         assert f"still_error/{dim}" in results
 
 
+def test_tracking_gain_is_the_slope_of_measured_on_commanded_velocity():
+    # Three steps of one world: yaw-rate commands 0, 0.5, 1.0 met with 0.1, 0.3, 0.5 (slope
+    # 0.4); vx commanded 0.5 throughout (no spread: no slope); a dead step does not count.
+    commanded = np.array([0.0, 0.5, 1.0, 3.0])
+    measured = np.array([0.1, 0.3, 0.5, -7.0])
+    yaw, vx = COMMAND_DIMS.index("yaw_rate"), COMMAND_DIMS.index("vx")
+    error, still = np.zeros((4, 1, 8)), np.zeros((4, 1, 8))
+    error[:, 0, yaw], still[:, 0, yaw] = measured - commanded, -commanded
+    still[:, 0, vx] = -0.5
+    error[:, 0, vx] = 0.5
+    records = {"alive": np.array([[1], [1], [1], [0]], bool), "reward": np.zeros((4, 1)),
+               "done": np.zeros((4, 1)), "metrics": {}, "command_error": error,
+               "still_error": still, "heading_mode": np.zeros((4, 1))}
+    results = summarize_episodes(records, episode_length=4, seed=0)
+    assert results["tracking_gain/yaw_rate"] == pytest.approx(0.4)
+    assert math.isnan(results["tracking_gain/vx"])
+    assert results["tracking_gain/vy"] != results["tracking_gain/vy"]  # no command at all: NaN
+    assert "tracking_gain/base_height" not in results
+
+
 def test_where_falls_happen_hand_computed():
     # Three worlds, four steps: world 0 falls at step 1, 0.5 s after a push, while moving;
     # world 1 falls at step 2 under a standing command, long after its last push; world 2
