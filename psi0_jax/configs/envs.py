@@ -262,16 +262,22 @@ class GaitConfig:
 
 @dataclasses.dataclass(frozen=True)
 class CurriculumConfig:
-    """Disturbances (arm-motion amplitude, push velocity) ramp up over the run: full strength
-    from the first step buries the balance signal. Progress is env steps / the run's total, set
-    by the trainer each update; outside training (evaluation, tests) it is 1 (full strength)."""
+    """Disturbances (arm-motion amplitude, push velocity) and the velocity commands ramp up over
+    the run: full strength from the first step buries the balance signal, and a robot that
+    cannot yet step learns little from commands it cannot follow. Progress is env steps / the
+    run's total, set by the trainer each update; outside training (evaluation, tests) it is 1
+    (full strength, full ranges)."""
 
     disturbance_start: float = 0.2  # fraction of full disturbance strength at progress 0
-    ramp_fraction: float = 0.5  # progress at which disturbances reach full strength
+    # Fraction of the vx, vy and yaw-rate ranges drawn from at progress 0 (legged_gym grows its
+    # velocity range as tracking improves; here it grows with progress, like the disturbances).
+    command_start: float = 0.5
+    ramp_fraction: float = 0.5  # progress at which both reach full strength
 
     def validate(self, prefix: str = "curriculum") -> None:
         check(0 <= self.disturbance_start <= 1, f"{prefix}.disturbance_start",
               "must lie in [0, 1]")
+        check(0 < self.command_start <= 1, f"{prefix}.command_start", "must lie in (0, 1]")
         check(0 < self.ramp_fraction <= 1, f"{prefix}.ramp_fraction", "must lie in (0, 1]")
 
 

@@ -178,9 +178,15 @@ class G1LocomotionEnv(MjxEnv):
 
     def disturbance_scale(self, progress: Float[Array, ""]) -> Float[Array, ""]:
         """Multiplier of arm-motion amplitude and push velocity at a run's `progress`."""
-        cur = self.config.curriculum
-        fraction = jnp.clip(progress / cur.ramp_fraction, 0.0, 1.0)
-        return cur.disturbance_start + (1.0 - cur.disturbance_start) * fraction
+        return self._ramp(self.config.curriculum.disturbance_start, progress)
+
+    def command_scale(self, progress: Float[Array, ""]) -> Float[Array, ""]:
+        """Multiplier of the vx, vy and yaw-rate ranges at a run's `progress`."""
+        return self._ramp(self.config.curriculum.command_start, progress)
+
+    def _ramp(self, start: float, progress: Float[Array, ""]) -> Float[Array, ""]:
+        fraction = jnp.clip(progress / self.config.curriculum.ramp_fraction, 0.0, 1.0)
+        return start + (1.0 - start) * fraction
 
     # ---------------------------------------------------------------- interface sizes
     @property
@@ -200,17 +206,19 @@ class G1LocomotionEnv(MjxEnv):
         return {"state": (self.actor_obs_size,), "privileged_state": (self.critic_obs_size,)}
 
     # ---------------------------------------------------------------- sampling
-    def _sample_command(self, rng: Key[Array, ""], yaw: Float[Array, ""]
+    def _sample_command(self, rng: Key[Array, ""], yaw: Float[Array, ""],
+                        scale: Float[Array, ""] | float = 1.0
                         ) -> tuple[Float[Array, "8"], Float[Array, ""]]:
-        """A fresh command and its heading-mode flag (1.0: yaw rate follows the target yaw)."""
+        """A fresh command and its heading-mode flag (1.0: yaw rate follows the target yaw);
+        `scale` shrinks the velocity ranges (`command_scale`)."""
         cfg = self.config.commands
         keys = jax.random.split(rng, 10)
 
         def uniform(key, bounds):
             return jax.random.uniform(key, (), minval=bounds[0], maxval=bounds[1])
 
-        vx, vy, yaw_rate = uniform(keys[0], cfg.vx), uniform(keys[1], cfg.vy), uniform(
-            keys[2], cfg.yaw_rate)
+        vx, vy, yaw_rate = (scale * uniform(key, bounds) for key, bounds in
+                            zip(keys[:3], (cfg.vx, cfg.vy, cfg.yaw_rate), strict=True))
         standing = jax.random.bernoulli(keys[3], cfg.standing_probability)
         heading = jax.random.bernoulli(keys[4], cfg.heading_probability) & ~standing
         target_yaw = jnp.where(heading, yaw + uniform(keys[5], (-math.pi, math.pi)), yaw)
@@ -226,12 +234,15 @@ class G1LocomotionEnv(MjxEnv):
         return command, heading.astype(jnp.float32)
 
     def _follow_heading(self, command: Float[Array, "8"], heading: Float[Array, ""],
-                        yaw: Float[Array, ""]) -> Float[Array, "8"]:
-        """In heading mode the yaw-rate command steers toward the target yaw; otherwise the
-        target yaw follows the robot, so its error (what the actor sees) stays zero."""
+                        yaw: Float[Array, ""], scale: Float[Array, ""] | float = 1.0
+                        ) -> Float[Array, "8"]:
+        """In heading mode the yaw-rate command steers toward the target yaw (within the
+        yaw-rate range times `scale`); otherwise the target yaw follows the robot, so its error
+        (what the actor sees) stays zero."""
         cfg = self.config.commands
         target = command[COMMANDS.slice("target_yaw")][0]
-        steer = jnp.clip(cfg.heading_gain * wrap_angle(target - yaw), *cfg.yaw_rate)
+        low, high = cfg.yaw_rate
+        steer = jnp.clip(cfg.heading_gain * wrap_angle(target - yaw), scale * low, scale * high)
         rate_index = COMMANDS.slice("base_velocity").start + 2
         rate = jnp.where(heading > 0, steer, command[rate_index])
         command = command.at[rate_index].set(rate)
@@ -325,7 +336,8 @@ class G1LocomotionEnv(MjxEnv):
         qpos = jnp.asarray(self._qpos0, dtype=jnp.float32)
         quat = jnp.array([jnp.cos(yaw / 2), 0.0, 0.0, jnp.sin(yaw / 2)])
         qpos = qpos.at[self._addr.root_qpos + 3:self._addr.root_qpos + 7].set(quat)
-        command, heading = self._sample_command(k_cmd, yaw)
+        command, heading = self._sample_command(k_cmd, yaw,
+                                                self.command_scale(jnp.asarray(progress)))
         # Start in the command's reference pose: starting from the standing pose, a low height
         # command would snap the knees ~1.2 rad on the first step and topple the robot.
         lower = self.reference_pose(command) + jax.random.uniform(
@@ -480,10 +492,11 @@ class G1LocomotionEnv(MjxEnv):
 
         # Commands: resample now and then, and steer toward the target yaw in heading mode.
         resample = jax.random.bernoulli(k_resample, self.dt / cfg.commands.resample_interval)
-        new_command, new_heading = self._sample_command(k_command, yaw)
+        commands_scale = self.command_scale(progress)
+        new_command, new_heading = self._sample_command(k_command, yaw, commands_scale)
         command = jnp.where(resample, new_command, command)
         heading = jnp.where(resample, new_heading, info["heading_mode"])
-        command = self._follow_heading(command, heading, yaw)
+        command = self._follow_heading(command, heading, yaw, commands_scale)
 
         info.update(
             rng=rng,

@@ -197,6 +197,27 @@ def test_commands_stay_in_range(env):
     assert rate == pytest.approx(min(cfg.heading_gain * 1.0, cfg.yaw_rate[1]))
 
 
+def test_velocity_commands_start_in_a_fraction_of_their_ranges(env):
+    cur, cfg = env.config.curriculum, env.config.commands
+    assert float(env.command_scale(jnp.array(0.0))) == pytest.approx(cur.command_start)
+    assert float(env.command_scale(jnp.array(cur.ramp_fraction))) == pytest.approx(1.0)
+    keys = jax.random.split(jax.random.PRNGKey(4), 256)
+    sample = jax.jit(jax.vmap(env._sample_command, in_axes=(0, None, None)))
+    start, _ = sample(keys, 0.0, env.command_scale(jnp.array(0.0)))
+    full, _ = sample(keys, 0.0, 1.0)
+    velocity = COMMANDS.slice("base_velocity")
+    # The same draws, shrunk: every velocity lies within command_start of its range.
+    np.testing.assert_allclose(np.asarray(start)[:, velocity],
+                               cur.command_start * np.asarray(full)[:, velocity], atol=1e-6)
+    assert np.abs(np.asarray(full)[:, velocity][:, 2]).max() > cur.command_start * cfg.yaw_rate[1]
+    np.testing.assert_array_equal(np.asarray(start)[:, COMMANDS.slice("base_height")],
+                                  np.asarray(full)[:, COMMANDS.slice("base_height")])
+    # Heading mode steers within the shrunk yaw-rate range too.
+    command = jnp.zeros(8).at[COMMANDS.slice("target_yaw")].set(3.0)
+    steered = env._follow_heading(command, jnp.array(1.0), jnp.array(0.0), 0.5)
+    assert float(steered[velocity][2]) == pytest.approx(0.5 * cfg.yaw_rate[1])
+
+
 def test_a_push_is_due_when_its_countdown_runs_out(env):
     assert bool(env.push_due({"push_countdown": jnp.array(0)}))
     assert not bool(env.push_due({"push_countdown": jnp.array(3)}))
