@@ -85,6 +85,10 @@ _ANGLE_DIMS = ("torso_roll", "torso_pitch", "torso_yaw", "target_yaw")
 PUSH_WINDOW_S = 1.0  # a fall this soon after a push counts as one after a push
 
 
+# The commanded quantities that are velocities: 0 for a robot at rest.
+_VELOCITY_DIMS = ("vx", "vy", "yaw_rate")
+
+
 def _command_dims() -> tuple[str, ...]:
     names: list[str] = []
     for field, width in COMMANDS.fields:
@@ -159,8 +163,8 @@ class G1CommandTracker:
     def still(self, data: Any) -> Float[Array, "8"]:
         """What a robot that holds the pose of `data` measures: its torso angles, height and
         heading, at zero velocity."""
-        velocity = np.isin(np.array(COMMAND_DIMS), ("vx", "vy", "yaw_rate"))
-        return jnp.where(velocity, 0.0, self.measure(data))  # see _VELOCITY_DIMS
+        velocity = np.isin(np.array(COMMAND_DIMS), _VELOCITY_DIMS)
+        return jnp.where(velocity, 0.0, self.measure(data))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -243,9 +247,6 @@ def rollout_episodes(env: Env, policy_fn: PolicyFn, num_episodes: int, episode_l
 def _masked_mean(values: np.ndarray, mask: np.ndarray) -> float:
     count = mask.sum()
     return float((values * mask).sum() / count) if count > 0 else math.nan
-
-
-_VELOCITY_DIMS = ("vx", "vy", "yaw_rate")
 
 
 def _gain(command: np.ndarray, measured: np.ndarray, mask: np.ndarray) -> float:

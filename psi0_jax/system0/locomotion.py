@@ -256,12 +256,10 @@ class G1LocomotionEnv(MjxEnv):
         cfg = self.config.upper_body
         shape = (len(c.UPPER_BODY_JOINTS_G1_36), cfg.num_sinusoids)
         k_amp, k_freq, k_phase, k_hold, k_shape = jax.random.split(rng, 5)
-        low, high = self._upper_range[:, 0], self._upper_range[:, 1]
         # Arms swing a fraction of their half range about the default; fingers as far as their
         # farther limit (clipped at the nearer one), so closed and open hands are both seen.
-        arm_scale = cfg.amplitude * 0.5 * (high - low)
-        hand_scale = cfg.hand_amplitude * np.maximum(self._default_upper - low,
-                                                     high - self._default_upper)
+        arm_scale = cfg.amplitude * 0.5 * (self._upper_range[:, 1] - self._upper_range[:, 0])
+        hand_scale = cfg.hand_amplitude * np.abs(self._upper_far - self._default_upper)
         scale = np.where(self._upper_is_hand, hand_scale, arm_scale)
         # Each sinusoid gets a random share of the total, so the sum never exceeds it.
         share = jax.random.uniform(k_amp, shape) / cfg.num_sinusoids
