@@ -90,6 +90,12 @@ class RLConfig:
     run_dir: str = ""  # checkpoints, metrics, plots, eval.json, video; "" = runs/rl/<name>
     overwrite: bool = False  # allow replacing an existing run directory
     resume: bool = False  # continue from the newest checkpoint in run_dir
+    # A warm start (brax's restore_params, rsl_rl's load_run): the actor, critic and observation
+    # statistics of another run's newest checkpoint (its directory or checkpoints/ folder) start
+    # this run; optimiser, step-size schedule, update count, curriculum and worlds start afresh,
+    # so a trained policy can go on under another recipe. Ignored by --resume, whose checkpoint
+    # already holds them.
+    init_from: str = ""
     updates_per_call: int = 10  # PPO updates per jitted call (Python logs between calls)
     time_limit_s: float = 0.0  # wall-clock budget: save and evaluate after the chunk past it; 0 = none
     log_every: int = 10  # updates per metrics record (a multiple of updates_per_call)

@@ -84,6 +84,18 @@ class Checkpointer:
     def restore_params(self, abstract_params: Any, step: int | None = None) -> Any:
         return self._restore_item("params", abstract_params, step)
 
+    def has_item(self, item: str, step: int | None = None) -> bool:
+        """Whether a step holds `item` (an export keeps the policy params alone)."""
+        return os.path.isdir(os.path.join(self.directory, str(self._step_or_latest(step)), item))
+
+    def restore_as_saved(self, item: str, step: int | None = None) -> Any:
+        """`item` in the saved tree's own structure (nested dicts of arrays), for callers that
+        take only part of it into a tree of their own."""
+        step = self._step_or_latest(step)
+        restored = self._manager.restore(
+            step, args=ocp.args.Composite(**{item: ocp.args.StandardRestore()}))
+        return restored[item]
+
     def _restore_item(self, item: str, abstract: Any, step: int | None) -> Any:
         step = self._step_or_latest(step)
         try:

@@ -29,6 +29,7 @@ import warnings
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
+import flax
 import jax
 import jax.numpy as jnp
 from brax.envs.base import Env
@@ -289,6 +290,64 @@ def restore_train_state(ckpt: Checkpointer, abstract_state: Any, step: int | Non
     stored = ckpt.restore_train_state(_without_empty_arrays(abstract_state), step)
     state = _with_empty_arrays(stored, abstract_state)
     return state if worlds_restored else state.replace(env_state=fresh_worlds())
+
+
+# What the learner's arrays are shaped by: a warm start may change everything else.
+_LEARNER_PPO_FIELDS = ("actor_hidden_sizes", "critic_hidden_sizes", "activation",
+                       "normalize_observations", "actor_obs_key", "critic_obs_key")
+_LEARNER_FIELDS = ("params", "obs_stats")
+
+
+def warm_start(state: Any, source: str, wanted: Mapping[str, Any]) -> Any:
+    """`state`, a fresh run's train state, with the actor, critic and observation statistics
+    of the newest checkpoint under `source` (a run directory or its `checkpoints/` folder);
+    its optimiser, update count, worlds and key stay the fresh run's. `wanted`: this run's
+    assets, against which the checkpoint's observation and action layout and network shapes
+    are checked. A policy export holds no critic and is refused."""
+    directory = checkpoint_dir_of(source)
+    if not os.path.isdir(directory):
+        raise CheckpointError(f"init_from: {source} is not a directory")
+    ckpt = Checkpointer(directory, read_only=True)
+    try:
+        step = ckpt.latest_step()
+        if step is None:
+            raise CheckpointError(f"init_from: no complete checkpoint in {directory}")
+        saved = ckpt.restore_assets(step)
+        diffs = [f"{key}: checkpoint has {saved.get(key)!r}, this run has {wanted.get(key)!r}"
+                 for key in ("env_name", "obs_shapes", "action_size")
+                 if saved.get(key) != wanted.get(key)]
+        saved_ppo, wanted_ppo = saved["config"]["ppo"], wanted["config"]["ppo"]
+        diffs += [f"ppo.{name}: checkpoint has {saved_ppo.get(name)!r}, this run has "
+                  f"{wanted_ppo.get(name)!r}" for name in _LEARNER_PPO_FIELDS
+                  if _as_tuple(saved_ppo.get(name)) != _as_tuple(wanted_ppo.get(name))]
+        if diffs:
+            raise CheckpointError(f"init_from: {directory} step {step} was trained with other "
+                                  "networks or observations:\n  " + "\n  ".join(diffs))
+        if not ckpt.has_item("train_state", step):
+            raise CheckpointError(f"init_from: {directory} step {step} holds a policy only (an "
+                                  "export); a warm start needs a training run's checkpoint, "
+                                  "which also holds the critic")
+        stored = ckpt.restore_as_saved("train_state", step)
+    finally:
+        ckpt.close()
+    return state.replace(**{name: _fit_saved(getattr(state, name), stored[name],
+                                             f"{directory} step {step}: train_state.{name}")
+                            for name in _LEARNER_FIELDS})
+
+
+def _fit_saved(target: Any, stored: Any, source: str) -> Any:
+    """`stored` (the saved tree as dicts) in `target`'s structure, shapes and shardings."""
+    try:
+        restored = flax.serialization.from_state_dict(target, stored)
+    except (KeyError, ValueError) as error:
+        raise CheckpointError(f"{source} does not fit this run's tree ({error})") from error
+    paths = jax.tree_util.tree_flatten_with_path(target)[0]
+    for (path, want), got in zip(paths, jax.tree.leaves(restored), strict=True):
+        if tuple(want.shape) != tuple(jnp.shape(got)):
+            raise CheckpointError(f"{source}{jax.tree_util.keystr(path)}: saved shape "
+                                  f"{tuple(jnp.shape(got))}, this run expects {tuple(want.shape)}")
+    return jax.tree.map(lambda want, got: jax.device_put(jnp.asarray(got, want.dtype),
+                                                         want.sharding), target, restored)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -7,6 +7,8 @@ donated); this module is the thin host loop around it:
   from the newest checkpoint, bit-for-bit the run that would have happened without the stop:
   the train state carries the worlds and the run key, and update k draws from fold_in(key, k);
   loss weights, discounting and step size changed on the command line apply from there on);
+- `--init-from RUN` warm-starts a new run from RUN's learner (actor, critic, observation
+  statistics; `checkpoint.warm_start`) with its own optimiser, schedule and worlds;
 - after every chunk, checks loss and gradient norm and stops on a non-finite value, naming the
   update, *before* anything from that chunk is saved, so the last checkpoint stays good;
 - writes metrics (JSONL + TensorBoard, `reward/<name>` terms included) every `log_every`
@@ -212,6 +214,8 @@ def train(config: RLConfig, env: Env | None = None) -> RLRunResult:
             ppo.PPOHParams.from_config(cfg), jax.tree.map(lambda x: x.sharding, state.hparams)))
     else:
         state = init(init_key)
+        if config.init_from:
+            state = rl_checkpoint.warm_start(state, config.init_from, assets)
     with open(os.path.join(run_dir, "config.json"), "w") as f:
         json.dump(assets["config"], f, indent=2, sort_keys=True)
 

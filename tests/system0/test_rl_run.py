@@ -8,6 +8,7 @@ import json
 import os
 import shutil
 
+import flax
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -474,6 +475,58 @@ def test_resume_refuses_switching_to_or_from_the_adaptive_schedule():
     for saved, wanted in (("constant", "adaptive_kl"), ("adaptive_kl", "linear")):
         with pytest.raises(rl_checkpoint.CheckpointError, match="lr_schedule"):
             rl_checkpoint.check_resume_compatible(assets(saved), assets(wanted), "ckpt")
+
+
+def test_warm_start_takes_the_learner_and_leaves_the_rest_to_the_new_run(full_run, tmp_path):
+    """--init-from: the actor, critic and observation statistics of another run's newest
+    checkpoint; optimiser, update count and step-size schedule (here a switch to the adaptive
+    one, which a resume refuses) are the new run's."""
+    _, result = full_run
+    config = small_config(str(tmp_path / "warm"), init_from=result.run_dir)
+    config = dataclasses.replace(config, ppo=dataclasses.replace(
+        config.ppo, num_updates=2, lr_schedule="adaptive_kl", learning_rate=1e-3))
+    program = ppo.make_program(PointMassReach(), config.ppo)
+    fresh = jax.jit(program.init)(jax.random.PRNGKey(config.seed))
+    assets = rl_checkpoint.make_assets(config, PointMassReach())
+    warm = rl_checkpoint.warm_start(fresh, result.run_dir, assets)
+
+    ckpt = Checkpointer(os.path.join(result.run_dir, "checkpoints"), read_only=True)
+    saved = ckpt.restore_as_saved("train_state")
+    ckpt.close()
+    for name in ("params", "obs_stats"):
+        expected = flax.serialization.from_state_dict(getattr(fresh, name), saved[name])
+        for a, b in zip(jax.tree.leaves(getattr(warm, name)), jax.tree.leaves(expected),
+                        strict=True):
+            np.testing.assert_array_equal(a, b)
+    assert not np.allclose(jax.tree.leaves(warm.params)[0], jax.tree.leaves(fresh.params)[0])
+    assert int(warm.update_step) == 0
+    for a, b in zip(jax.tree.leaves(warm.opt_state), jax.tree.leaves(fresh.opt_state),
+                    strict=True):
+        np.testing.assert_array_equal(a, b)
+
+    rl_train.train(config)
+    records = _records(config.run_dir)
+    assert sorted(records) == [2]
+    assert records[2]["optim/learning_rate"] != pytest.approx(1e-3)  # the adaptive rule moved it
+    assert json.load(open(os.path.join(config.run_dir, "config.json")))["init_from"] == \
+        result.run_dir
+
+
+def test_warm_start_refuses_other_networks_and_a_policy_export(full_run, tmp_path):
+    config, result = full_run
+    fresh = jax.jit(ppo.make_program(PointMassReach(), config.ppo).init)(jax.random.PRNGKey(0))
+    wider = dataclasses.replace(config, ppo=dataclasses.replace(config.ppo,
+                                                                critic_hidden_sizes=(32,)))
+    with pytest.raises(rl_checkpoint.CheckpointError, match="ppo.critic_hidden_sizes"):
+        rl_checkpoint.warm_start(fresh, result.run_dir,
+                                 rl_checkpoint.make_assets(wider, PointMassReach()))
+    exported = str(tmp_path / "exported")
+    rl_export.export_policy(result.run_dir, exported)
+    assets = rl_checkpoint.make_assets(config, PointMassReach())
+    with pytest.raises(rl_checkpoint.CheckpointError, match="policy only"):
+        rl_checkpoint.warm_start(fresh, exported, assets)
+    with pytest.raises(rl_checkpoint.CheckpointError, match="not a directory"):
+        rl_checkpoint.warm_start(fresh, str(tmp_path / "missing"), assets)
 
 
 # ----------------------------------------------------------------------------------------------
