@@ -141,17 +141,23 @@ _STRUCTURAL_PPO_FIELDS = ("num_envs", "actor_hidden_sizes", "critic_hidden_sizes
                           "normalize_observations", "actor_obs_key", "critic_obs_key")
 
 
-def check_resume_compatible(saved: Mapping[str, Any], wanted: Mapping[str, Any], source: str
-                            ) -> None:
-    """A resume may change cadence, length and loss weights, but not what the arrays mean."""
+def _layout_diffs(saved: Mapping[str, Any], wanted: Mapping[str, Any],
+                  ppo_fields: Sequence[str]) -> list[str]:
+    """How two runs' assets differ in env, observation and action layout and `ppo_fields`."""
     diffs = [f"{key}: checkpoint has {saved.get(key)!r}, this run has {wanted.get(key)!r}"
              for key in ("env_name", "obs_shapes", "action_size")
              if saved.get(key) != wanted.get(key)]
     saved_ppo, wanted_ppo = saved["config"]["ppo"], wanted["config"]["ppo"]
-    diffs += [f"ppo.{name}: checkpoint has {saved_ppo.get(name)!r}, this run has "
-              f"{wanted_ppo.get(name)!r}"
-              for name in _STRUCTURAL_PPO_FIELDS
-              if _as_tuple(saved_ppo.get(name)) != _as_tuple(wanted_ppo.get(name))]
+    return diffs + [f"ppo.{name}: checkpoint has {saved_ppo.get(name)!r}, this run has "
+                    f"{wanted_ppo.get(name)!r}" for name in ppo_fields
+                    if _as_tuple(saved_ppo.get(name)) != _as_tuple(wanted_ppo.get(name))]
+
+
+def check_resume_compatible(saved: Mapping[str, Any], wanted: Mapping[str, Any], source: str
+                            ) -> None:
+    """A resume may change cadence, length and loss weights, but not what the arrays mean."""
+    diffs = _layout_diffs(saved, wanted, _STRUCTURAL_PPO_FIELDS)
+    saved_ppo, wanted_ppo = saved["config"]["ppo"], wanted["config"]["ppo"]
     if wanted.get("env_name") == "g1_locomotion":
         # Welded fingers change the shape of every world's physics state.
         locks = [assets["config"]["g1"]["robot"].get("lock_fingers", False)
@@ -313,13 +319,7 @@ def warm_start(state: Any, source: str, wanted: Mapping[str, Any]) -> Any:
         if step is None:
             raise CheckpointError(f"init_from: no complete checkpoint in {directory}")
         saved = ckpt.restore_assets(step)
-        diffs = [f"{key}: checkpoint has {saved.get(key)!r}, this run has {wanted.get(key)!r}"
-                 for key in ("env_name", "obs_shapes", "action_size")
-                 if saved.get(key) != wanted.get(key)]
-        saved_ppo, wanted_ppo = saved["config"]["ppo"], wanted["config"]["ppo"]
-        diffs += [f"ppo.{name}: checkpoint has {saved_ppo.get(name)!r}, this run has "
-                  f"{wanted_ppo.get(name)!r}" for name in _LEARNER_PPO_FIELDS
-                  if _as_tuple(saved_ppo.get(name)) != _as_tuple(wanted_ppo.get(name))]
+        diffs = _layout_diffs(saved, wanted, _LEARNER_PPO_FIELDS)
         if diffs:
             raise CheckpointError(f"init_from: {directory} step {step} was trained with other "
                                   "networks or observations:\n  " + "\n  ".join(diffs))
