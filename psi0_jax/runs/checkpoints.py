@@ -92,8 +92,15 @@ class Checkpointer:
         """`item` in the saved tree's own structure (nested dicts of arrays), for callers that
         take only part of it into a tree of their own."""
         step = self._step_or_latest(step)
+        # The target comes from the saved metadata, on this process's first device: a restore
+        # without one refuses a checkpoint saved on other devices (a GPU run read on a CPU).
+        metadata = ocp.StandardCheckpointer().metadata(
+            os.path.join(self.directory, str(step), item)).item_metadata.tree
+        device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+        abstract = jax.tree.map(
+            lambda leaf: jax.ShapeDtypeStruct(leaf.shape, leaf.dtype, sharding=device), metadata)
         restored = self._manager.restore(
-            step, args=ocp.args.Composite(**{item: ocp.args.StandardRestore()}))
+            step, args=ocp.args.Composite(**{item: ocp.args.StandardRestore(abstract)}))
         return restored[item]
 
     def _restore_item(self, item: str, abstract: Any, step: int | None) -> Any:
