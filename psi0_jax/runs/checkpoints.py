@@ -94,14 +94,18 @@ class Checkpointer:
         step = self._step_or_latest(step)
         # The target comes from the saved metadata, on this process's first device: a restore
         # without one refuses a checkpoint saved on other devices (a GPU run read on a CPU).
-        metadata = ocp.StandardCheckpointer().metadata(
-            os.path.join(self.directory, str(step), item)).item_metadata.tree
+        metadata = self._saved_metadata(item, step)
         device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
         abstract = jax.tree.map(
             lambda leaf: jax.ShapeDtypeStruct(leaf.shape, leaf.dtype, sharding=device), metadata)
         restored = self._manager.restore(
             step, args=ocp.args.Composite(**{item: ocp.args.StandardRestore(abstract)}))
         return restored[item]
+
+    def _saved_metadata(self, item: str, step: int) -> Any:
+        """The saved tree of `item` with array metadata (shape, dtype) at its leaves."""
+        return ocp.StandardCheckpointer().metadata(
+            os.path.join(self.directory, str(step), item)).item_metadata.tree
 
     def _restore_item(self, item: str, abstract: Any, step: int | None) -> Any:
         step = self._step_or_latest(step)
@@ -120,7 +124,7 @@ class Checkpointer:
         """Which arrays differ between the saved `item` and `abstract`, by name; None where
         the saved tree's metadata cannot be read."""
         try:
-            saved_tree = self._manager.item_metadata(step)[item].tree
+            saved_tree = self._saved_metadata(item, step)
         except Exception:  # noqa: BLE001 - a best-effort message only
             return None
         saved, wanted = _shapes_by_name(saved_tree), _shapes_by_name(abstract)

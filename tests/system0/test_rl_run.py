@@ -311,9 +311,15 @@ def test_models_drawn_under_other_settings_restore_the_learner_into_new_worlds(t
     wider = jax.tree.map(lambda x: jax.ShapeDtypeStruct((x.shape[0] + 1,) + x.shape[1:], x.dtype,
                                                         sharding=x.sharding)
                          if x.ndim else x, abstract)
-    with pytest.raises(rl_checkpoint.CheckpointError, match="does not fit what this program"):
-        rl_checkpoint.restore_train_state(ckpt, wider)
+    # ... and it names the arrays that differ, with both shapes, also when read by a process
+    # that did not write it (a fresh, read-only manager knows no handlers for the items).
     ckpt.close()
+    reader = Checkpointer(ckpt.directory, read_only=True)
+    with pytest.raises(rl_checkpoint.CheckpointError,
+                       match=r"does not fit what this program expects \(env_state\.done: saved "
+                             r"\(8,\), expected \(9,\)"):
+        rl_checkpoint.restore_train_state(reader, wider)
+    reader.close()
 
 
 def test_model_draw_changes_name_the_ranges_that_moved():
