@@ -311,8 +311,8 @@ def test_models_drawn_under_other_settings_restore_the_learner_into_new_worlds(t
     wider = jax.tree.map(lambda x: jax.ShapeDtypeStruct((x.shape[0] + 1,) + x.shape[1:], x.dtype,
                                                         sharding=x.sharding)
                          if x.ndim else x, abstract)
-    # ... and it names the arrays that differ, with both shapes, also when read by a process
-    # that did not write it (a fresh, read-only manager knows no handlers for the items).
+    # ... and it names the arrays that differ, with both shapes, also through a fresh
+    # read-only reader (as evaluation and warm starts open checkpoints).
     ckpt.close()
     reader = Checkpointer(ckpt.directory, read_only=True)
     with pytest.raises(rl_checkpoint.CheckpointError,
